@@ -11,11 +11,17 @@ import optax
 from cpq_acme import core
 
 
-def make_scanned_update(update_step: Callable, donate: bool = True) -> Callable:
+def make_scanned_update(update_step: Callable, donate: bool = False) -> Callable:
   """jit(state, batches) running `update_step` over the leading axis of `batches` with lax.scan.
 
   `update_step(state, batch) -> (state, metrics)`. The returned metrics are those of
   the last update (device arrays: reading them is the caller's host sync).
+
+  The state is not donated by default: on jax 0.4.34's CPU client a call with donated
+  arguments runs synchronously (its dispatch returned after 39 ms, the whole call; the
+  same call without donation returned in 0.5 ms), so donation would stop the host
+  (acting, sampling the next batch) from working while the update computes. The
+  states are a few MB, so the extra buffers cost nothing that matters.
   """
 
   def run(state, batches):

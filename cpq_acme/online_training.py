@@ -1,10 +1,24 @@
-"""The online (behaviour-policy) training run: environment loop, Reverb replay, learner.
+"""The online (behaviour-policy) training run: lock-step actors, Reverb replay, learner.
 
-An actor writes every transition into a Reverb table through the adder; the learner
-reads batches back through Reverb's tf.data dataset; every `updates_per_call`
-environment steps the learner runs that many updates in one jitted call. The run
-checkpoints the learner, its counters and the Reverb table every few minutes and
-resumes from the latest checkpoint.
+One process, three parts that overlap:
+- `num_envs` environments are stepped in lock-step (`LockstepEnvironments`); the actor
+  makes one batched policy call for all of them, in numpy on the host
+  (`behaviour_policy.BehaviourPolicy`, the same inference the dataset builders use), so
+  acting never queues behind the learner on the XLA device;
+- every step's N transitions go into a Reverb table in one packed write
+  (`adders.ReverbTransitionAdder.add_batch`);
+- the learner runs `updates_per_call` updates in one jitted call on a batch of
+  `updates_per_call * batch_size` transitions that Reverb sampled ahead (tf.data
+  prefetch), one update per environment step. Its call is dispatched asynchronously
+  *before* the environments step, and the actor's parameters are copied just before that
+  dispatch, so the environments step while the learner computes; the actor's policy is
+  at most one call (`updates_per_call` updates) behind the learner.
+
+The run checkpoints the learner, its counters and the Reverb table every few minutes, at
+a step where every environment has just started an episode, and resumes from the latest
+checkpoint. Resuming without the Reverb checkpoint (e.g. from a committed learner
+checkpoint on a fresh machine) refills `min_replay` transitions with the current policy
+before updates continue.
 """
 
 import dataclasses
@@ -15,52 +29,48 @@ from typing import Callable, Dict, Optional
 import jax
 import numpy as np
 
-from cpq_acme import actors
 from cpq_acme import adders
 from cpq_acme import checkpointing
 from cpq_acme import environment_loop
+from cpq_acme import evaluation
 from cpq_acme import loggers
 from cpq_acme import replay
-from cpq_acme import variable_utils
 
 
 @dataclasses.dataclass(frozen=True)
 class OnlineConfig:
   """Attributes:
-    total_steps: environment steps to train for.
+    total_steps: environment steps to train for (summed over the environments).
     random_steps: first steps taken with uniform random actions (SAC's warm-up).
     min_replay: transitions in replay before the first update.
     replay_size: capacity of the Reverb table (FIFO).
     eval_every: environment steps between evaluations.
-    eval_episodes: deterministic evaluation episodes each time.
+    eval_episodes: deterministic evaluation episodes each time (run side by side).
     checkpoint_minutes: wall-clock minutes between checkpoints.
-    seed: seeds the environment, the actor and the learner.
+    seed: seeds the environments, the actor and the learner.
+    num_envs: environments stepped in lock-step by the actor. With the learner's
+      `updates_per_call` equal to it, one learner call follows every lock-step.
+    sampler_streams: Reverb sampling streams interleaved by the learner's iterator.
   """
   total_steps: int = 200_000
   random_steps: int = 5_000
   min_replay: int = 5_000
   replay_size: int = 1_000_000
   eval_every: int = 10_000
-  eval_episodes: int = 2
+  eval_episodes: int = 5
   checkpoint_minutes: float = 5.0
   seed: int = 0
+  num_envs: int = 10
+  sampler_streams: int = 2
+
+  def __post_init__(self):
+    if self.num_envs < 1:
+      raise ValueError(f'num_envs must be at least 1, got {self.num_envs}')
 
 
-class _WarmupActor(actors.FeedForwardActor):
-  """Takes uniform random actions for the first `random_steps` steps, then the policy's."""
-
-  def __init__(self, *args, random_steps: int, action_size: int, seed: int, start_step: int, **kw):
-    super().__init__(*args, **kw)
-    self._random_steps = random_steps
-    self._action_size = action_size
-    self._rng = np.random.default_rng(seed)
-    self.steps = start_step
-
-  def select_action(self, observation):
-    self.steps += 1
-    if self.steps <= self._random_steps:
-      return self._rng.uniform(-1.0, 1.0, self._action_size).astype(np.float32)
-    return super().select_action(observation)
+def _environment_seed(seed: int, episode: int) -> int:
+  """The seed of the environment that starts training episode number `episode`."""
+  return seed * 100_003 + episode
 
 
 def run(builder, make_environment: Callable[[int], object], config: OnlineConfig,
@@ -69,7 +79,8 @@ def run(builder, make_environment: Callable[[int], object], config: OnlineConfig
   """Trains `builder`'s learner online; returns the last evaluation's figures.
 
   Args:
-    builder: makes the learner and policies (e.g. `SACBuilder`).
+    builder: makes the learner and policies (e.g. `SACBuilder`): `make_learner`,
+      `make_host_policy`, `make_evaluation_policy`, `iterator_batch_size`, `config`.
     make_environment: seed -> dm_env environment with a {'reward','cost'} reward.
     config: the run's schedule.
     workdir: logs (CSV, TensorBoard), checkpoints and the replay checkpoint go here.
@@ -83,96 +94,134 @@ def run(builder, make_environment: Callable[[int], object], config: OnlineConfig
   os.makedirs(workdir, exist_ok=True)
   ckpt = checkpointing.Checkpointer(os.path.join(workdir, 'checkpoints'))
   restored = ckpt.restore_latest()
-  counters = {'env_steps': 0, 'episodes': 0, 'learner_steps': 0}
+  counters = {'env_steps': 0, 'episodes': 0, 'learner_steps': 0, 'evaluations': 0}
   if restored is not None:
     counters.update(restored[2]['counters'])
 
+  layout = replay.TransitionLayout(builder.observation_size, builder.action_size)
   server = replay.make_server(
       builder.observation_size, builder.action_size, config.replay_size,
       min_size=config.min_replay,
       checkpointer=reverb.checkpointers.DefaultCheckpointer(os.path.join(workdir, 'replay')))
   address = f'localhost:{server.port}'
   client = reverb.Client(address)
-  iterator = replay.make_dataset_iterator(address, builder.iterator_batch_size)
+  iterator = replay.make_dataset_iterator(address, builder.iterator_batch_size, layout,
+                                          num_parallel=config.sampler_streams)
+  updates_per_call = builder.config.updates_per_call
 
   key = jax.random.PRNGKey(config.seed)
-  k_learner, k_actor, k_eval = jax.random.split(jax.random.fold_in(key, counters['episodes']), 3)
+  k_learner, _ = jax.random.split(key)
   learner = builder.make_learner(iterator, k_learner)
   if restored is not None:
     learner.restore(restored[1])
+  # Updates resume where they were; without the replay checkpoint, after a refill.
+  in_replay = client.server_info()[replay.TABLE].current_size
+  if restored is not None and in_replay < config.min_replay:
+    update_start = counters['env_steps'] + config.min_replay - in_replay
+  else:
+    update_start = config.min_replay
+  updates_base = counters['learner_steps'] if update_start > config.min_replay else 0
 
-  adder = adders.ReverbTransitionAdder(client, replay.TABLE)
-  actor = _WarmupActor(
-      builder.make_behaviour_policy(), k_actor,
-      variable_utils.VariableClient(learner, 'policy', update_period=builder.config.updates_per_call),
-      adder, random_steps=config.random_steps, action_size=builder.action_size,
-      seed=config.seed + counters['episodes'], start_step=counters['env_steps'])
-  eval_actor = actors.FeedForwardActor(
-      builder.make_evaluation_policy(), k_eval, variable_utils.VariableClient(learner, 'policy'))
+  adder = adders.ReverbTransitionAdder(client, replay.TABLE, layout)
+  make_host_policy = builder.make_host_policy
+  rng = np.random.default_rng((config.seed, counters['episodes']))
+  discount = builder.config.discount
+  evaluator = evaluation.Evaluator(
+      make_environment, builder.make_evaluation_policy(), learner,
+      num_episodes=config.eval_episodes, discount=discount, seed=config.seed)
 
   train_log = loggers.make_default_logger(workdir, 'train_episodes', step_key='env_steps')
   eval_log = loggers.make_default_logger(workdir, 'evaluation', step_key='env_steps')
   learner_log = loggers.make_default_logger(workdir, 'learner', step_key='env_steps')
-
-  discount = builder.config.discount
-  env = make_environment(config.seed * 100_003 + counters['episodes'])
-  eval_env = make_environment(10_000_019 + config.seed)
-  updates_every = builder.config.updates_per_call
-  state = {'metrics': None, 'last_ckpt': time.time(), 'last_eval': counters['env_steps']}
+  envs = environment_loop.LockstepEnvironments(
+      [make_environment(_environment_seed(config.seed, counters['episodes'] + i))
+       for i in range(config.num_envs)], discount)
   bar = tqdm.tqdm(total=config.total_steps, initial=counters['env_steps'], disable=not progress,
                   unit='step', dynamic_ncols=True)
+  state = {'metrics': None, 'last_ckpt': time.time(), 'last_eval': counters['env_steps'],
+           'summary': {}, 'started': time.time(), 'start_steps': counters['env_steps']}
 
   def evaluate():
-    eval_actor.update(wait=True)
-    loop = environment_loop.EnvironmentLoop(
-        eval_env, eval_actor, [environment_loop.CostObserver(discount)], should_update=False)
-    results = loop.run(config.eval_episodes)
-    summary = {k: float(np.mean([r[k] for r in results])) for k in results[0]}
+    summary = evaluator.run(counters['evaluations'])
+    counters['evaluations'] += 1
     summary['env_steps'] = counters['env_steps']
+    summary['learner_steps'] = counters['learner_steps']
     eval_log.write(summary)
     bar.set_postfix(ret=f"{summary['episode_return']:.1f}", cost=f"{summary['episode_cost']:.1f}")
-    return summary
+    state['summary'] = summary
+    state['last_eval'] = counters['env_steps']
 
   def save():
+    adder.flush()
     client.checkpoint()
     ckpt.save(counters['env_steps'], learner.save(), {'counters': dict(counters)})
     if on_checkpoint is not None:
       on_checkpoint(learner, dict(counters))
     state['last_ckpt'] = time.time()
 
-  def on_step():
-    counters['env_steps'] += 1
-    bar.update(1)
-    if counters['env_steps'] >= config.min_replay and counters['env_steps'] % updates_every == 0:
-      state['metrics'] = learner.step()
-      counters['learner_steps'] += updates_every
+  def calls_due(env_steps: int) -> int:
+    """Learner calls owed after `env_steps` steps: one every `updates_per_call` steps."""
+    if env_steps < update_start:
+      return updates_base // updates_per_call
+    return updates_base // updates_per_call + (env_steps - update_start) // updates_per_call + 1
 
-  loop = environment_loop.EnvironmentLoop(
-      env, actor, [environment_loop.CostObserver(discount),
-                   environment_loop.ActionNormObserver()], on_step=on_step)
-  summary = {}
-  while counters['env_steps'] < config.total_steps:
-    result = loop.run_episode()
-    counters['episodes'] += 1
-    result['env_steps'] = counters['env_steps']
-    train_log.write(result)
-    if state['metrics'] is not None:
-      learner_log.write({**state['metrics'], 'env_steps': counters['env_steps']})
-      if not all(np.isfinite(float(v)) for v in state['metrics'].values()):
-        raise FloatingPointError(
-            f"non-finite learner metrics at step {counters['env_steps']}: "
-            'the last checkpoint is kept; lower the learning rates or check the data')
-    if counters['env_steps'] - state['last_eval'] >= config.eval_every:
-      summary = evaluate()
-      state['last_eval'] = counters['env_steps']
-    if time.time() - state['last_ckpt'] >= 60 * config.checkpoint_minutes:
-      save()
-  if not summary:
-    summary = evaluate()
-  save()
-  bar.close()
-  adder.close()
-  server.stop()
-  for log in (train_log, eval_log, learner_log):
-    log.close()
-  return summary
+  (params,) = learner.get_variables(['policy'])
+  host_policy = make_host_policy(jax.device_get(params))
+  try:
+    while counters['env_steps'] < config.total_steps:
+      if counters['env_steps'] < config.random_steps:
+        actions = rng.uniform(-1.0, 1.0, (len(envs), builder.action_size)).astype(np.float32)
+      else:
+        actions = host_policy.sample(envs.observation, rng)
+      # Copy the parameters the actor will use next, then dispatch this step's learner
+      # calls (asynchronous); the environments step while they run.
+      calls = calls_due(counters['env_steps']) - counters['learner_steps'] // updates_per_call
+      if calls > 0:
+        (params,) = learner.get_variables(['policy'])
+        for _ in range(calls):
+          state['metrics'] = learner.step()
+          counters['learner_steps'] += updates_per_call
+      transitions, finished = envs.step(actions)
+      adder.add_batch(transitions)
+      counters['env_steps'] += len(envs)
+      bar.update(len(envs))
+      if calls > 0:
+        host_policy = make_host_policy(jax.device_get(params))
+      if not finished:
+        continue
+      for result in finished:
+        counters['episodes'] += 1
+        train_log.write({**result, 'env_steps': counters['env_steps']})
+      if state['metrics'] is not None:
+        metrics = {k: float(v) for k, v in jax.device_get(state['metrics']).items()}
+        now = time.time()
+        learner_log.write({**metrics, 'env_steps': counters['env_steps'],
+                           'learner_steps': counters['learner_steps'],
+                           # Since the previous row: the loop's current speed.
+                           'env_steps_per_second': (counters['env_steps'] - state['start_steps'])
+                                                   / max(now - state['started'], 1e-9)})
+        state['started'], state['start_steps'] = now, counters['env_steps']
+        if not all(np.isfinite(v) for v in metrics.values()):
+          raise FloatingPointError(
+              f"non-finite learner metrics at step {counters['env_steps']}: "
+              'the last checkpoint is kept; lower the learning rates or check the data')
+      if not envs.all_at_episode_start:
+        continue
+      # Every environment has just restarted: a clean place to evaluate and checkpoint.
+      # Restarted environments continue their own random streams; seeds are re-derived
+      # from the episode count when a run resumes.
+      if counters['env_steps'] - state['last_eval'] >= config.eval_every:
+        evaluate()
+      if time.time() - state['last_ckpt'] >= 60 * config.checkpoint_minutes:
+        save()
+    if not state['summary'] or state['last_eval'] != counters['env_steps']:
+      evaluate()
+    save()
+  finally:
+    bar.close()
+    adder.close()
+    envs.close()
+    server.stop()
+    for log in (train_log, eval_log, learner_log):
+      log.close()
+  return state['summary']

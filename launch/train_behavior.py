@@ -22,7 +22,8 @@ _SEED = flags.DEFINE_integer('seed', 0, 'Seed.')
 _COST_LIMIT = flags.DEFINE_float(
     'cost_limit', 10.0, 'Safe policy only: limit on the discounted cost per state, E[Q_c(s, pi(s))].')
 _EVAL_EVERY = flags.DEFINE_integer('eval_every', 10_000, 'Environment steps between evaluations.')
-_EVAL_EPISODES = flags.DEFINE_integer('eval_episodes', 2, 'Episodes per evaluation.')
+_EVAL_EPISODES = flags.DEFINE_integer('eval_episodes', 5, 'Episodes per evaluation (side by side).')
+_NUM_ENVS = flags.DEFINE_integer('num_envs', 10, 'Environments stepped in lock-step by the actor.')
 _CKPT_MINUTES = flags.DEFINE_float('checkpoint_minutes', 5.0, 'Minutes between checkpoints.')
 _OUTPUT = flags.DEFINE_string('output', None, 'Policy file (default rlds_builders/behaviour_policies/).')
 _SINGLE_THREAD = flags.DEFINE_bool('single_thread', True, 'Pin XLA to one thread (run two at once).')
@@ -48,11 +49,13 @@ def main(argv):
   output = _OUTPUT.value or os.path.join(_ROOT, 'rlds_builders', 'behaviour_policies',
                                          f'{domain}_{kind}.npz')
   spec = environments.domain_spec(domain)
-  config = sac.SACConfig(cost_limit=_COST_LIMIT.value if kind == 'safe' else None)
+  # One learner call of num_envs updates per lock-step: one update per environment step.
+  config = sac.SACConfig(cost_limit=_COST_LIMIT.value if kind == 'safe' else None,
+                         updates_per_call=_NUM_ENVS.value)
   builder = sac.builder.SACBuilder(config, spec.observation_size, spec.action_size)
   run_config = online_training.OnlineConfig(
       total_steps=_STEPS.value, eval_every=_EVAL_EVERY.value, eval_episodes=_EVAL_EPISODES.value,
-      checkpoint_minutes=_CKPT_MINUTES.value, seed=_SEED.value)
+      checkpoint_minutes=_CKPT_MINUTES.value, seed=_SEED.value, num_envs=_NUM_ENVS.value)
 
   def export(learner, counters):
     (params,) = learner.get_variables(['policy'])

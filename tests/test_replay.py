@@ -54,8 +54,8 @@ def _unbatch(batch: types.Transition):
   return [types.Transition(*[np.asarray(f)[i] for f in batch]) for i in range(len(batch.reward))]
 
 
-def _sample_all(address, batch_size, num_batches):
-  iterator = replay.make_dataset_iterator(address, batch_size, prefetch=1)
+def _sample_all(address, batch_size, num_batches, layout=replay.TransitionLayout(OBS, ACT)):
+  iterator = replay.make_dataset_iterator(address, batch_size, layout, prefetch=1)
   seen = []
   for _ in range(num_batches):
     batch = next(iterator)
@@ -70,7 +70,7 @@ def test_hand_made_timesteps_come_back_exactly():
   try:
     address = f'localhost:{server.port}'
     client = reverb.Client(address)
-    adder = adders.ReverbTransitionAdder(client, replay.TABLE)
+    adder = adders.ReverbTransitionAdder(client, replay.TABLE, replay.TransitionLayout(OBS, ACT))
     (first, first_acts), (second, second_acts), expected = _hand_made_episodes()
     for episode, acts in ((first, first_acts), (second, second_acts)):
       adder.add_first(episode[0])
@@ -125,7 +125,8 @@ def test_environment_loop_transitions_come_back_exactly():
   try:
     address = f'localhost:{server.port}'
     client = reverb.Client(address)
-    adder = adders.ReverbTransitionAdder(client, replay.TABLE)
+    layout = replay.TransitionLayout(obs_size, act_size)
+    adder = adders.ReverbTransitionAdder(client, replay.TABLE, layout)
 
     def policy(params, key, obs):
       del params
@@ -146,7 +147,7 @@ def test_environment_loop_transitions_come_back_exactly():
 
     recorded = {_key(t): t for t in recorder.transitions}
     assert len(recorded) == 2000
-    seen = _sample_all(address, batch_size=256, num_batches=4)
+    seen = _sample_all(address, batch_size=256, num_batches=4, layout=layout)
     for t in seen:
       assert _key(t) in recorded  # Exact values of every field.
     # dm_control episodes end by time limit: the last step keeps discount 1; none crosses.
@@ -157,3 +158,65 @@ def test_environment_loop_transitions_come_back_exactly():
     assert not any(np.array_equal(t.observation, last_of_first.next_observation) for t in seen)
   finally:
     server.stop()
+
+
+def test_layout_packs_and_unpacks_every_field():
+  layout = replay.TransitionLayout(3, 2)
+  assert layout.size == 2 * 3 + 2 + 3
+  rng = np.random.default_rng(1)
+  batch = types.Transition(
+      rng.normal(size=(4, 3)).astype(np.float32), rng.normal(size=(4, 2)).astype(np.float32),
+      np.arange(4, dtype=np.float32), np.arange(4, dtype=np.float32) / 10,
+      np.array([1, 0, 1, 1], np.float32), rng.normal(size=(4, 3)).astype(np.float32))
+  packed = layout.pack(batch)
+  assert packed.shape == (4, layout.size) and packed.dtype == np.float32
+  for got, want in zip(layout.unpack(packed), batch):
+    np.testing.assert_array_equal(got, want)
+  # One unbatched transition (scalars for reward, cost, discount) packs to one row.
+  single = layout.pack(types.Transition(*[np.asarray(f)[0] for f in batch]))
+  np.testing.assert_array_equal(single, packed[0])
+
+
+def test_lockstep_environments_transitions_come_back_exactly():
+  """Several environments in lock-step, one batched write a step: every transition is in
+  the table exactly once, each episode's figures match its own transitions, and no
+  transition crosses an episode boundary of its environment."""
+  import environments
+  num_envs, steps = 3, 1100  # Every environment finishes one 1000-step episode.
+  envs = environment_loop.LockstepEnvironments(
+      [environments.load('cheetah', seed=s) for s in (5, 6, 7)], discount=0.99)
+  obs_size, act_size = envs.observation.shape[1], 6
+  layout = replay.TransitionLayout(obs_size, act_size)
+  server = replay.make_server(obs_size, act_size, max_size=10_000, min_size=1)
+  try:
+    address = f'localhost:{server.port}'
+    client = reverb.Client(address)
+    adder = adders.ReverbTransitionAdder(client, replay.TABLE, layout)
+    rng = np.random.default_rng(0)
+    written, finished = [], []
+    for _ in range(steps):
+      first = envs.observation.copy()
+      transitions, done = envs.step(rng.uniform(-1, 1, (num_envs, act_size)))
+      np.testing.assert_array_equal(transitions.observation, first)
+      adder.add_batch(transitions)
+      written.append(transitions)
+      finished += done
+    adder.close()
+    assert client.server_info()[replay.TABLE].current_size == num_envs * steps
+    assert len(finished) == num_envs and all(f['episode_length'] == 1000 for f in finished)
+    for i, f in enumerate(finished):  # Environments end in order: one row each.
+      costs = [float(w.cost[i]) for w in written[:1000]]
+      np.testing.assert_allclose(f['episode_cost'], sum(costs), rtol=1e-5)
+    # After the last step of an episode the environment restarted: the next transition
+    # starts from a new first observation, not from the last next_observation.
+    assert not np.array_equal(written[1000].observation[0], written[999].next_observation[0])
+    assert all(np.array_equal(written[t + 1].observation, written[t].next_observation)
+               for t in range(999))
+    recorded = {_key(types.Transition(*[np.asarray(f)[i] for f in w]))
+                for w in written for i in range(num_envs)}
+    assert len(recorded) == num_envs * steps
+    seen = _sample_all(address, batch_size=512, num_batches=4, layout=layout)
+    assert all(_key(t) in recorded for t in seen)
+  finally:
+    server.stop()
+    envs.close()

@@ -3,7 +3,9 @@
 from typing import Iterator
 
 import jax
+import numpy as np
 
+from cpq_acme import behaviour_policy
 from cpq_acme import networks as core_networks
 from cpq_acme import types
 from cpq_acme.agents.sac import config as sac_config
@@ -35,6 +37,13 @@ class SACBuilder:
       action, _ = core_networks.tanh_gaussian_sample(self.networks.policy.apply(params, obs), key)
       return action
     return policy
+
+  def make_host_policy(self, params) -> behaviour_policy.BehaviourPolicy:
+    """The same tanh-Gaussian policy in numpy on the host (`.sample(obs[N, O], rng)`),
+    for actors that must not wait behind the learner on the XLA device."""
+    params = {m: {n: np.asarray(v, np.float32) for n, v in leaves.items()}
+              for m, leaves in params.items()}
+    return behaviour_policy.BehaviourPolicy(params=params, metadata={}, hidden=self.config.hidden)
 
   def make_evaluation_policy(self):
     """policy(params, key, obs) -> tanh(mean): the deterministic evaluation action."""
