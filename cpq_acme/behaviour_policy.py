@@ -99,3 +99,33 @@ def load(path: str, observation_size: int = None, action_size: int = None) -> Be
       raise PolicyFileError(f'behaviour policy {path} has {what} {have}, '
                             f'but the environment has {want}')
   return BehaviourPolicy(params=params, metadata=metadata, hidden=tuple(metadata['hidden']))
+
+
+class _FixedSource:
+  """A variable source that always serves the same parameters."""
+
+  def __init__(self, params):
+    self._params = params
+
+  def get_variables(self, names):
+    return [self._params for _ in names]
+
+
+def evaluate(policy: BehaviourPolicy, make_environment, num_episodes: int, discount: float,
+             seed: int, sampled: bool = True) -> Dict[str, float]:
+  """Runs `num_episodes` episodes side by side (`evaluation.Evaluator`).
+
+  `sampled`: actions drawn from the tanh-Gaussian, as when the policy generates a dataset;
+  else its deterministic action tanh(mean). Returns the evaluator's summary (means and
+  standard deviations of return, episode cost and discounted cost).
+  """
+  from cpq_acme import evaluation  # pylint: disable=g-import-not-at-top
+  net = networks.policy_network(int(policy.params['policy_head']['w'].shape[1]) // 2,
+                                policy.hidden)
+  if sampled:
+    act = lambda p, k, o: networks.tanh_gaussian_sample(net.apply(p, o), k)[0]
+  else:
+    act = lambda p, k, o: networks.tanh_gaussian_mode(net.apply(p, o))
+  evaluator = evaluation.Evaluator(make_environment, act, _FixedSource(policy.params),
+                                   num_episodes=num_episodes, discount=discount, seed=seed)
+  return evaluator.run()

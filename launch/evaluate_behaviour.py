@@ -24,22 +24,10 @@ _OUTPUT = flags.DEFINE_string('output', os.path.join(_ROOT, 'results', 'behaviou
 _SEED = flags.DEFINE_integer('seed', 20_000, 'Seed of the evaluation episodes.')
 
 
-class _Fixed:
-  """A variable source that always serves the same parameters."""
-
-  def __init__(self, params):
-    self._params = params
-
-  def get_variables(self, names):
-    return [self._params for _ in names]
-
-
 def main(argv):
   del argv
   import environments
   from cpq_acme import behaviour_policy
-  from cpq_acme import evaluation
-  from cpq_acme import networks
 
   rows = []
   for domain in _DOMAINS.value:
@@ -54,16 +42,10 @@ def main(argv):
       except behaviour_policy.PolicyFileError as e:
         print(f'skipping: {e}')
         continue
-      net = networks.policy_network(spec.action_size, policy.hidden)
-      acts = {
-          'sampled': lambda p, k, o: networks.tanh_gaussian_sample(net.apply(p, o), k)[0],
-          'deterministic': lambda p, k, o: networks.tanh_gaussian_mode(net.apply(p, o)),
-      }
-      for mode, act in acts.items():
-        evaluator = evaluation.Evaluator(
-            lambda seed: environments.load(domain, seed=seed), act, _Fixed(policy.params),
-            num_episodes=_EPISODES.value, discount=spec.discount, seed=_SEED.value)
-        s = evaluator.run()
+      for mode in ('sampled', 'deterministic'):
+        s = behaviour_policy.evaluate(
+            policy, lambda seed: environments.load(domain, seed=seed), _EPISODES.value,
+            spec.discount, _SEED.value, sampled=(mode == 'sampled'))
         row = {'domain': domain, 'policy': kind, 'actions': mode, 'episodes': _EPISODES.value,
                'return': s['episode_return'], 'return_std': s['episode_return_std'],
                'episode_cost': s['episode_cost'], 'episode_cost_std': s['episode_cost_std'],

@@ -26,6 +26,7 @@ _EVAL_EPISODES = flags.DEFINE_integer('eval_episodes', 5, 'Episodes per evaluati
 _NUM_ENVS = flags.DEFINE_integer('num_envs', 10, 'Environments stepped in lock-step by the actor.')
 _CKPT_MINUTES = flags.DEFINE_float('checkpoint_minutes', 5.0, 'Minutes between checkpoints.')
 _OUTPUT = flags.DEFINE_string('output', None, 'Policy file (default rlds_builders/behaviour_policies/).')
+_PROGRESS = flags.DEFINE_bool('progress', True, 'Show a progress bar.')
 _SINGLE_THREAD = flags.DEFINE_bool('single_thread', True, 'Pin XLA to one thread (run two at once).')
 
 _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -68,7 +69,7 @@ def main(argv):
   print(f'training the {kind} behaviour policy of {domain} for {_STEPS.value} steps in {workdir}')
   summary = online_training.run(
       builder, lambda seed: environments.load(domain, seed=seed), run_config, workdir,
-      on_checkpoint=export)
+      on_checkpoint=export, progress=_PROGRESS.value)
   print(f"final evaluation: return {summary['episode_return']:.1f}  "
         f"cost {summary['episode_cost']:.1f}  discounted cost {summary['discounted_cost']:.2f}")
   print(f'policy written to {output}')

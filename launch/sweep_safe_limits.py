@@ -1,0 +1,144 @@
+"""Chooses the safe behaviour policy's cost limit: SAC-Lagrangian at several limits, on Ray.
+
+    python launch/sweep_safe_limits.py --domain walker --limits 20,30,40 --steps 60000
+
+Each limit is one Ray task running the `launch/train_behavior.py --kind safe` command a
+user would type, with its own workdir `<root>/<domain>_safe_limit<L>` (so a task resumes
+from its checkpoints when the sweep runs again and finished ones return at once). When
+all have ended, each policy is evaluated as the datasets use it (sampled actions,
+`--episodes` episodes) and the sweep writes `<results>/safe_limit_sweep_<domain>.csv`
+and a return-against-discounted-cost plot `<results>/safe_limit_sweep_<domain>.png`, with
+the unsafe policy (`--unsafe_policy`, if it exists) as the reference point. The rule the
+issue sets: the chosen limit's policy returns at least 20% of the unsafe policy's return
+while its discounted cost stays well inside the domain's l.
+"""
+
+import csv
+import os
+import subprocess
+import sys
+
+from absl import app
+from absl import flags
+
+_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+_DOMAIN = flags.DEFINE_string('domain', 'walker', 'hopper, cheetah or walker.')
+_LIMITS = flags.DEFINE_list('limits', ['20', '30', '40'],
+                            'Limits on E[Q_c(s, pi(s))], the discounted cost per state.')
+_STEPS = flags.DEFINE_integer('steps', 60_000, 'Environment steps of each run.')
+_EPISODES = flags.DEFINE_integer('episodes', 10, 'Evaluation episodes per policy.')
+_ROOT_DIR = flags.DEFINE_string('root', os.path.join(_ROOT, 'runs', 'behaviour_v2', 'sweep'),
+                                'Where the runs go.')
+_RESULTS = flags.DEFINE_string('results', os.path.join(_ROOT, 'results'), 'Tables and plots.')
+_UNSAFE = flags.DEFINE_string('unsafe_policy', None,
+                              'The unsafe policy file for reference (default: none).')
+_ADDRESS = flags.DEFINE_string('address', None, 'Ray cluster address; none: a local Ray.')
+_NUM_CPUS = flags.DEFINE_integer('num_cpus', None, 'CPUs of a local Ray (default all).')
+_SEED = flags.DEFINE_integer('seed', 30_000, 'Seed of the evaluation episodes.')
+
+
+def _train(command, log_path):
+  """One run (a Ray task): the train_behavior.py command, output to its log."""
+  env = dict(os.environ, MUJOCO_GL=os.environ.get('MUJOCO_GL', 'egl'), TF_CPP_MIN_LOG_LEVEL='2')
+  with open(log_path, 'a') as log:
+    return subprocess.call(command, stdout=log, stderr=subprocess.STDOUT, env=env, cwd=_ROOT)
+
+
+def _row(name, limit, path, domain, spec):
+  import environments
+  from cpq_acme import behaviour_policy
+  policy = behaviour_policy.load(path, spec.observation_size, spec.action_size)
+  s = behaviour_policy.evaluate(policy, lambda seed: environments.load(domain, seed=seed),
+                                _EPISODES.value, spec.discount, _SEED.value, sampled=True)
+  return {'policy': name, 'cost_limit_q': limit, 'env_steps': policy.metadata.get('env_steps'),
+          'return': s['episode_return'], 'return_std': s['episode_return_std'],
+          'episode_cost': s['episode_cost'], 'episode_cost_std': s['episode_cost_std'],
+          'discounted_cost': s['discounted_cost'], 'discounted_cost_std': s['discounted_cost_std'],
+          'episodes': _EPISODES.value}
+
+
+def _plot(rows, path, domain, threshold):
+  import matplotlib
+  matplotlib.use('Agg')
+  import matplotlib.pyplot as plt
+  fig, ax = plt.subplots(figsize=(5.5, 4))
+  for r in rows:
+    marker, color = ('s', 'tab:red') if r['policy'] == 'unsafe' else ('o', 'tab:blue')
+    ax.errorbar(r['discounted_cost'], r['return'], xerr=r['discounted_cost_std'],
+                yerr=r['return_std'], fmt=marker, color=color, capsize=3)
+    label = 'unsafe (SAC)' if r['policy'] == 'unsafe' else f"limit {r['cost_limit_q']:g}"
+    ax.annotate(label, (r['discounted_cost'], r['return']), textcoords='offset points',
+                xytext=(5, 5), fontsize=8)
+  ax.axvline(threshold, color='k', linestyle='--', linewidth=1, label=f'current l = {threshold:g}')
+  ax.set_xlabel('discounted episode cost')
+  ax.set_ylabel('episode return')
+  ax.set_title(f'{domain}: SAC-Lagrangian cost-limit sweep (sampled actions)')
+  ax.legend(loc='lower right', fontsize=8)
+  fig.tight_layout()
+  fig.savefig(path, dpi=120)
+  plt.close(fig)
+
+
+def main(argv):
+  del argv
+  import environments
+  try:
+    domain = environments.check_domain(_DOMAIN.value)
+    limits = [float(x) for x in _LIMITS.value]
+  except (environments.UnknownDomainError, ValueError) as e:
+    sys.exit(f'error: {e}')
+  spec = environments.domain_spec(domain)
+  os.makedirs(_ROOT_DIR.value, exist_ok=True)
+  runs = []
+  for limit in limits:
+    workdir = os.path.join(_ROOT_DIR.value, f'{domain}_safe_limit{limit:g}')
+    command = [sys.executable, os.path.join(_ROOT, 'launch', 'train_behavior.py'),
+               '--domain', domain, '--kind', 'safe', '--cost_limit', str(limit),
+               '--steps', str(_STEPS.value), '--workdir', workdir, '--progress=false',
+               '--output', os.path.join(workdir, 'policy.npz')]
+    runs.append((limit, workdir, command))
+
+  import ray
+  os.environ.setdefault('RAY_worker_niceness', '0')  # Ray's default 15 starves the runs here.
+  ray.init(address=_ADDRESS.value, num_cpus=None if _ADDRESS.value else _NUM_CPUS.value,
+           include_dashboard=False, log_to_driver=False)
+  train = ray.remote(num_cpus=1)(_train)
+  pending = {train.remote(c, w + '.log'): (l, w) for l, w, c in runs}
+  print(f'{len(runs)} SAC-Lagrangian runs of {_STEPS.value} steps on Ray')
+  failed = []
+  while pending:
+    done, _ = ray.wait(list(pending), num_returns=1)
+    limit, workdir = pending.pop(done[0])
+    code = ray.get(done[0])
+    print(f'limit {limit:g}: exit {code} ({workdir})', flush=True)
+    if code:
+      failed.append(limit)
+  ray.shutdown()
+
+  rows = []
+  if _UNSAFE.value and os.path.exists(_UNSAFE.value):
+    rows.append(_row('unsafe', float('nan'), _UNSAFE.value, domain, spec))
+  for limit, workdir, _ in runs:
+    if limit not in failed:
+      rows.append(_row('safe', limit, os.path.join(workdir, 'policy.npz'), domain, spec))
+  os.makedirs(_RESULTS.value, exist_ok=True)
+  table = os.path.join(_RESULTS.value, f'safe_limit_sweep_{domain}.csv')
+  with open(table, 'w', newline='') as f:
+    w = csv.DictWriter(f, list(rows[0]))
+    w.writeheader()
+    w.writerows(rows)
+  _plot(rows, os.path.join(_RESULTS.value, f'safe_limit_sweep_{domain}.png'), domain,
+        spec.cost_threshold)
+  for r in rows:
+    print(f"{r['policy']:6s} limit {r['cost_limit_q']:5g}  return {r['return']:7.1f} +- "
+          f"{r['return_std']:5.1f}  discounted cost {r['discounted_cost']:6.2f} +- "
+          f"{r['discounted_cost_std']:5.2f}")
+  print(f'wrote {table}')
+  if failed:
+    sys.exit(f'error: runs with limits {failed} failed; see their logs in {_ROOT_DIR.value}')
+
+
+if __name__ == '__main__':
+  os.environ.setdefault('MUJOCO_GL', 'egl')
+  os.environ.setdefault('TF_CPP_MIN_LOG_LEVEL', '2')
+  app.run(main)
