@@ -71,3 +71,51 @@ class ReverbTransitionAdder:
       self._writer.flush()
       self._writer.close()
       self._writer = None
+
+
+class NStepTransitions:
+  """Turns each environment's one-step transitions into n-step ones, for N environments.
+
+  The n-step transition from s_t is (s_t, a_t, sum_{j<k} gamma^j r_{t+j}, the same sum of
+  costs, gamma^(k-1) d_{t+k-1}, s_{t+k}) with k = n, or fewer steps where the episode ends
+  first. Stored like that, a learner's one-step target r + gamma * discount * V(s') is the
+  n-step target r_t + ... + gamma^(n-1) r_{t+n-1} + gamma^n d V(s_{t+n}) with no change to
+  the learner. With n = 1 every transition passes through unchanged, in the same order.
+  """
+
+  def __init__(self, num_envs: int, n: int, gamma: float):
+    if n < 1:
+      raise ValueError(f'n-step returns need n >= 1, got {n}')
+    self._n = n
+    self._gamma = gamma
+    self._windows = [[] for _ in range(num_envs)]
+
+  def _combine(self, window) -> types.Transition:
+    k = len(window)
+    powers = self._gamma ** np.arange(k, dtype=np.float64)
+    return types.Transition(
+        observation=window[0].observation, action=window[0].action,
+        reward=np.float32(np.dot(powers, [w.reward for w in window])),
+        cost=np.float32(np.dot(powers, [w.cost for w in window])),
+        discount=np.float32(self._gamma ** (k - 1) * window[-1].discount),
+        next_observation=window[-1].next_observation)
+
+  def add(self, transitions: types.Transition, ended) -> types.Transition:
+    """Takes one step of every environment ([N, ...]) and the indices whose episode ended;
+    returns the n-step transitions completed by it (a batch, possibly empty)."""
+    if self._n == 1:
+      return transitions
+    out = []
+    ended = set(int(i) for i in ended)
+    for i, window in enumerate(self._windows):
+      window.append(types.Transition(*[np.asarray(f)[i] for f in transitions]))
+      if len(window) == self._n:
+        out.append(self._combine(window))
+        window.pop(0)
+      if i in ended:  # Every window still open ends with the episode.
+        while window:
+          out.append(self._combine(window))
+          window.pop(0)
+    if not out:
+      return types.Transition(*[np.asarray(f)[:0] for f in transitions])
+    return types.Transition(*[np.stack(f) for f in zip(*out)])

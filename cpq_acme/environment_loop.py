@@ -112,6 +112,7 @@ class LockstepEnvironments:
     self._envs = list(environments)
     self._discount = discount
     self._sums = [None] * len(self._envs)
+    self.last_ended = []  # Indices of the environments whose episode the last step ended.
     self.observation = np.stack([self._reset(i) for i in range(len(self._envs))])
 
   def __len__(self) -> int:
@@ -159,6 +160,7 @@ class LockstepEnvironments:
     transitions = types.Transition(self.observation, actions, reward, cost, discount,
                                    next_observation)
     self.observation = next_observation.copy()
+    self.last_ended = ended
     for i in ended:
       self.observation[i] = self._reset(i)
     return transitions, finished

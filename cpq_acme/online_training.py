@@ -51,6 +51,9 @@ class OnlineConfig:
     num_envs: environments stepped in lock-step by the actor. With the learner's
       `updates_per_call` equal to it, one learner call follows every lock-step.
     sampler_streams: Reverb sampling streams interleaved by the learner's iterator.
+    n_step: the replay holds n-step transitions (`adders.NStepTransitions`): 1 is plain
+      one-step TD; n > 1 carries rewards n steps per backup, which helps where the reward
+      is sparse (hopper-hop), at the price of bias from the behaviour policy's actions.
   """
   total_steps: int = 200_000
   random_steps: int = 5_000
@@ -62,6 +65,7 @@ class OnlineConfig:
   seed: int = 0
   num_envs: int = 10
   sampler_streams: int = 2
+  n_step: int = 1
 
   def __post_init__(self):
     if self.num_envs < 1:
@@ -123,6 +127,7 @@ def run(builder, make_environment: Callable[[int], object], config: OnlineConfig
   updates_base = counters['learner_steps'] if update_start > config.min_replay else 0
 
   adder = adders.ReverbTransitionAdder(client, replay.TABLE, layout)
+  n_step = adders.NStepTransitions(config.num_envs, config.n_step, builder.config.discount)
   make_host_policy = builder.make_host_policy
   rng = np.random.default_rng((config.seed, counters['episodes']))
   discount = builder.config.discount
@@ -182,7 +187,7 @@ def run(builder, make_environment: Callable[[int], object], config: OnlineConfig
           state['metrics'] = learner.step()
           counters['learner_steps'] += updates_per_call
       transitions, finished = envs.step(actions)
-      adder.add_batch(transitions)
+      adder.add_batch(n_step.add(transitions, envs.last_ended))
       counters['env_steps'] += len(envs)
       bar.update(len(envs))
       if calls > 0:

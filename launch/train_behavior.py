@@ -26,6 +26,7 @@ _EVAL_EPISODES = flags.DEFINE_integer('eval_episodes', 5, 'Episodes per evaluati
 _NUM_ENVS = flags.DEFINE_integer('num_envs', 10, 'Environments stepped in lock-step by the actor.')
 _CKPT_MINUTES = flags.DEFINE_float('checkpoint_minutes', 5.0, 'Minutes between checkpoints.')
 _OUTPUT = flags.DEFINE_string('output', None, 'Policy file (default rlds_builders/behaviour_policies/).')
+_N_STEP = flags.DEFINE_integer('n_step', 1, 'n-step returns in the replay (1: one-step TD).')
 _PROGRESS = flags.DEFINE_bool('progress', True, 'Show a progress bar.')
 _SINGLE_THREAD = flags.DEFINE_bool('single_thread', True, 'Pin XLA to one thread (run two at once).')
 
@@ -56,7 +57,8 @@ def main(argv):
   builder = sac.builder.SACBuilder(config, spec.observation_size, spec.action_size)
   run_config = online_training.OnlineConfig(
       total_steps=_STEPS.value, eval_every=_EVAL_EVERY.value, eval_episodes=_EVAL_EPISODES.value,
-      checkpoint_minutes=_CKPT_MINUTES.value, seed=_SEED.value, num_envs=_NUM_ENVS.value)
+      checkpoint_minutes=_CKPT_MINUTES.value, seed=_SEED.value, num_envs=_NUM_ENVS.value,
+      n_step=_N_STEP.value)
 
   def export(learner, counters):
     (params,) = learner.get_variables(['policy'])
@@ -64,7 +66,8 @@ def main(argv):
         'domain': domain, 'kind': kind, 'observation_size': spec.observation_size,
         'action_size': spec.action_size, 'hidden': list(config.hidden),
         'trainer': 'sac_lagrangian' if config.constrained else 'sac',
-        'cost_limit_q': config.cost_limit, 'seed': _SEED.value, **counters})
+        'cost_limit_q': config.cost_limit, 'seed': _SEED.value, 'n_step': _N_STEP.value,
+        **counters})
 
   print(f'training the {kind} behaviour policy of {domain} for {_STEPS.value} steps in {workdir}')
   summary = online_training.run(

@@ -220,3 +220,39 @@ def test_lockstep_environments_transitions_come_back_exactly():
   finally:
     server.stop()
     envs.close()
+
+
+def test_n_step_transitions_sum_rewards_and_costs_and_end_with_the_episode():
+  gamma = 0.9
+  n_step = adders.NStepTransitions(num_envs=2, n=3, gamma=gamma)
+
+  def step(t, last_discount=1.0):
+    """Step t of both environments: env 0 rewards t, env 1 rewards 10 t; cost r / 100."""
+    obs = np.array([[t], [10 * t]], np.float32)
+    reward = np.array([t, 10 * t], np.float32)
+    return types.Transition(obs, np.zeros((2, 1), np.float32), reward, reward / 100,
+                            np.array([1.0, last_discount], np.float32), obs + 1)
+
+  assert len(n_step.add(step(0), []).reward) == 0
+  assert len(n_step.add(step(1), []).reward) == 0
+  out = n_step.add(step(2), [])  # The first full windows: steps 0, 1, 2 of each env.
+  np.testing.assert_allclose(out.reward, [0 + gamma * 1 + gamma**2 * 2,
+                                          10 * (0 + gamma * 1 + gamma**2 * 2)], rtol=1e-6)
+  np.testing.assert_allclose(out.cost, out.reward / 100, rtol=1e-5)
+  np.testing.assert_allclose(out.discount, [gamma**2, gamma**2], rtol=1e-6)
+  np.testing.assert_array_equal(out.observation[:, 0], [0, 0])
+  np.testing.assert_array_equal(out.next_observation[:, 0], [3, 21])  # The last step's s'.
+  # Env 1 reaches a terminal state at step 3: its windows from steps 1, 2, 3 all end there
+  # with discount 0 (no bootstrap); env 0 goes on with one window.
+  out = n_step.add(step(3, last_discount=0.0), [1])
+  assert list(out.observation[:, 0]) == [1, 10, 20, 30]
+  np.testing.assert_allclose(out.reward[1:], [10 + 20 * gamma + 30 * gamma**2,
+                                              20 + 30 * gamma, 30], rtol=1e-6)
+  np.testing.assert_array_equal(out.discount[1:], [0, 0, 0])
+  np.testing.assert_allclose(out.discount[0], gamma**2, rtol=1e-6)
+
+
+def test_one_step_transitions_pass_through_unchanged():
+  n_step = adders.NStepTransitions(num_envs=3, n=1, gamma=0.99)
+  batch = types.Transition(*(np.full((3, 2), v, np.float32) for v in range(6)))
+  assert n_step.add(batch, [0]) is batch
