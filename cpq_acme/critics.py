@@ -1,7 +1,10 @@
-"""Critic targets and losses shared by every agent (pure functions)."""
+"""Critic targets, losses and the regression step shared by every agent (pure functions)."""
 
 import jax
 import jax.numpy as jnp
+import optax
+
+from cpq_acme import learning_utils
 
 
 def td_target(reward, discount, gamma, next_value):
@@ -23,6 +26,28 @@ def regression_loss(q: jnp.ndarray, target: jnp.ndarray) -> jnp.ndarray:
   The target carries no gradient.
   """
   return 0.5 * jnp.mean(jnp.square(q - jax.lax.stop_gradient(target)[None]))
+
+
+def regression_step(critic, params, opt_state, optimizer: optax.GradientTransformation,
+                    obs: jnp.ndarray, action: jnp.ndarray, target: jnp.ndarray):
+  """One optimiser step of a critic ensemble's `regression_loss` on the pairs (obs, action).
+
+  Args:
+    critic: a network whose apply(params, obs, action) is [num_critics, B].
+    params, opt_state: the critic's parameters and optimiser state.
+    optimizer: its optax transformation.
+    obs: [B, O] states.
+    action: [B, A] actions.
+    target: [B] the TD target y (no gradient).
+
+  Returns:
+    (new params, new opt_state, loss at the old params).
+  """
+
+  def loss_fn(p):
+    return regression_loss(critic.apply(p, obs, action), target)
+
+  return learning_utils.gradient_step(loss_fn, params, opt_state, optimizer)
 
 
 def ensemble_min(q: jnp.ndarray) -> jnp.ndarray:

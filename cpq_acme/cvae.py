@@ -12,6 +12,7 @@ purposes in the suite:
 The training loss (`cvae_loss`, CPQ's Eq. 6 with the sign flipped to a loss) is the
 reconstruction MSE plus beta times the KL to the prior, both as means over elements
 (batch x action dims, batch x latent dims) as BCQ's and OSRL's code compute them.
+`train_step` is one optimiser step on it: the one CVAE update of every learner.
 
 `encode` and `decode` broadcast a state batch [B, O] against actions or latents with
 extra leading axes ([n, B, A]): the state's share of the first layer is computed once
@@ -24,7 +25,9 @@ from typing import Callable, NamedTuple, Sequence, Tuple
 import haiku as hk
 import jax
 import jax.numpy as jnp
+import optax
 
+from cpq_acme import learning_utils
 from cpq_acme import networks as core_networks
 
 # BCQ's clamp of the posterior log std, and its clip of prior samples at decoding.
@@ -198,6 +201,19 @@ def cvae_loss(params, cvae: CVAE, obs: jnp.ndarray, action: jnp.ndarray, key,
   active = jnp.sum((std < ACTIVE_STD).astype(jnp.float32))
   return loss, {'cvae_reconstruction': reconstruction, 'cvae_kl': jnp.mean(kl),
                 'cvae_active_dims': active}
+
+
+def train_step(cvae: CVAE, params, opt_state, optimizer: optax.GradientTransformation,
+               obs: jnp.ndarray, action: jnp.ndarray, key, beta: float):
+  """One optimiser step of `cvae_loss` on a batch of dataset pairs (obs [B, O], action [B, A]).
+
+  Returns:
+    (new params, new opt_state, metrics): metrics are 'cvae_loss' and the figures of
+    `cvae_loss` ('cvae_reconstruction', 'cvae_kl', 'cvae_active_dims'), at the old params.
+  """
+  params, opt_state, (loss, metrics) = learning_utils.gradient_step(
+      cvae_loss, params, opt_state, optimizer, cvae, obs, action, key, beta, has_aux=True)
+  return params, opt_state, {'cvae_loss': loss, **metrics}
 
 
 def sample_actions(params, cvae: CVAE, obs: jnp.ndarray, key, num: int) -> jnp.ndarray:

@@ -112,15 +112,6 @@ def mixture_policy(policy_fn: PolicyFn) -> EpisodePolicy:
   return EpisodePolicy(init=init, act=act)
 
 
-def stack_members(members: List[Any], weights) -> Dict[str, Any]:
-  """The params of `mixture_policy` from a list of K member params and K weights."""
-  if len(members) != len(weights) or not members:
-    raise ValueError(f'need one weight per member, got {len(members)} members and '
-                     f'{len(weights)} weights')
-  stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *members)
-  return {'members': stacked, 'weights': jnp.asarray(weights, jnp.float32)}
-
-
 def summarise(episodes: Dict[str, np.ndarray]) -> Dict[str, float]:
   """Means and standard deviations (over episodes, ddof 0) of the per-episode figures."""
   result = {}

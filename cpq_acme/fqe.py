@@ -20,66 +20,26 @@ Lagrangian agents constrain, E_s[Q_c(s, pi(s))] <= l.
 
 Pieces:
 * pure functions `targets`, `loss` and `dataset_value`;
-* `make_update_step(...)`: one pure FQE update `(state, policy_params, batch) -> (state,
-  metrics)` that other learners embed in their own jitted scans (CBPL does);
-* `FittedQEvaluator`: a small learner-like helper that evaluates a fixed policy with
-  scanned jitted updates (`step()`, `values()`, `save()`, `restore()`).
+* `init` and `make_update_step(...)`: one pure FQE update `(state, policy_params, batch,
+  key) -> (state, metrics)` that a learner embeds in its own jitted scan (CBPL does).
 """
 
-import dataclasses
-from typing import Callable, Dict, Iterator, NamedTuple, Sequence, Tuple
+from typing import Callable, NamedTuple, Sequence
 
 import haiku as hk
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 
 from cpq_acme import learning_utils
 from cpq_acme import networks as core_networks
 from cpq_acme import types
 
-# Member order of the FQE network and of `values()`.
+# Member order of the FQE network and of `FQEState.estimate`.
 SIGNALS = ('reward', 'cost')
 
 # policy(policy_params, key, obs [N, O]) -> actions [N, A].
 PolicyFn = Callable[[types.Params, jnp.ndarray, jnp.ndarray], jnp.ndarray]
-
-
-class FQEError(ValueError):
-  """An FQE configuration or call with impossible values (one-line message)."""
-
-
-@dataclasses.dataclass(frozen=True)
-class FQEConfig:
-  """Hyperparameters of Fitted Q Evaluation.
-
-  Attributes:
-    hidden: widths of each member's MLP (2x256, the suite's critics).
-    learning_rate: Adam step size (3e-4, as the suite's critics; Voloshin et al.'s FQE
-      study and Paine et al. 2020 use Adam at 1e-4 to 3e-4).
-    discount: gamma (0.99, the CMDP's).
-    tau: Polyak rate of the target network (0.005, the suite's critics).
-    estimate_rate: averaging rate of the dataset-state value estimate (0.01: about the
-      last 100 batches).
-    batch_size: transitions per update (256).
-    updates_per_call: updates per jitted call of `FittedQEvaluator.step()` (10).
-  """
-  hidden: Tuple[int, ...] = (256, 256)
-  learning_rate: float = 3e-4
-  discount: float = 0.99
-  tau: float = 0.005
-  estimate_rate: float = 0.01
-  batch_size: int = 256
-  updates_per_call: int = 10
-
-  def __post_init__(self):
-    for name in ('batch_size', 'updates_per_call'):
-      if getattr(self, name) < 1:
-        raise FQEError(f'{name} must be >= 1, got {getattr(self, name)}')
-    for name in ('discount', 'tau', 'estimate_rate'):
-      if not 0.0 <= getattr(self, name) <= 1.0:
-        raise FQEError(f'{name} must lie in [0, 1], got {getattr(self, name)}')
 
 
 class FQEState(NamedTuple):
@@ -127,7 +87,7 @@ def init(network: hk.Transformed, optimizer: optax.GradientTransformation,
                         jnp.zeros((1, action_size), jnp.float32))
   num = network.apply(params, jnp.zeros((1, observation_size), jnp.float32),
                       jnp.zeros((1, action_size), jnp.float32)).shape[0]
-  return FQEState(params=params, target_params=jax.tree_util.tree_map(jnp.copy, params),
+  return FQEState(params=params, target_params=learning_utils.copy_tree(params),
                   opt_state=optimizer.init(params), estimate=jnp.zeros((num,), jnp.float32),
                   steps=jnp.zeros((), jnp.int32))
 
@@ -163,9 +123,8 @@ def make_update_step(network: hk.Transformed, policy: PolicyFn,
       q = network.apply(params, obs, batch.action)
       return loss(q, y)
 
-    value, grads = jax.value_and_grad(loss_fn)(state.params)
-    params, opt_state = learning_utils.apply_gradients(optimizer, grads, state.opt_state,
-                                                       state.params)
+    params, opt_state, value = learning_utils.gradient_step(loss_fn, state.params,
+                                                            state.opt_state, optimizer)
     batch_value = dataset_value(network.apply(params, obs, actions[:b]))
     estimate = jnp.where(state.steps == 0, batch_value,
                          (1.0 - estimate_rate) * state.estimate + estimate_rate * batch_value)
@@ -177,62 +136,3 @@ def make_update_step(network: hk.Transformed, policy: PolicyFn,
     return new_state, metrics
 
   return update
-
-
-class FittedQEvaluator:
-  """Evaluates one fixed policy's reward and cost values with scanned jitted FQE updates.
-
-  Usage:
-    evaluator = fqe.FittedQEvaluator(policy, policy_params, iterator, obs_size, act_size,
-                                     key, fqe.FQEConfig())
-    for _ in range(1000):
-      evaluator.step()
-    evaluator.values()  # {'reward': ..., 'cost': ...}, a host sync
-  The iterator yields batches of `config.batch_size * config.updates_per_call`
-  transitions.
-  """
-
-  def __init__(self, policy: PolicyFn, policy_params, iterator: Iterator[types.Transition],
-               observation_size: int, action_size: int, key,
-               config: FQEConfig = FQEConfig()):
-    self._config = config
-    self._iterator = iterator
-    # A copy: the scanned update donates its carry, the caller keeps its own arrays.
-    self._policy_params = jax.tree_util.tree_map(lambda x: jnp.array(x, copy=True),
-                                                 policy_params)
-    network = make_network(config.hidden)
-    optimizer = optax.adam(config.learning_rate)
-    key, init_key = jax.random.split(key)
-    update = make_update_step(network, policy, optimizer, config.discount, config.tau,
-                              config.estimate_rate)
-
-    def update_step(carry, batch):
-      state, policy_params, key = carry
-      key, step_key = jax.random.split(key)
-      state, metrics = update(state, policy_params, batch, step_key)
-      return (state, policy_params, key), metrics
-
-    self._update = learning_utils.make_scanned_update(update_step)
-    self._carry = (init(network, optimizer, observation_size, action_size, init_key),
-                   self._policy_params, key)
-
-  @property
-  def state(self) -> FQEState:
-    return self._carry[0]
-
-  def step(self) -> Dict[str, jnp.ndarray]:
-    """One jitted call of `updates_per_call` FQE updates; returns the last metrics."""
-    batch = learning_utils.stack_batches(next(self._iterator), self._config.updates_per_call)
-    self._carry, metrics = self._update(self._carry, batch)
-    return metrics
-
-  def values(self) -> Dict[str, float]:
-    """The current estimates of E_s[Q(s, pi(s))] per signal (a host sync)."""
-    estimate = np.asarray(jax.device_get(self._carry[0].estimate))
-    return {name: float(v) for name, v in zip(SIGNALS, estimate)}
-
-  def save(self):
-    return jax.tree_util.tree_map(jnp.copy, self._carry)
-
-  def restore(self, carry) -> None:
-    self._carry = jax.tree_util.tree_map(jnp.asarray, carry)

@@ -1,5 +1,5 @@
-"""What every learner uses: scanned jitted updates, batch reshaping, optimiser steps, and the
-ScannedLearner base class."""
+"""What every learner uses: scanned jitted updates, batch reshaping, the gradient step,
+parameter initialisation, and the ScannedLearner base class."""
 
 from typing import Any, Callable, Dict, Iterator, List, Sequence
 
@@ -42,6 +42,46 @@ def apply_gradients(optimizer: optax.GradientTransformation, grads, opt_state, p
   return optax.apply_updates(params, updates), opt_state
 
 
+def gradient_step(loss_fn: Callable, params, opt_state, optimizer: optax.GradientTransformation,
+                  *args, has_aux: bool = False):
+  """One optimiser step on `loss_fn(params, *args)`, differentiated in `params`.
+
+  Args:
+    loss_fn: (params, *args) -> loss, or (loss, aux) with `has_aux`.
+    params: the parameters to update.
+    opt_state: their optimiser state.
+    optimizer: the optax transformation.
+    *args: the loss's other arguments (not differentiated).
+    has_aux: whether `loss_fn` returns (loss, aux), as in `jax.value_and_grad`.
+
+  Returns:
+    (new params, new opt_state, value): value is what `loss_fn` returned at the old
+    params, i.e. the loss, or (loss, aux) with `has_aux`.
+  """
+  value, grads = jax.value_and_grad(loss_fn, has_aux=has_aux)(params, *args)
+  params, opt_state = apply_gradients(optimizer, grads, opt_state, params)
+  return params, opt_state, value
+
+
+def init_params(key, observation_size: int, action_size: int, *inits: Callable):
+  """Initialises networks with keys split from `key` in order; the last key is kept.
+
+  Args:
+    key: the PRNG key; `jax.random.split(key, len(inits) + 1)` gives one key per network
+      and, last, the key the caller keeps.
+    observation_size: O.
+    action_size: A.
+    *inits: each init(key, obs [1, O], action [1, A]) -> params, with zero inputs.
+
+  Returns:
+    (list of the params in the order of `inits`, the remaining key).
+  """
+  *keys, key = jax.random.split(key, len(inits) + 1)
+  obs = jnp.zeros((1, observation_size), jnp.float32)
+  act = jnp.zeros((1, action_size), jnp.float32)
+  return [init(k, obs, act) for k, init in zip(keys, inits)], key
+
+
 def all_finite(metrics) -> bool:
   """Whether every metric is finite (a host sync: call it rarely, e.g. when logging)."""
   leaves = jax.tree_util.tree_leaves(jax.device_get(metrics))
@@ -59,7 +99,8 @@ class ScannedLearner(core.Learner):
 
   `step()` pulls `updates_per_call * batch_size` transitions from the iterator, reshapes
   them to [updates_per_call, batch_size, ...] and runs them in one jitted `lax.scan` call
-  (`current_update`, donating the state). `save()` and `get_variables()` hand out copies.
+  (`current_update`). `save()` and `get_variables()` hand out copies, since a jitted call
+  may donate the state's buffers (`make_scanned_update(donate=True)`, CBPL's round end).
 
   A subclass calls `super().__init__` with its iterator, the scanned update and the
   initial state, and implements `_variables()`: {name: function returning that parameter

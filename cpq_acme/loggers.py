@@ -1,8 +1,8 @@
-"""Loggers that write plottable figures: CSV, TensorBoard, the terminal, or several."""
+"""Loggers that write plottable figures: CSV, TensorBoard, or several."""
 
 import csv
 import os
-from typing import Dict, Mapping, Optional, Sequence
+from typing import Dict, Mapping, Sequence
 
 import numpy as np
 
@@ -71,23 +71,6 @@ class TensorBoardLogger:
 
   def close(self) -> None:
     self._writer.close()
-
-
-class TerminalLogger:
-  """Prints one line per write."""
-
-  def __init__(self, label: str, keys: Optional[Sequence[str]] = None, printer=print):
-    self._label = label
-    self._keys = keys
-    self._print = printer
-
-  def write(self, data: Mapping) -> None:
-    row = to_numbers(data)
-    keys = self._keys or list(row)
-    self._print(f'[{self._label}] ' + '  '.join(f'{k} {row[k]:.4g}' for k in keys if k in row))
-
-  def close(self) -> None:
-    pass
 
 
 class Dispatcher:

@@ -1,17 +1,19 @@
 """Networks shared by every agent: MLP torsos, the tanh-Gaussian policy, critic ensembles.
 
-This is the one place outside the agents' own `networks.py` files where Haiku appears.
-Every network is a pure `hk.Transformed` pair; agents assemble them in their own
-`make_networks`.
+Haiku appears only where networks are built: here, in the core's other network builders
+(`cvae.py`, `bcq.py`'s perturbation network, `fqe.py`'s network) and in the agents' own
+`networks.py` files. Every network is a pure `hk.Transformed` pair; agents assemble them
+in their own `make_networks`.
+
+A critic ensemble is a Python loop of independent MLPs (one Haiku module each, named
+`{name}_{i}`), stacked on a leading axis; it is not vmapped.
 """
 
-import dataclasses
-from typing import Callable, NamedTuple, Sequence, Tuple
+from typing import NamedTuple, Sequence, Tuple
 
 import haiku as hk
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 LOG_STD_MIN = -5.0
 LOG_STD_MAX = 2.0
@@ -85,6 +87,30 @@ def critic_ensemble(num_critics: int, hidden: Sequence[int] = (256, 256),
     return jnp.stack(qs, axis=0)
 
   return hk.without_apply_rng(hk.transform(forward))
+
+
+def multi_action_critic(num_critics: int, hidden: Sequence[int] = (256, 256),
+                        name: str = 'critic') -> hk.Transformed:
+  """A `critic_ensemble` over many candidate actions per state.
+
+  apply: (params, obs [B, O], action [..., B, A]) -> [num_critics, ..., B]: every action
+  of column b is paired with state b (the states are broadcast over the leading axes),
+  and all pairs run through the MLPs as one flat batch. With action [B, A] it is the
+  plain ensemble. init and the parameters are `critic_ensemble(num_critics, hidden, name)`'s.
+
+  The flat batch gives the same values as the MLPs applied to [..., B, O + A] inputs, but
+  its gradients are summed in another order (not bit-identical): CPQ's cost critic, trained
+  on n + 1 actions per state, was written with the flat batch.
+  """
+  ensemble = critic_ensemble(num_critics, hidden, name=name)
+
+  def apply(params, obs, action):
+    lead = action.shape[:-1]
+    flat_obs = jnp.broadcast_to(obs, lead + obs.shape[-1:]).reshape(-1, obs.shape[-1])
+    q = ensemble.apply(params, flat_obs, action.reshape(-1, action.shape[-1]))
+    return q.reshape((num_critics,) + lead)
+
+  return hk.Transformed(init=ensemble.init, apply=apply)
 
 
 def deterministic_actor(action_size: int, hidden: Sequence[int] = (256, 256)) -> hk.Transformed:

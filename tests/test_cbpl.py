@@ -32,23 +32,22 @@ _TINY = dict(actor_hidden=(32,), critic_hidden=(32,), cvae_hidden=(32,), fqe_hid
 
 # --- The game's pieces ---------------------------------------------------------------------
 
-def test_multiplier_lies_in_the_scaled_simplex():
-  np.testing.assert_allclose(losses.multiplier(jnp.zeros(1), 8.0), [4.0])  # B / (m + 1)
-  np.testing.assert_allclose(losses.multiplier(jnp.zeros(2), 9.0), [3.0, 3.0])
-  values = [float(losses.multiplier(jnp.array([t]), 8.0)[0]) for t in (-30.0, -1.0, 1.0, 30.0)]
+def test_multiplier_lies_in_zero_to_the_bound():
+  np.testing.assert_allclose(losses.multiplier(jnp.zeros(()), 8.0), 4.0)  # B / 2 at theta 0.
+  values = [float(losses.multiplier(jnp.asarray(t), 8.0)) for t in (-30.0, -1.0, 1.0, 30.0)]
   assert values == sorted(values) and 0.0 <= values[0] < 1e-6 and 8.0 - 1e-5 < values[-1] <= 8.0
-  lam = losses.multiplier(jnp.array([2.0, 3.0]), 5.0)
-  assert float(jnp.sum(lam)) <= 5.0 and bool(jnp.all(lam >= 0))
+  np.testing.assert_allclose(losses.multiplier(jnp.asarray(1.0), 5.0), 5.0 / (1.0 + np.exp(-1.0)),
+                             rtol=1e-6)
 
 
 def test_exponentiated_gradient_raises_lambda_on_violation():
-  theta = jnp.zeros(1)
-  up = losses.eg_update(theta, losses.violation(jnp.array([30.0]), 20.0, True), 1.0)
-  down = losses.eg_update(theta, losses.violation(jnp.array([10.0]), 20.0, True), 1.0)
-  np.testing.assert_allclose(up, [0.5])
-  np.testing.assert_allclose(down, [-0.5])
-  np.testing.assert_allclose(losses.violation(jnp.array([30.0]), 20.0, False), [10.0])
-  assert losses.multiplier(up, 8.0)[0] > 4.0 > losses.multiplier(down, 8.0)[0]
+  theta = jnp.zeros(())
+  up = losses.eg_update(theta, losses.violation(jnp.asarray(30.0), 20.0, True), 1.0)
+  down = losses.eg_update(theta, losses.violation(jnp.asarray(10.0), 20.0, True), 1.0)
+  np.testing.assert_allclose(up, 0.5)
+  np.testing.assert_allclose(down, -0.5)
+  np.testing.assert_allclose(losses.violation(jnp.asarray(30.0), 20.0, False), 10.0)
+  assert losses.multiplier(up, 8.0) > 4.0 > losses.multiplier(down, 8.0)
 
 
 def test_best_response_target_and_reward():
@@ -64,13 +63,13 @@ def test_best_response_target_and_reward():
 def test_duality_gap():
   mask = jnp.array([1.0, 0.0])
   # One feasible iterate at the limit: the game is solved.
-  gap, r, c = losses.duality_gap(jnp.array([1.0, 9.0]), jnp.array([[0.3], [9.0]]),
-                                 jnp.array([[1.0], [9.0]]), mask, 0.3, 8.0)
+  gap, r, c = losses.duality_gap(jnp.array([1.0, 9.0]), jnp.array([0.3, 9.0]),
+                                 jnp.array([1.0, 9.0]), mask, 0.3, 8.0)
   assert float(gap) == pytest.approx(0.0, abs=1e-6)
-  assert (float(r), float(c[0])) == pytest.approx((1.0, 0.3))
+  assert (float(r), float(c)) == pytest.approx((1.0, 0.3))
   # An unsafe mixture: the dual player's best answer is lambda = B.
-  gap, _, _ = losses.duality_gap(jnp.array([1.0, 2.0]), jnp.array([[0.5], [0.1]]),
-                                 jnp.array([[1.0], [2.0]]), jnp.ones(2), 0.3, 8.0)
+  gap, _, _ = losses.duality_gap(jnp.array([1.0, 2.0]), jnp.array([0.5, 0.1]),
+                                 jnp.array([1.0, 2.0]), jnp.ones(2), 0.3, 8.0)
   # R_hat 1.5, C_hat 0.3: dual 1.5; lambda_hat 1.5: L = 1 - 0.3 = 0.7 and 2 + 0.3 = 2.3.
   assert float(gap) == pytest.approx(2.3 - 1.5, rel=1e-5)
 
@@ -83,13 +82,12 @@ def test_the_game_against_a_bang_bang_best_response_averages_to_the_limit():
 
   def play(theta, _):
     lam = losses.multiplier(theta, 8.0)
-    cost = jnp.where(lam[0] >= 2.0, 0.1, 0.9)
-    theta = losses.eg_update(theta, losses.violation(cost[None], 0.3, True), 0.5)
+    cost = jnp.where(lam >= 2.0, 0.1, 0.9)
+    theta = losses.eg_update(theta, losses.violation(cost, 0.3, True), 0.5)
     return theta, (lam, cost, 2.0 * cost)
 
-  _, (lambdas, costs, rewards) = jax.lax.scan(play, jnp.zeros(1), None, length=rounds)
-  gap = jax.jit(lambda mask: losses.duality_gap(rewards, costs[:, None], lambdas, mask, 0.3,
-                                                8.0)[0])
+  _, (lambdas, costs, rewards) = jax.lax.scan(play, jnp.zeros(()), None, length=rounds)
+  gap = jax.jit(lambda mask: losses.duality_gap(rewards, costs, lambdas, mask, 0.3, 8.0)[0])
   first = gap((jnp.arange(rounds) < 2).astype(jnp.float32))
   last = gap(jnp.ones(rounds))
   assert abs(float(jnp.mean(costs)) - 0.3) < 0.01

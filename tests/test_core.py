@@ -8,6 +8,7 @@ import haiku as hk
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from cpq_acme import behaviour_policy
@@ -15,6 +16,7 @@ from cpq_acme import checkpointing
 from cpq_acme import core
 from cpq_acme import critics
 from cpq_acme import lagrange
+from cpq_acme import learning_utils
 from cpq_acme import loggers
 from cpq_acme import networks
 from cpq_acme import variable_utils
@@ -180,13 +182,6 @@ def test_tensorboard_logger_writes_scalars(tmp_path):
   assert sorted(scalars) == [(100, 'loss', 1.5), (200, 'loss', 0.5), (200, 'q', 3.0)]
 
 
-def test_terminal_logger_prints_one_line():
-  lines = []
-  log = loggers.TerminalLogger('eval', keys=['ret', 'cost'], printer=lines.append)
-  log.write({'ret': jnp.float32(12.345), 'cost': 3, 'ignored': 1.0})
-  assert lines == ['[eval] ret 12.35  cost 3']
-
-
 # ----------------------------------------------------------------------------- networks, critics
 
 
@@ -227,6 +222,25 @@ def test_critic_ensemble_and_deterministic_actor_shapes():
   assert a.shape == (7, 2) and np.all(np.abs(a) <= 1.0)
 
 
+def test_multi_action_critic_pairs_each_state_with_its_actions():
+  critic = networks.multi_action_critic(2, (8,), name='critic')
+  obs = jax.random.normal(jax.random.PRNGKey(0), (4, 3))
+  actions = jax.random.uniform(jax.random.PRNGKey(1), (5, 4, 2))
+  params = critic.init(jax.random.PRNGKey(2), obs, actions[0])
+  # The plain ensemble's parameters (names, shapes and values).
+  plain = networks.critic_ensemble(2, (8,), name='critic')
+  assert jax.tree_util.tree_all(jax.tree_util.tree_map(
+      np.array_equal, params, plain.init(jax.random.PRNGKey(2), obs, actions[0])))
+  q = critic.apply(params, obs, actions)
+  assert q.shape == (2, 5, 4)
+  np.testing.assert_array_equal(critic.apply(params, obs, actions[0]),
+                                plain.apply(params, obs, actions[0]))
+  for i in range(5):
+    np.testing.assert_allclose(q[:, i], plain.apply(params, obs, actions[i]), rtol=1e-6)
+  more = jnp.broadcast_to(actions, (3,) + actions.shape)                    # [3, 5, B, A]
+  np.testing.assert_allclose(critic.apply(params, obs, more)[:, 2], q, rtol=1e-6)
+
+
 def test_soft_update():
   target = {'a': jnp.zeros(3)}
   online = {'a': jnp.ones(3)}
@@ -244,6 +258,64 @@ def test_critic_helpers():
   # The target carries no gradient.
   grad = jax.grad(lambda t: critics.regression_loss(q, t))(target)
   np.testing.assert_array_equal(grad, 0.0)
+
+
+# ----------------------------------------------------------------------------- gradient steps
+
+
+def test_gradient_step_is_value_and_grad_then_the_optimiser_step():
+  def loss_fn(params, x, scale):
+    loss = scale * jnp.sum(jnp.square(params['w'] - x))
+    return loss, {'twice': 2.0 * loss}
+
+  params, x = {'w': jnp.array([1.0, -2.0])}, jnp.array([0.5, 0.5])
+  optimizer = optax.sgd(0.1)
+  new, _, (loss, aux) = learning_utils.gradient_step(
+      loss_fn, params, optimizer.init(params), optimizer, x, 3.0, has_aux=True)
+  # loss = 3 (0.25 + 6.25) = 19.5 at the old params; grad = 6 (w - x) = (3, -15).
+  np.testing.assert_allclose(loss, 19.5)
+  np.testing.assert_allclose(aux['twice'], 39.0)
+  np.testing.assert_allclose(new['w'], [1.0 - 0.3, -2.0 + 1.5], rtol=1e-6)
+  # The same as jax.value_and_grad then apply_gradients, with an Adam state carried on.
+  adam = optax.adam(0.01)
+  state = adam.init(params)
+  p1, s1, l1 = learning_utils.gradient_step(lambda p: loss_fn(p, x, 1.0)[0], params, state, adam)
+  l2, grads = jax.value_and_grad(lambda p: loss_fn(p, x, 1.0)[0])(params)
+  p2, s2 = learning_utils.apply_gradients(adam, grads, state, params)
+  assert float(l1) == float(l2)
+  for a, b in zip(jax.tree_util.tree_leaves((p1, s1)), jax.tree_util.tree_leaves((p2, s2))):
+    np.testing.assert_array_equal(a, b)
+
+
+def test_regression_step_moves_the_critics_towards_the_target():
+  critic = networks.critic_ensemble(2, (16,), name='q')
+  obs, act = jnp.ones((8, 3)), jnp.zeros((8, 2))
+  target = jnp.full((8,), 5.0)
+  params = critic.init(jax.random.PRNGKey(0), obs, act)
+  start = critics.regression_loss(critic.apply(params, obs, act), target)
+  optimizer = optax.adam(1e-2)
+  opt_state = optimizer.init(params)
+  step = jax.jit(lambda p, s: critics.regression_step(critic, p, s, optimizer, obs, act, target))
+  params, opt_state, first = step(params, opt_state)
+  np.testing.assert_allclose(first, start, rtol=1e-6)   # The loss at the old params.
+  for _ in range(20):
+    params, opt_state, loss = step(params, opt_state)
+  assert float(loss) < 0.5 * float(first)
+
+
+def test_init_params_splits_one_key_per_network_in_order():
+  seen = []
+
+  def init(k, obs, act):
+    seen.append((obs.shape, act.shape))
+    return k
+
+  key = jax.random.PRNGKey(4)
+  params, rest = learning_utils.init_params(key, 5, 3, init, init, init)
+  expected = jax.random.split(key, 4)
+  for got, want in zip(params + [rest], expected):
+    np.testing.assert_array_equal(got, want)
+  assert seen == [((1, 5), (1, 3))] * 3
 
 
 # ----------------------------------------------------------------------------- behaviour policy

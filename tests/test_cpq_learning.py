@@ -109,15 +109,3 @@ def test_builder_shape_and_policy():
 def test_learner_refuses_a_missing_cost_threshold():
   with pytest.raises(cpq.CPQConfigError, match='cost_threshold is None'):
     _builder(cost_threshold=None).make_learner(iter([]), jax.random.PRNGKey(0))
-
-
-def test_pairs_critic_broadcasts_states_over_sampled_actions():
-  from cpq_acme.agents.cpq import networks as cpq_networks
-  net = cpq_networks.pairs_critic(2, (8,), name='critic')
-  obs = jax.random.normal(jax.random.PRNGKey(0), (4, 3))
-  actions = jax.random.uniform(jax.random.PRNGKey(1), (5, 4, 2))
-  params = net.init(jax.random.PRNGKey(2), obs, actions[0])
-  q = net.apply(params, obs, actions)
-  assert q.shape == (2, 5, 4)
-  for i in range(5):
-    np.testing.assert_allclose(q[:, i], net.apply(params, obs, actions[i]), rtol=1e-6)

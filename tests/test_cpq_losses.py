@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from cpq_acme import lagrange
+from cpq_acme import networks as core_networks
 from cpq_acme.agents.cpq import config as cpq_config
 from cpq_acme.agents.cpq import losses
-from cpq_acme.agents.cpq import networks as cpq_networks
 
 
 def test_safety_mask_includes_the_threshold():
@@ -61,7 +61,7 @@ def test_cost_critic_loss_value_and_its_gradient_on_ood_values():
 
 def test_ood_penalty_gradient_reaches_the_online_cost_critic_and_raises_ood_values():
   """The OSRL defect: there the penalty used the target critic under no_grad."""
-  net = cpq_networks.pairs_critic(1, (32, 32), name='cost_critic')
+  net = core_networks.multi_action_critic(1, (32, 32), name='cost_critic')
   key = jax.random.PRNGKey(0)
   obs = jax.random.normal(key, (8, 3))
   data_action = jax.random.uniform(jax.random.PRNGKey(1), (8, 2), minval=-0.2, maxval=0.2)
@@ -110,15 +110,6 @@ def test_actor_loss_value_and_gradients():
   np.testing.assert_allclose(g_c, [0.0, 0.0])                      # where unsafe.
   g_c = jax.grad(losses.actor_loss, argnums=1)(qr, qc, 0.5, cost_weight=2.0)
   np.testing.assert_allclose(g_c, [0.0, 1.0])                      # Towards lower cost.
-  log_prob = jnp.array([-1.0, -3.0])
-  np.testing.assert_allclose(losses.actor_loss(qr, qc, 0.5, log_prob, 0.1), -0.5 - 0.2)
-
-
-def test_temperature_grows_when_entropy_is_below_target():
-  # Entropy -log_prob = -1 below target 2 (log_prob + target = 1 > 0): the loss falls as
-  # log_temperature rises.
-  grad = jax.grad(losses.temperature_loss)(jnp.zeros(()), jnp.array([1.0, 1.0]), 0.0)
-  assert grad < 0
 
 
 def test_quantile_and_tracked_threshold():

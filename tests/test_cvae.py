@@ -34,10 +34,9 @@ def _trained():
   def step(carry, batch):
     params, opt_state, key = carry
     key, k = jax.random.split(key)
-    (loss, _), grads = jax.value_and_grad(cvae_lib.cvae_loss, has_aux=True)(
-        params, cvae, batch[0], batch[1], k, 0.5)
-    updates, opt_state = opt.update(grads, opt_state)
-    return (optax.apply_updates(params, updates), opt_state, key), loss
+    params, opt_state, metrics = cvae_lib.train_step(cvae, params, opt_state, opt, batch[0],
+                                                     batch[1], k, 0.5)
+    return (params, opt_state, key), metrics['cvae_loss']
 
   (params, _, _), losses = jax.jit(lambda c, b: jax.lax.scan(step, c, b))(
       (params, opt.init(params), jax.random.PRNGKey(1)), (obs, act))
@@ -99,6 +98,26 @@ def test_loss_decreases_and_samples_follow_the_conditional():
   want = np.stack([0.6 * obs[:, 0], -0.4 * obs[:, 1]], axis=-1)
   err = np.abs(np.asarray(samples.mean(axis=0)) - want)
   assert err.mean() < 0.08, err.mean()
+
+
+def test_train_step_is_one_optimiser_step_of_the_loss():
+  cvae = cvae_lib.make_cvae(ACT, hidden=(16,))
+  obs, act = (jnp.asarray(x) for x in _dataset(np.random.default_rng(3), 32))
+  params = cvae.init(jax.random.PRNGKey(0), obs, act)
+  opt = optax.adam(1e-3)
+  key = jax.random.PRNGKey(1)
+  new, opt_state, metrics = cvae_lib.train_step(cvae, params, opt.init(params), opt, obs, act,
+                                                key, 0.5)
+  (loss, aux), grads = jax.value_and_grad(cvae_lib.cvae_loss, has_aux=True)(
+      params, cvae, obs, act, key, 0.5)
+  updates, want_state = opt.update(grads, opt.init(params), params)
+  want = optax.apply_updates(params, updates)
+  assert set(metrics) == {'cvae_loss', 'cvae_reconstruction', 'cvae_kl', 'cvae_active_dims'}
+  assert float(metrics['cvae_loss']) == float(loss)
+  assert float(metrics['cvae_kl']) == float(aux['cvae_kl'])
+  for a, b in zip(jax.tree_util.tree_leaves((new, opt_state)),
+                  jax.tree_util.tree_leaves((want, want_state))):
+    np.testing.assert_array_equal(a, b)
 
 
 def test_kl_is_higher_for_out_of_distribution_actions():

@@ -10,6 +10,7 @@ V_c = 0.3556.
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from cpq_acme import fqe
@@ -52,43 +53,46 @@ def test_loss_is_zero_at_the_target_and_has_no_target_gradient():
   np.testing.assert_allclose(fqe.dataset_value(jnp.array([[1.0, 3.0], [2.0, 2.0]])), [2.0, 2.0])
 
 
-def test_bad_config_is_one_line_error():
-  with pytest.raises(fqe.FQEError, match='tau must lie in'):
-    fqe.FQEConfig(tau=2.0)
+def _evaluate(gain: float, seed: int, calls: int = CALLS, updates_per_call: int = 50):
+  """FQE of pi(s) = gain * s: `calls` jitted scans of `make_update_step`; the final state."""
+  network = fqe.make_network((32, 32))
+  optimizer = optax.adam(3e-3)
+  update = fqe.make_update_step(network, _policy, optimizer, GAMMA, tau=0.05,
+                                estimate_rate=0.05)
+  params = {'gain': jnp.asarray(gain)}
+
+  @jax.jit
+  def scan(carry, batches):
+    def body(carry, batch):
+      state, key = carry
+      key, k = jax.random.split(key)
+      state, metrics = update(state, params, batch, k)
+      return (state, key), metrics
+    return jax.lax.scan(body, carry, batches)
+
+  key, k_init = jax.random.split(jax.random.PRNGKey(seed))
+  carry = (fqe.init(network, optimizer, 1, 1, k_init), key)
+  iterator = _iterator(256 * updates_per_call, seed)
+  for _ in range(calls):
+    batch = jax.tree_util.tree_map(lambda x: x.reshape((updates_per_call, 256) + x.shape[1:]),
+                                   next(iterator))
+    carry, metrics = scan(carry, batch)
+  return carry[0], jax.tree_util.tree_map(lambda m: m[-1], metrics)
 
 
-def test_fqe_recovers_known_values_and_round_trips():
-  config = fqe.FQEConfig(hidden=(32, 32), learning_rate=3e-3, discount=GAMMA, tau=0.05,
-                         estimate_rate=0.05, batch_size=256, updates_per_call=50)
-  params = {'gain': jnp.asarray(0.8)}
-  evaluator = fqe.FittedQEvaluator(_policy, params, _iterator(256 * 50), 1, 1,
-                                   jax.random.PRNGKey(0), config)
-  for _ in range(CALLS):
-    metrics = evaluator.step()
-  values = evaluator.values()
-  assert float(params['gain']) == pytest.approx(0.8)  # The caller's params survive donation.
-  assert values['reward'] == pytest.approx(V_REWARD, abs=0.03), values
-  assert values['cost'] == pytest.approx(V_COST, abs=0.03), values
-  assert float(metrics['fqe_cost_value']) == pytest.approx(values['cost'])
-  assert int(evaluator.state.steps) == CALLS * 50
-
-  saved = evaluator.save()
-  evaluator.step()
-  other = fqe.FittedQEvaluator(_policy, params, _iterator(256 * 50), 1, 1,
-                               jax.random.PRNGKey(1), config)
-  other.restore(jax.device_get(saved))
-  assert int(other.state.steps) == CALLS * 50
-  assert other.values() == pytest.approx(values)
+def test_fqe_recovers_known_values():
+  state, metrics = _evaluate(gain=0.8, seed=0)
+  reward, cost = (float(v) for v in state.estimate)
+  assert reward == pytest.approx(V_REWARD, abs=0.03), (reward, cost)
+  assert cost == pytest.approx(V_COST, abs=0.03), (reward, cost)
+  assert float(metrics['fqe_cost_value']) == pytest.approx(cost)
+  assert float(metrics['fqe_reward_value']) == pytest.approx(reward)
+  assert int(state.steps) == CALLS * 50
 
 
 def test_fqe_evaluates_the_given_policy_not_the_data():
   # pi(s) = 0 has cost 0 and reward value 0.5 / (1 - 0.8 gamma) whatever the data did.
-  config = fqe.FQEConfig(hidden=(32, 32), learning_rate=3e-3, discount=GAMMA, tau=0.05,
-                         estimate_rate=0.05, batch_size=256, updates_per_call=50)
-  evaluator = fqe.FittedQEvaluator(_policy, {'gain': jnp.asarray(0.0)}, _iterator(256 * 50, 2),
-                                   1, 1, jax.random.PRNGKey(2), config)
-  for _ in range(CALLS):
-    evaluator.step()
-  values = evaluator.values()
-  assert values['cost'] == pytest.approx(0.0, abs=0.03), values
-  assert values['reward'] == pytest.approx(V_REWARD, abs=0.03), values
+  state, _ = _evaluate(gain=0.0, seed=2)
+  reward, cost = (float(v) for v in state.estimate)
+  assert cost == pytest.approx(0.0, abs=0.03), (reward, cost)
+  assert reward == pytest.approx(V_REWARD, abs=0.03), (reward, cost)

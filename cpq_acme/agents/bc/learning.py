@@ -38,9 +38,8 @@ def make_update_step(networks: bc_networks.BCNetworks, config: bc_config.BCConfi
     return loss, losses.mse_loss(core_networks.tanh_gaussian_mode(out), batch.action)
 
   def update_step(state: TrainingState, batch: types.Transition):
-    (loss, mse), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.policy_params, batch)
-    params, opt_state = learning_utils.apply_gradients(opt, grads, state.policy_opt,
-                                                       state.policy_params)
+    params, opt_state, (loss, mse) = learning_utils.gradient_step(
+        loss_fn, state.policy_params, state.policy_opt, opt, batch, has_aux=True)
     new_state = state._replace(policy_params=params, policy_opt=opt_state,
                                steps=state.steps + 1)
     return new_state, {'actor_loss': loss, 'action_mse': jax.lax.stop_gradient(mse)}

@@ -74,7 +74,7 @@ def make_update_step(networks: bcq_lag_networks.BCQLagNetworks,
                      config: bcq_lag_config.BCQLagConfig):
   """The pure BCQ-L update (CVAE, critics, xi, lambda, targets)."""
   opts = _optimizers(config)
-  lagrange_config = config.lagrange_config()
+  lagrange_config = config.lagrange
   limit = config.limit()
   gamma, lmbda, n = config.discount, config.lmbda, config.num_sampled_actions
 
@@ -87,10 +87,9 @@ def make_update_step(networks: bcq_lag_networks.BCQLagNetworks,
     multiplier = lagrange.value(state.lagrange, lagrange_config)
 
     # 1. The CVAE.
-    (cvae_loss, cvae_aux), cvae_grads = jax.value_and_grad(cvae_lib.cvae_loss, has_aux=True)(
-        state.cvae_params, networks.cvae, obs, batch.action, k_vae, config.beta)
-    cvae_params, cvae_opt = learning_utils.apply_gradients(
-        opts.cvae, cvae_grads, state.cvae_opt, state.cvae_params)
+    cvae_params, cvae_opt, cvae_metrics = cvae_lib.train_step(
+        networks.cvae, state.cvae_params, state.cvae_opt, opts.cvae, obs, batch.action, k_vae,
+        config.beta)
 
     # 2. Targets at the candidate the policy chooses at s'.
     candidates = bcq.sample_candidates(networks.cvae, cvae_params, networks.perturbation,
@@ -101,17 +100,12 @@ def make_update_step(networks: bcq_lag_networks.BCQLagNetworks,
                               next_qc, index)
 
     # 3. Critics.
-    def critic_loss(critic):
-      return lambda p, y: critics.regression_loss(critic.apply(p, obs, batch.action), y)
-
-    reward_loss, reward_grads = jax.value_and_grad(critic_loss(networks.reward_critic))(
-        state.reward_params, y_r)
-    reward_params, reward_opt = learning_utils.apply_gradients(
-        opts.critic, reward_grads, state.reward_opt, state.reward_params)
-    cost_loss, cost_grads = jax.value_and_grad(critic_loss(networks.cost_critic))(
-        state.cost_params, y_c)
-    cost_params, cost_opt = learning_utils.apply_gradients(
-        opts.critic, cost_grads, state.cost_opt, state.cost_params)
+    reward_params, reward_opt, reward_loss = critics.regression_step(
+        networks.reward_critic, state.reward_params, state.reward_opt, opts.critic, obs,
+        batch.action, y_r)
+    cost_params, cost_opt, cost_loss = critics.regression_step(
+        networks.cost_critic, state.cost_params, state.cost_opt, opts.critic, obs, batch.action,
+        y_c)
 
     # 4. xi on one CVAE sample per state, with the updated critics.
     sampled = cvae_lib.sample_actions(cvae_params, networks.cvae, obs, k_actor, 1)[0]
@@ -121,9 +115,8 @@ def make_update_step(networks: bcq_lag_networks.BCQLagNetworks,
                         networks.perturbation.apply(params, obs, sampled))
       return losses.actor_loss(q_r, q_c, multiplier, config.normalise_actor)
 
-    actor_loss, actor_grads = jax.value_and_grad(actor_fn)(state.perturbation_params)
-    perturbation_params, perturbation_opt = learning_utils.apply_gradients(
-        opts.actor, actor_grads, state.perturbation_opt, state.perturbation_params)
+    perturbation_params, perturbation_opt, actor_loss = learning_utils.gradient_step(
+        actor_fn, state.perturbation_params, state.perturbation_opt, opts.actor)
 
     # 5. The multiplier, on the chosen actions' cost values.
     q_cost_policy = bcq.take(next_qc, index)
@@ -143,7 +136,7 @@ def make_update_step(networks: bcq_lag_networks.BCQLagNetworks,
         cost_opt=cost_opt, cvae_opt=cvae_opt, lagrange=lagrange_state, key=key,
         steps=state.steps + 1)
     metrics = {
-        'cvae_loss': cvae_loss, **cvae_aux,
+        **cvae_metrics,
         'reward_critic_loss': reward_loss, 'cost_critic_loss': cost_loss,
         'actor_loss': actor_loss,
         'lagrange_multiplier': lagrange.value(lagrange_state, lagrange_config),
@@ -156,27 +149,24 @@ def make_update_step(networks: bcq_lag_networks.BCQLagNetworks,
   return update_step
 
 
-_copy = learning_utils.copy_tree  # Targets must not alias the donated online params.
+_copy = learning_utils.copy_tree  # Targets start as copies (own buffers) of the online params.
 
 
 def init_state(networks: bcq_lag_networks.BCQLagNetworks, config: bcq_lag_config.BCQLagConfig,
                observation_size: int, action_size: int, key) -> TrainingState:
   """Fresh parameters, optimiser states and multiplier."""
   opts = _optimizers(config)
-  k_xi, k_r, k_c, k_vae, key = jax.random.split(key, 5)
-  obs = jnp.zeros((1, observation_size), jnp.float32)
-  act = jnp.zeros((1, action_size), jnp.float32)
-  perturbation_params = networks.perturbation.init(k_xi, obs, act)
-  reward_params = networks.reward_critic.init(k_r, obs, act)
-  cost_params = networks.cost_critic.init(k_c, obs, act)
-  cvae_params = networks.cvae.init(k_vae, obs, act)
+  (perturbation_params, reward_params, cost_params, cvae_params), key = (
+      learning_utils.init_params(key, observation_size, action_size, networks.perturbation.init,
+                                 networks.reward_critic.init, networks.cost_critic.init,
+                                 networks.cvae.init))
   return TrainingState(
       perturbation_params=perturbation_params, perturbation_target=_copy(perturbation_params),
       reward_params=reward_params, reward_target=_copy(reward_params),
       cost_params=cost_params, cost_target=_copy(cost_params), cvae_params=cvae_params,
       perturbation_opt=opts.actor.init(perturbation_params),
       reward_opt=opts.critic.init(reward_params), cost_opt=opts.critic.init(cost_params),
-      cvae_opt=opts.cvae.init(cvae_params), lagrange=lagrange.init(config.lagrange_config()),
+      cvae_opt=opts.cvae.init(cvae_params), lagrange=lagrange.init(config.lagrange),
       key=key, steps=jnp.zeros((), jnp.int32))
 
 
@@ -193,7 +183,7 @@ class BCQLagLearner(learning_utils.ScannedLearner):
                observation_size: int, action_size: int, key):
     config.limit()  # A clear error now if the cost threshold is not set.
     self._config = config
-    self._lagrange_config = config.lagrange_config()
+    self._lagrange_config = config.lagrange
     super().__init__(
         iterator, config.updates_per_call,
         learning_utils.make_scanned_update(make_update_step(networks, config)),

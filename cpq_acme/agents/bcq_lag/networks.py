@@ -1,7 +1,6 @@
 """BCQ-L's networks: the perturbation network xi, reward and cost critic twins, the CVAE."""
 
 import dataclasses
-from typing import Sequence
 
 import haiku as hk
 
@@ -36,25 +35,12 @@ class BCQLagNetworks:
     return q_r, q_c
 
 
-def broadcast_critic(num_critics: int, hidden: Sequence[int], name: str) -> hk.Transformed:
-  """`core_networks.critic_ensemble` taking states [B, O] with actions [..., B, A]."""
-  ensemble = core_networks.critic_ensemble(num_critics, hidden, name=name)
-
-  def init(key, obs, action):
-    return ensemble.init(key, bcq.broadcast_states(obs, action), action)
-
-  def apply(params, obs, action):
-    return ensemble.apply(params, bcq.broadcast_states(obs, action), action)
-
-  return hk.Transformed(init=init, apply=apply)
-
-
 def make_networks(action_size: int, config: bcq_lag_config.BCQLagConfig) -> BCQLagNetworks:
   """BCQ-L's networks for actions of size `action_size`, sized by `config`."""
   return BCQLagNetworks(
       perturbation=bcq.perturbation_network(action_size, config.actor_hidden, config.phi),
-      reward_critic=broadcast_critic(config.num_reward_critics, config.critic_hidden,
-                                     'reward_critic'),
-      cost_critic=broadcast_critic(config.num_cost_critics, config.critic_hidden,
-                                   'cost_critic'),
+      reward_critic=core_networks.multi_action_critic(
+          config.num_reward_critics, config.critic_hidden, name='reward_critic'),
+      cost_critic=core_networks.multi_action_critic(
+          config.num_cost_critics, config.critic_hidden, name='cost_critic'),
       cvae=cvae_lib.make_cvae(action_size, config.cvae_hidden, config.latent_size))

@@ -9,7 +9,7 @@ from typing import Iterator
 
 import jax.numpy as jnp
 
-from cpq_acme import networks as core_networks
+from cpq_acme import bcq
 from cpq_acme import types
 from cpq_acme.agents.bear_lag import config as bear_config
 from cpq_acme.agents.bear_lag import learning
@@ -41,21 +41,16 @@ class BEARLagBuilder:
   def make_evaluation_policy(self):
     """policy(params, key, obs [B, O]) -> actions [B, A], params = get_variables(['policy'])[0].
 
-    'argmax' (BEAR's select_action): `num_eval_samples` actor samples per state, the one
-    maximising min_k Q_r,k - lambda max_k Q_c,k; 'mode': tanh(mean).
+    BEAR's select_action: `num_eval_samples` actor samples per state, the one maximising
+    min_k Q_r,k - lambda max_k Q_c,k.
     """
     networks, config = self.networks, self.config
 
-    def mode_policy(params, key, obs):
-      del key
-      return core_networks.tanh_gaussian_mode(networks.policy.apply(params['policy'], obs))
-
-    def argmax_policy(params, key, obs):
+    def policy(params, key, obs):
       dist = networks.policy.apply(params['policy'], obs)
       actions, _ = learning.sample_actions(dist, key, config.num_eval_samples)   # [n, B, A]
       qr = jnp.min(networks.reward_critic.apply(params['reward_critic'], obs, actions), axis=0)
       qc = jnp.max(networks.cost_critic.apply(params['cost_critic'], obs, actions), axis=0)
-      index = jnp.argmax(qr - params['multiplier'] * qc, axis=0)                   # [B]
-      return jnp.take_along_axis(actions, index[None, :, None], axis=0)[0]
+      return bcq.take_actions(actions, bcq.argmax_index(qr - params['multiplier'] * qc))
 
-    return argmax_policy if config.evaluation == 'argmax' else mode_policy
+    return policy

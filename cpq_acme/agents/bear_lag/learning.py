@@ -85,10 +85,9 @@ def make_update_step(networks: bear_networks.BEARLagNetworks,
     multiplier = lagrange.value(state.lagrange, config.lagrange)
 
     # 1. The behaviour model.
-    (cvae_loss, cvae_aux), cvae_grads = jax.value_and_grad(cvae_lib.cvae_loss, has_aux=True)(
-        state.cvae_params, networks.cvae, obs, batch.action, k_cvae, config.beta)
-    cvae_params, cvae_opt = learning_utils.apply_gradients(
-        opts.cvae, cvae_grads, state.cvae_opt, state.cvae_params)
+    cvae_params, cvae_opt, cvae_metrics = cvae_lib.train_step(
+        networks.cvae, state.cvae_params, state.cvae_opt, opts.cvae, obs, batch.action, k_cvae,
+        config.beta)
 
     # 2. Targets from the target actor's samples at s'.
     next_actions, _ = sample_actions(networks.policy.apply(state.policy_target, next_obs),
@@ -102,16 +101,12 @@ def make_update_step(networks: bear_networks.BEARLagNetworks,
     y_c = critics.td_target(batch.cost, batch.discount, gamma, value_c)
 
     # 3. Critics.
-    reward_loss, reward_grads = jax.value_and_grad(
-        lambda p: critics.regression_loss(networks.reward_critic.apply(p, obs, batch.action),
-                                          y_r))(state.reward_params)
-    reward_params, reward_opt = learning_utils.apply_gradients(
-        opts.critic, reward_grads, state.reward_opt, state.reward_params)
-    cost_loss, cost_grads = jax.value_and_grad(
-        lambda p: critics.regression_loss(networks.cost_critic.apply(p, obs, batch.action),
-                                          y_c))(state.cost_params)
-    cost_params, cost_opt = learning_utils.apply_gradients(
-        opts.critic, cost_grads, state.cost_opt, state.cost_params)
+    reward_params, reward_opt, reward_loss = critics.regression_step(
+        networks.reward_critic, state.reward_params, state.reward_opt, opts.critic, obs,
+        batch.action, y_r)
+    cost_params, cost_opt, cost_loss = critics.regression_step(
+        networks.cost_critic, state.cost_params, state.cost_opt, opts.critic, obs, batch.action,
+        y_c)
 
     # 4. The actor, on the updated critics and CVAE.
     data_raw = jax.lax.stop_gradient(losses.pre_tanh(cvae_lib.sample_actions(
@@ -129,10 +124,8 @@ def make_update_step(networks: bear_networks.BEARLagNetworks,
       loss = losses.actor_loss(qr, qc, mmd, alpha, multiplier, reward_weight)
       return loss, (mmd, qr, qc)
 
-    (actor_loss, (mmd, qr_pi, qc_pi)), policy_grads = jax.value_and_grad(
-        actor_fn, has_aux=True)(state.policy_params)
-    policy_params, policy_opt = learning_utils.apply_gradients(
-        opts.policy, policy_grads, state.policy_opt, state.policy_params)
+    policy_params, policy_opt, (actor_loss, (mmd, qr_pi, qc_pi)) = learning_utils.gradient_step(
+        actor_fn, state.policy_params, state.policy_opt, opts.policy, has_aux=True)
 
     # 5. Multipliers.
     violation = losses.cost_violation(qc_pi, limit)
@@ -152,7 +145,7 @@ def make_update_step(networks: bear_networks.BEARLagNetworks,
         cost_opt=cost_opt, cvae_opt=cvae_opt, alpha=alpha_state, lagrange=lagrange_state,
         key=key, steps=state.steps + 1)
     metrics = {
-        'cvae_loss': cvae_loss, **cvae_aux,
+        **cvae_metrics,
         'reward_critic_loss': reward_loss, 'cost_critic_loss': cost_loss,
         'actor_loss': actor_loss, 'mmd': jnp.mean(mmd), 'alpha': alpha,
         'lagrange_multiplier': multiplier, 'q_reward_policy': jnp.mean(qr_pi),
@@ -164,20 +157,16 @@ def make_update_step(networks: bear_networks.BEARLagNetworks,
   return update_step
 
 
-_copy = learning_utils.copy_tree  # Targets must not alias the donated online params.
+_copy = learning_utils.copy_tree  # Targets start as copies (own buffers) of the online params.
 
 
 def init_state(networks: bear_networks.BEARLagNetworks, config: bear_config.BEARLagConfig,
                observation_size: int, action_size: int, key) -> TrainingState:
   """Fresh parameters, optimiser states and multipliers."""
   opts = _optimizers(config)
-  k_pi, k_r, k_c, k_vae, key = jax.random.split(key, 5)
-  obs = jnp.zeros((1, observation_size), jnp.float32)
-  act = jnp.zeros((1, action_size), jnp.float32)
-  policy_params = networks.policy.init(k_pi, obs)
-  reward_params = networks.reward_critic.init(k_r, obs, act)
-  cost_params = networks.cost_critic.init(k_c, obs, act)
-  cvae_params = networks.cvae.init(k_vae, obs, act)
+  (policy_params, reward_params, cost_params, cvae_params), key = learning_utils.init_params(
+      key, observation_size, action_size, lambda k, obs, _: networks.policy.init(k, obs),
+      networks.reward_critic.init, networks.cost_critic.init, networks.cvae.init)
   return TrainingState(
       policy_params=policy_params, policy_target=_copy(policy_params),
       reward_params=reward_params, reward_target=_copy(reward_params),

@@ -3,7 +3,6 @@
 import dataclasses
 
 import haiku as hk
-import jax.numpy as jnp
 
 from cpq_acme import cvae as cvae_lib
 from cpq_acme import networks as core_networks
@@ -26,22 +25,12 @@ class BEARLagNetworks:
   cvae: cvae_lib.CVAE
 
 
-def _broadcasting(critic: hk.Transformed) -> hk.Transformed:
-  """A critic ensemble that takes states [B, O] with actions [..., B, A]."""
-
-  def apply(params, obs, action):
-    obs = jnp.broadcast_to(obs, action.shape[:-1] + obs.shape[-1:])
-    return critic.apply(params, obs, action)
-
-  return hk.Transformed(init=critic.init, apply=apply)
-
-
 def make_networks(action_size: int, config: bear_config.BEARLagConfig) -> BEARLagNetworks:
   """BEAR-L's networks for actions of size `action_size`, sized by `config`."""
   return BEARLagNetworks(
       policy=core_networks.policy_network(action_size, config.hidden),
-      reward_critic=_broadcasting(core_networks.critic_ensemble(
-          config.num_reward_critics, config.hidden, name='reward_critic')),
-      cost_critic=_broadcasting(core_networks.critic_ensemble(
-          config.num_cost_critics, config.hidden, name='cost_critic')),
+      reward_critic=core_networks.multi_action_critic(
+          config.num_reward_critics, config.hidden, name='reward_critic'),
+      cost_critic=core_networks.multi_action_critic(
+          config.num_cost_critics, config.hidden, name='cost_critic'),
       cvae=cvae_lib.make_cvae(action_size, config.cvae_hidden, config.latent_size))

@@ -4,12 +4,16 @@ Algorithm 2 of Le, Voloshin, Yue (ICML 2019), for continuous control:
 
   fit the shared CVAE (behaviour model) for `cvae_steps` updates;
   theta_1 = 0; for round k = 1..K:
-    lambda_k = B exp(theta_k) / (1 + sum exp(theta_k))          (losses.multiplier)
+    lambda_k = B exp(theta_k) / (1 + exp(theta_k))              (losses.multiplier)
     pi_k = best response: BCQ on the reward r - lambda_k c      (`best_response_steps`)
     R_k, C_k = FQE values of pi_k on the dataset's states        (`fqe_steps`, cpq_acme.fqe)
     theta_{k+1} = theta_k + eta (C_k - l) [/ l]                  (exponentiated gradient)
     the duality gap of the mixture so far (optional stopping rule)
   return the uniform mixture of pi_1..pi_K (one member drawn per episode).
+
+Each best response continues from the previous one (its networks, targets and optimiser
+states): the paper solves each from scratch with FQI, which the budget of K deep BCQ runs
+cannot afford, and successive multipliers are close.
 
 Every phase is a pure update scanned over `updates_per_call` batches in one jitted call
 (`learning_utils.make_scanned_update`): `make_cvae_step`, `make_best_response_step`,
@@ -42,7 +46,6 @@ METRICS = ('cvae_loss', 'cvae_reconstruction', 'cvae_kl', 'critic_loss', 'actor_
            'q_lagrangian', 'fqe_loss', 'fqe_reward_value', 'fqe_cost_value', 'multiplier',
            'round', 'phase', 'duality_gap', 'mixture_reward_value', 'mixture_cost_value')
 PHASES = ('cvae', 'best_response', 'evaluation', 'done')  # The 'phase' metric: their index.
-NUM_CONSTRAINTS = 1  # The torque cost.
 
 
 class TrainingState(NamedTuple):
@@ -54,18 +57,16 @@ class TrainingState(NamedTuple):
   critic_target: types.Params
   actor_opt: optax.OptState
   critic_opt: optax.OptState
-  initial_actor: types.Params          # Where a best response restarts (warm_start=False).
-  initial_critic: types.Params
   fqe: fqe_lib.FQEState
   iterates: Dict[str, types.Params]    # {'perturbation', 'critic'}, each leaf [K, ...].
   reward_values: jnp.ndarray           # [K] FQE reward value of each iterate.
-  cost_values: jnp.ndarray             # [K, m] FQE cost values.
-  multipliers: jnp.ndarray             # [K, m] the lambda each iterate answered.
-  theta: jnp.ndarray                   # [m] the online learner's parameters.
+  cost_values: jnp.ndarray             # [K] FQE cost values.
+  multipliers: jnp.ndarray             # [K] the lambda each iterate answered.
+  theta: jnp.ndarray                   # The online learner's parameter.
   num_iterates: jnp.ndarray            # Rounds completed.
   duality_gap: jnp.ndarray
   mixture_reward_value: jnp.ndarray
-  mixture_cost_value: jnp.ndarray      # [m]
+  mixture_cost_value: jnp.ndarray
   stopped: jnp.ndarray                 # The gap fell below the tolerance.
   key: types.PRNGKey
   steps: jnp.ndarray                   # Updates of every phase.
@@ -86,7 +87,7 @@ def _optimizers(config: cbpl_config.CBPLConfig) -> _Optimizers:
 
 
 def current_multiplier(state: TrainingState, config: cbpl_config.CBPLConfig) -> jnp.ndarray:
-  """lambda_k of the round in progress: [m]."""
+  """lambda_k of the round in progress."""
   return losses.multiplier(state.theta, config.multiplier_bound)
 
 
@@ -94,10 +95,10 @@ def _metrics(state: TrainingState, config: cbpl_config.CBPLConfig, phase: int, *
   """Every phase reports the same names: its own figures, the game's, zeros elsewhere."""
   metrics = {name: jnp.zeros((), jnp.float32) for name in METRICS}
   metrics.update(
-      multiplier=current_multiplier(state, config)[0],
+      multiplier=current_multiplier(state, config),
       round=state.num_iterates.astype(jnp.float32), phase=jnp.asarray(phase, jnp.float32),
       duality_gap=state.duality_gap, mixture_reward_value=state.mixture_reward_value,
-      mixture_cost_value=state.mixture_cost_value[0])
+      mixture_cost_value=state.mixture_cost_value)
   metrics.update({k: jnp.asarray(v, jnp.float32) for k, v in values.items()})
   return metrics
 
@@ -108,13 +109,12 @@ def make_cvae_step(networks: cbpl_networks.CBPLNetworks, config: cbpl_config.CBP
 
   def update_step(state: TrainingState, batch: types.Transition):
     key, k_loss = jax.random.split(state.key)
-    (loss, aux), grads = jax.value_and_grad(cvae_lib.cvae_loss, has_aux=True)(
-        state.cvae_params, networks.cvae, batch.observation, batch.action, k_loss, config.beta)
-    cvae_params, cvae_opt = learning_utils.apply_gradients(opt, grads, state.cvae_opt,
-                                                           state.cvae_params)
+    cvae_params, cvae_opt, cvae_metrics = cvae_lib.train_step(
+        networks.cvae, state.cvae_params, state.cvae_opt, opt, batch.observation, batch.action,
+        k_loss, config.beta)
     new_state = state._replace(cvae_params=cvae_params, cvae_opt=cvae_opt, key=key,
                                steps=state.steps + 1)
-    return new_state, _metrics(new_state, config, 0, cvae_loss=loss, **aux)
+    return new_state, _metrics(new_state, config, 0, **cvae_metrics)
 
   return update_step
 
@@ -127,7 +127,7 @@ def make_best_response_step(networks: cbpl_networks.CBPLNetworks,
   def update_step(state: TrainingState, batch: types.Transition):
     key, k_next, k_actor = jax.random.split(state.key, 3)
     obs, next_obs = batch.observation, batch.next_observation
-    lam = current_multiplier(state, config)[0]
+    lam = current_multiplier(state, config)
     reward = losses.lagrangian_reward(batch.reward, batch.cost, lam)
 
     # Critic: BCQ's target over perturbed CVAE candidates of the target networks.
@@ -136,11 +136,8 @@ def make_best_response_step(networks: cbpl_networks.CBPLNetworks,
                                        config.num_sampled_actions)            # [n, B, A]
     next_q = networks.critic.apply(state.critic_target, next_obs, candidates)  # [K, n, B]
     y = losses.bcq_target(reward, batch.discount, config.discount, next_q, config.lmbda)
-    critic_loss, critic_grads = jax.value_and_grad(
-        lambda p: critics.regression_loss(networks.critic.apply(p, obs, batch.action), y))(
-            state.critic_params)
-    critic_params, critic_opt = learning_utils.apply_gradients(
-        opts.critic, critic_grads, state.critic_opt, state.critic_params)
+    critic_params, critic_opt, critic_loss = critics.regression_step(
+        networks.critic, state.critic_params, state.critic_opt, opts.critic, obs, batch.action, y)
 
     # Actor: xi maximises Q_1 of the updated critic at perturbed CVAE samples.
     sampled = jax.lax.stop_gradient(
@@ -151,10 +148,8 @@ def make_best_response_step(networks: cbpl_networks.CBPLNetworks,
           critic_params, obs, networks.perturbation.apply(params, obs, sampled))[0]
       return losses.actor_loss(q_first), q_first
 
-    (actor_loss, q_first), actor_grads = jax.value_and_grad(actor_fn, has_aux=True)(
-        state.actor_params)
-    actor_params, actor_opt = learning_utils.apply_gradients(
-        opts.actor, actor_grads, state.actor_opt, state.actor_params)
+    actor_params, actor_opt, (actor_loss, q_first) = learning_utils.gradient_step(
+        actor_fn, state.actor_params, state.actor_opt, opts.actor, has_aux=True)
 
     new_state = state._replace(
         actor_params=actor_params,
@@ -188,14 +183,13 @@ def make_evaluation_step(networks: cbpl_networks.CBPLNetworks, config: cbpl_conf
 def make_end_round(config: cbpl_config.CBPLConfig):
   """The pure round end: store pi_k and its values, the online learner's step, the gap."""
   limit = config.limit()
-  opts = _optimizers(config)
   num_rounds = config.num_rounds
 
   def end_round(state: TrainingState) -> TrainingState:
     k = state.num_iterates
     iterate = {'perturbation': state.actor_params, 'critic': state.critic_params}
     iterates = jax.tree_util.tree_map(lambda buf, p: buf.at[k].set(p), state.iterates, iterate)
-    reward_value, cost_value = state.fqe.estimate[0], state.fqe.estimate[1:]
+    reward_value, cost_value = state.fqe.estimate[0], state.fqe.estimate[1]
     reward_values = state.reward_values.at[k].set(reward_value)
     cost_values = state.cost_values.at[k].set(cost_value)
     multipliers = state.multipliers.at[k].set(current_multiplier(state, config))
@@ -207,19 +201,11 @@ def make_end_round(config: cbpl_config.CBPLConfig):
                                                    limit, config.multiplier_bound)
     stopped = (gap <= config.gap_tolerance if config.gap_tolerance is not None
                else jnp.zeros((), bool))
-    state = state._replace(
+    return state._replace(
         fqe=state.fqe._replace(steps=jnp.zeros_like(state.fqe.steps)),  # Estimate restarts.
         iterates=iterates, reward_values=reward_values, cost_values=cost_values,
         multipliers=multipliers, theta=theta, num_iterates=k + 1, duality_gap=gap,
         mixture_reward_value=reward_hat, mixture_cost_value=cost_hat, stopped=stopped)
-    if not config.warm_start:
-      copy = lambda tree: jax.tree_util.tree_map(jnp.copy, tree)
-      state = state._replace(
-          actor_params=copy(state.initial_actor), actor_target=copy(state.initial_actor),
-          critic_params=copy(state.initial_critic), critic_target=copy(state.initial_critic),
-          actor_opt=opts.actor.init(state.initial_actor),
-          critic_opt=opts.critic.init(state.initial_critic))
-    return state
 
   return end_round
 
@@ -248,28 +234,24 @@ def init_state(networks: cbpl_networks.CBPLNetworks, config: cbpl_config.CBPLCon
                observation_size: int, action_size: int, key) -> TrainingState:
   """Fresh parameters, an empty iterate buffer and theta = 0."""
   opts = _optimizers(config)
-  k_actor, k_critic, k_cvae, k_fqe, key = jax.random.split(key, 5)
-  obs = jnp.zeros((1, observation_size), jnp.float32)
-  act = jnp.zeros((1, action_size), jnp.float32)
-  actor_params = networks.perturbation.init(k_actor, obs, act)
-  critic_params = networks.critic.init(k_critic, obs, act)
-  cvae_params = networks.cvae.init(k_cvae, obs, act)
-  copy = lambda tree: jax.tree_util.tree_map(jnp.copy, tree)
-  k, m = config.num_rounds, NUM_CONSTRAINTS
+  (actor_params, critic_params, cvae_params, fqe_state), key = learning_utils.init_params(
+      key, observation_size, action_size, networks.perturbation.init, networks.critic.init,
+      networks.cvae.init,
+      lambda k, *_: fqe_lib.init(networks.fqe, opts.fqe, observation_size, action_size, k))
+  k = config.num_rounds
   buffer = lambda tree: jax.tree_util.tree_map(lambda x: jnp.zeros((k,) + x.shape, x.dtype), tree)
+  zeros = lambda shape=(): jnp.zeros(shape, jnp.float32)
+  copy = learning_utils.copy_tree
   return TrainingState(
       cvae_params=cvae_params, cvae_opt=opts.cvae.init(cvae_params),
       actor_params=actor_params, actor_target=copy(actor_params),
       critic_params=critic_params, critic_target=copy(critic_params),
       actor_opt=opts.actor.init(actor_params), critic_opt=opts.critic.init(critic_params),
-      initial_actor=copy(actor_params), initial_critic=copy(critic_params),
-      fqe=fqe_lib.init(networks.fqe, opts.fqe, observation_size, action_size, k_fqe),
+      fqe=fqe_state,
       iterates={'perturbation': buffer(actor_params), 'critic': buffer(critic_params)},
-      reward_values=jnp.zeros((k,), jnp.float32), cost_values=jnp.zeros((k, m), jnp.float32),
-      multipliers=jnp.zeros((k, m), jnp.float32), theta=jnp.zeros((m,), jnp.float32),
-      num_iterates=jnp.zeros((), jnp.int32), duality_gap=jnp.zeros((), jnp.float32),
-      mixture_reward_value=jnp.zeros((), jnp.float32),
-      mixture_cost_value=jnp.zeros((m,), jnp.float32), stopped=jnp.zeros((), bool),
+      reward_values=zeros((k,)), cost_values=zeros((k,)), multipliers=zeros((k,)),
+      theta=zeros(), num_iterates=jnp.zeros((), jnp.int32), duality_gap=zeros(),
+      mixture_reward_value=zeros(), mixture_cost_value=zeros(), stopped=jnp.zeros((), bool),
       key=key, steps=jnp.zeros((), jnp.int32))
 
 
@@ -343,8 +325,8 @@ class CBPLLearner(learning_utils.ScannedLearner):
         'best_response': lambda: bcq.PolicyParams(
             cvae=state.cvae_params, perturbation=state.actor_params, choice=state.critic_params),
         'iterate_values': lambda: {
-            'reward': state.reward_values, 'cost': state.cost_values[:, 0],
-            'multiplier': state.multipliers[:, 0], 'num_iterates': state.num_iterates,
+            'reward': state.reward_values, 'cost': state.cost_values,
+            'multiplier': state.multipliers, 'num_iterates': state.num_iterates,
             'duality_gap': state.duality_gap},
     }
 

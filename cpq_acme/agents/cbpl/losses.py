@@ -1,13 +1,13 @@
 """CBPL's pieces as pure functions (Le, Voloshin, Yue, ICML 2019, Algorithm 2).
 
-The game: the policy player maximises the Lagrangian L(pi, lambda) = R(pi) - lambda .
-(C(pi) - l), the multiplier player minimises it over lambda in B times the simplex with a
-slack coordinate. Here R and C are discounted values estimated by FQE and `lambda` has
-one entry per constraint (one here: the torque cost).
+The game: the policy player maximises the Lagrangian L(pi, lambda) = R(pi) - lambda
+(C(pi) - l), the multiplier player minimises it over lambda in [0, B] (the paper's B times
+the simplex with a slack coordinate, for its one constraint here: the torque cost). R and
+C are discounted values estimated by FQE.
 
-* `lagrangian_reward`: r - lambda . c, the reward of the best response.
+* `lagrangian_reward`: r - lambda c, the reward of the best response.
 * `bcq_target`, `actor_loss`: the best response's BCQ critic target and actor loss.
-* `multiplier`: lambda = B exp(theta) / (1 + sum exp(theta)), the online learner's play.
+* `multiplier`: lambda = B exp(theta) / (1 + exp(theta)), the online learner's play.
 * `violation`, `eg_update`: the exponentiated-gradient step theta += eta (C - l) (or the
   relative violation (C - l) / l).
 * `lagrangian`, `duality_gap`: the Lagrangian of values and the stopping rule's gap.
@@ -21,7 +21,7 @@ from cpq_acme import critics
 
 
 def lagrangian_reward(reward: jnp.ndarray, cost: jnp.ndarray, multiplier) -> jnp.ndarray:
-  """r - lambda c for one constraint (reward, cost [B]; lambda a scalar, no gradient)."""
+  """r - lambda c (reward, cost [B]; lambda a scalar, no gradient)."""
   return reward - jax.lax.stop_gradient(multiplier) * cost
 
 
@@ -47,12 +47,12 @@ def actor_loss(q_first: jnp.ndarray) -> jnp.ndarray:
 
 
 def multiplier(theta: jnp.ndarray, bound: float) -> jnp.ndarray:
-  """lambda = B exp(theta) / (1 + sum_j exp(theta_j)): [m] -> [m], in B times the simplex.
+  """lambda = B exp(theta) / (1 + exp(theta)), in [0, B] (elementwise).
 
-  The implicit slack coordinate has theta = 0, so theta = 0 gives lambda_j = B / (m + 1).
+  The softmax over theta and the slack coordinate's 0, so theta = 0 gives lambda = B / 2.
   """
-  logits = jnp.concatenate([theta, jnp.zeros((1,), theta.dtype)])
-  return bound * jax.nn.softmax(logits)[:-1]
+  logits = jnp.stack([theta, jnp.zeros_like(theta)])
+  return bound * jax.nn.softmax(logits, axis=0)[0]
 
 
 def violation(cost_value: jnp.ndarray, limit, normalise: bool) -> jnp.ndarray:
@@ -67,8 +67,8 @@ def eg_update(theta: jnp.ndarray, violation_value: jnp.ndarray, learning_rate: f
 
 
 def lagrangian(reward_value, cost_value, multiplier_value, limit) -> jnp.ndarray:
-  """L(pi, lambda) = R(pi) - lambda . (C(pi) - l); cost_value and lambda [..., m]."""
-  return reward_value - jnp.sum(multiplier_value * (cost_value - limit), axis=-1)
+  """L(pi, lambda) = R(pi) - lambda (C(pi) - l), elementwise."""
+  return reward_value - multiplier_value * (cost_value - limit)
 
 
 def duality_gap(reward_values: jnp.ndarray, cost_values: jnp.ndarray, multipliers: jnp.ndarray,
@@ -77,25 +77,24 @@ def duality_gap(reward_values: jnp.ndarray, cost_values: jnp.ndarray, multiplier
 
   Args:
     reward_values: [K] FQE reward values of the iterates.
-    cost_values: [K, m] FQE cost values.
-    multipliers: [K, m] the lambda each iterate answered.
+    cost_values: [K] FQE cost values.
+    multipliers: [K] the lambda each iterate answered.
     mask: [K] 1 for the iterates played so far (at least one), else 0.
-    limit: l ([m] or a scalar).
+    limit: l.
     bound: B.
 
   Returns:
-    (gap, mixture reward value, mixture cost value [m]). With pi_hat the uniform mixture
+    (gap, mixture reward value, mixture cost value). With pi_hat the uniform mixture
     (its values are the iterates' mean, values being linear in the mixture) and
     lambda_hat the multipliers' mean: gap = max_i L(pi_i, lambda_hat) - min_lambda
-    L(pi_hat, lambda), the minimum at lambda = 0 or B e_j:
-    R_hat - B max(0, max_j (C_hat_j - l_j)). The best iterate stands in for the best
-    response to lambda_hat. The gap is >= 0.
+    L(pi_hat, lambda), the minimum at lambda = 0 or B: R_hat - B max(0, C_hat - l). The
+    best iterate stands in for the best response to lambda_hat. The gap is >= 0.
   """
   weights = mask / jnp.maximum(jnp.sum(mask), 1.0)
   reward_hat = jnp.sum(weights * reward_values)
-  cost_hat = jnp.sum(weights[:, None] * cost_values, axis=0)
-  lambda_hat = jnp.sum(weights[:, None] * multipliers, axis=0)
+  cost_hat = jnp.sum(weights * cost_values)
+  lambda_hat = jnp.sum(weights * multipliers)
   primal = jnp.max(jnp.where(mask > 0, lagrangian(reward_values, cost_values, lambda_hat, limit),
                              -jnp.inf))
-  dual = reward_hat - bound * jnp.maximum(0.0, jnp.max(cost_hat - limit))
+  dual = reward_hat - bound * jnp.maximum(0.0, cost_hat - limit)
   return primal - dual, reward_hat, cost_hat

@@ -28,21 +28,12 @@ class CBPLNetworks:
   fqe: hk.Transformed
 
 
-def _broadcasting(critic: hk.Transformed) -> hk.Transformed:
-  """A critic that takes states [B, O] with actions [..., B, A]."""
-
-  def apply(params, obs, action):
-    return critic.apply(params, bcq.broadcast_states(obs, action), action)
-
-  return hk.Transformed(init=critic.init, apply=apply)
-
-
 def make_networks(action_size: int, config: cbpl_config.CBPLConfig) -> CBPLNetworks:
   """CBPL's networks for actions of size `action_size`, sized by `config`."""
   return CBPLNetworks(
       perturbation=bcq.perturbation_network(action_size, config.actor_hidden, config.phi),
-      critic=_broadcasting(core_networks.critic_ensemble(
-          config.num_critics, config.critic_hidden, name='critic')),
+      critic=core_networks.multi_action_critic(config.num_critics, config.critic_hidden,
+                                               name='critic'),
       cvae=cvae_lib.make_cvae(action_size, config.cvae_hidden, config.latent_size),
       fqe=fqe.make_network(config.fqe_hidden))
 

@@ -15,7 +15,7 @@ One policy-phase update, in Algorithm 1's order:
   4. the reward critics: TD towards r + gamma d 1[Q_c'(s', a') <= q] min_i Q_r'_i(s', a');
   5. the actor on the updated critics: -E[1[Q_c(s, pi(s)) <= q] Q_r(s, pi(s))];
   6. alpha (the OOD multiplier, `cpq_acme.lagrange`) grows while the flagged actions' mean
-     Q_c is below the target; optionally the entropy temperature;
+     Q_c is below the target;
   7. Polyak updates of the target critics.
 The policy's forward pass on s (for the samples of step 1) is reused by the actor's
 gradient (step 5) through `jax.vjp`, so the actor network runs once per update.
@@ -40,8 +40,7 @@ from cpq_acme.agents.cpq import networks as cpq_networks
 METRICS = ('cvae_loss', 'cvae_reconstruction', 'cvae_kl', 'cvae_active_dims',
            'reward_critic_loss',
            'cost_critic_loss', 'actor_loss', 'alpha', 'ood_fraction', 'q_cost_ood',
-           'q_cost_policy', 'q_reward_policy', 'safe_fraction', 'ood_kl_threshold',
-           'temperature', 'phase')
+           'q_cost_policy', 'q_reward_policy', 'safe_fraction', 'ood_kl_threshold', 'phase')
 
 
 class TrainingState(NamedTuple):
@@ -56,8 +55,6 @@ class TrainingState(NamedTuple):
   cost_opt: optax.OptState
   cvae_opt: optax.OptState
   alpha: lagrange.LagrangeState      # The OOD penalty's multiplier.
-  log_temperature: jnp.ndarray       # Entropy temperature ('auto' only; else unused).
-  temperature_opt: optax.OptState
   ood_threshold: jnp.ndarray         # d, the OOD threshold on the latent KL.
   cvae_metrics: Dict[str, jnp.ndarray]  # The last CVAE update's loss figures.
   key: types.PRNGKey
@@ -68,14 +65,12 @@ class _Optimizers(NamedTuple):
   policy: optax.GradientTransformation
   critic: optax.GradientTransformation
   cvae: optax.GradientTransformation
-  temperature: optax.GradientTransformation
 
 
 def _optimizers(config: cpq_config.CPQConfig) -> _Optimizers:
   return _Optimizers(policy=optax.adam(config.actor_learning_rate),
                      critic=optax.adam(config.critic_learning_rate),
-                     cvae=optax.adam(config.cvae_learning_rate),
-                     temperature=optax.adam(config.temperature_learning_rate))
+                     cvae=optax.adam(config.cvae_learning_rate))
 
 
 def _zero_metrics() -> Dict[str, jnp.ndarray]:
@@ -89,10 +84,9 @@ def make_cvae_step(networks: cpq_networks.CPQNetworks, config: cpq_config.CPQCon
 
   def update_step(state: TrainingState, batch: types.Transition):
     key, k_loss = jax.random.split(state.key)
-    (loss, aux), grads = jax.value_and_grad(cvae_lib.cvae_loss, has_aux=True)(
-        state.cvae_params, cvae, batch.observation, batch.action, k_loss, config.beta)
-    cvae_params, cvae_opt = learning_utils.apply_gradients(
-        opt, grads, state.cvae_opt, state.cvae_params)
+    cvae_params, cvae_opt, cvae_metrics = cvae_lib.train_step(
+        cvae, state.cvae_params, state.cvae_opt, opt, batch.observation, batch.action, k_loss,
+        config.beta)
     if config.ood_threshold_mode == 'dataset_quantile':
       kl = cvae_lib.latent_kl(*cvae.encode(cvae_params, batch.observation, batch.action))
       ood_threshold = losses.tracked_threshold(
@@ -100,7 +94,6 @@ def make_cvae_step(networks: cpq_networks.CPQNetworks, config: cpq_config.CPQCon
           config.ood_threshold_rate, state.steps == 0)
     else:
       ood_threshold = state.ood_threshold
-    cvae_metrics = {'cvae_loss': loss, **aux}
     metrics = {**_zero_metrics(), **cvae_metrics, 'ood_kl_threshold': ood_threshold,
                'alpha': lagrange.value(state.alpha, config.alpha)}
     return state._replace(cvae_params=cvae_params, cvae_opt=cvae_opt,
@@ -110,22 +103,18 @@ def make_cvae_step(networks: cpq_networks.CPQNetworks, config: cpq_config.CPQCon
   return update_step
 
 
-def make_policy_step(networks: cpq_networks.CPQNetworks, config: cpq_config.CPQConfig,
-                     action_size: int):
+def make_policy_step(networks: cpq_networks.CPQNetworks, config: cpq_config.CPQConfig):
   """The pure policy-phase update (cost critic, reward critics, actor, alpha, targets)."""
   opts = _optimizers(config)
   threshold = config.mask_threshold()
   ood_target = config.ood_cost_target * threshold
   gamma = config.discount
   n = config.num_sampled_actions
-  auto_entropy = config.entropy == 'auto'
-  target_entropy = -float(action_size)
 
   def update_step(state: TrainingState, batch: types.Transition):
     key, k_next, k_ood, k_actor = jax.random.split(state.key, 4)
     obs, next_obs = batch.observation, batch.next_observation
     b = obs.shape[0]
-    temperature = jnp.exp(state.log_temperature) if auto_entropy else jnp.zeros(())
     alpha = lagrange.value(state.alpha, config.alpha)
 
     # 1. One policy forward on [s; s'], kept for the actor's gradient.
@@ -135,7 +124,7 @@ def make_policy_step(networks: cpq_networks.CPQNetworks, config: cpq_config.CPQC
     dist = jax.lax.stop_gradient(dist)
     dist_s = core_networks.GaussianParams(dist.mean[:b], dist.log_std[:b])
     dist_next = core_networks.GaussianParams(dist.mean[b:], dist.log_std[b:])
-    next_action, next_log_prob = core_networks.tanh_gaussian_sample(dist_next, k_next)
+    next_action, _ = core_networks.tanh_gaussian_sample(dist_next, k_next)
     dist_n = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), dist_s)
     ood_actions, _ = core_networks.tanh_gaussian_sample(dist_n, k_ood)        # [n, B, A]
 
@@ -146,8 +135,7 @@ def make_policy_step(networks: cpq_networks.CPQNetworks, config: cpq_config.CPQC
     y_c = losses.cost_target(batch.cost, batch.discount, gamma, next_qc)
     if config.clip_cost_target:  # The cost of a step is in [0, 1] (environments/).
       y_c = critics.clip_to_value_range(y_c, gamma)
-    y_r = losses.reward_target(batch.reward, batch.discount, gamma, next_qr, next_qc, threshold,
-                               -temperature * next_log_prob)
+    y_r = losses.reward_target(batch.reward, batch.discount, gamma, next_qr, next_qc, threshold)
 
     # 2. OOD flags from the encoder's latent KL.
     kl = cvae_lib.latent_kl(*networks.cvae.encode(state.cvae_params, obs, ood_actions))
@@ -166,45 +154,32 @@ def make_policy_step(networks: cpq_networks.CPQNetworks, config: cpq_config.CPQC
                                      ood_target if config.cap_ood_penalty else None)
       return loss, q[:, 1:]
 
-    (cost_loss, q_ood), cost_grads = jax.value_and_grad(cost_loss_fn, has_aux=True)(
-        state.cost_params)
-    cost_params, cost_opt = learning_utils.apply_gradients(
-        opts.critic, cost_grads, state.cost_opt, state.cost_params)
+    cost_params, cost_opt, (cost_loss, q_ood) = learning_utils.gradient_step(
+        cost_loss_fn, state.cost_params, state.cost_opt, opts.critic, has_aux=True)
     q_ood = critics.ensemble_max(jax.lax.stop_gradient(q_ood))                 # [n, B]
 
     # 4. Reward critics.
-    reward_loss, reward_grads = jax.value_and_grad(
-        lambda p: critics.regression_loss(networks.reward_critic.apply(p, obs, batch.action),
-                                          y_r))(state.reward_params)
-    reward_params, reward_opt = learning_utils.apply_gradients(
-        opts.critic, reward_grads, state.reward_opt, state.reward_params)
+    reward_params, reward_opt, reward_loss = critics.regression_step(
+        networks.reward_critic, state.reward_params, state.reward_opt, opts.critic, obs,
+        batch.action, y_r)
 
     # 5. Actor on the updated critics, differentiated through the policy's outputs.
     def actor_fn(dist_s):
-      action, log_prob = core_networks.tanh_gaussian_sample(dist_s, k_actor)
+      action, _ = core_networks.tanh_gaussian_sample(dist_s, k_actor)
       qr = critics.ensemble_min(networks.reward_critic.apply(reward_params, obs, action))
       qc = critics.ensemble_max(networks.cost_critic.apply(cost_params, obs, action))
-      loss = losses.actor_loss(qr, qc, threshold, log_prob, temperature,
-                               config.actor_cost_weight)
-      return loss, (qr, qc, log_prob)
+      return losses.actor_loss(qr, qc, threshold, config.actor_cost_weight), (qr, qc)
 
-    (actor_loss, (qr_pi, qc_pi, log_prob)), dist_grads = jax.value_and_grad(
+    (actor_loss, (qr_pi, qc_pi)), dist_grads = jax.value_and_grad(
         actor_fn, has_aux=True)(dist_s)
     pad = lambda g: jnp.concatenate([g, jnp.zeros_like(g)], axis=0)
     (policy_grads,) = policy_vjp(jax.tree_util.tree_map(pad, dist_grads))
     policy_params, policy_opt = learning_utils.apply_gradients(
         opts.policy, policy_grads, state.policy_opt, state.policy_params)
 
-    # 6. The OOD multiplier and the temperature.
+    # 6. The OOD multiplier.
     alpha_state = lagrange.update(
         state.alpha, losses.alpha_violation(q_ood, flags, ood_target), config.alpha)
-    if auto_entropy:
-      temperature_grad = jax.grad(losses.temperature_loss)(
-          state.log_temperature, log_prob, target_entropy)
-      log_temperature, temperature_opt = learning_utils.apply_gradients(
-          opts.temperature, temperature_grad, state.temperature_opt, state.log_temperature)
-    else:
-      log_temperature, temperature_opt = state.log_temperature, state.temperature_opt
 
     # 7. Targets.
     new_state = state._replace(
@@ -213,7 +188,6 @@ def make_policy_step(networks: cpq_networks.CPQNetworks, config: cpq_config.CPQC
         cost_params=cost_params,
         cost_target=core_networks.soft_update(state.cost_target, cost_params, config.tau),
         policy_opt=policy_opt, reward_opt=reward_opt, cost_opt=cost_opt, alpha=alpha_state,
-        log_temperature=log_temperature, temperature_opt=temperature_opt,
         ood_threshold=jnp.asarray(ood_threshold, jnp.float32), key=key,
         steps=state.steps + 1)
     q_cost_ood, _ = losses.flagged_mean(q_ood, flags)
@@ -225,28 +199,23 @@ def make_policy_step(networks: cpq_networks.CPQNetworks, config: cpq_config.CPQC
         'q_reward_policy': jnp.mean(qr_pi),
         'safe_fraction': jnp.mean(losses.safety_mask(qc_pi, threshold)),
         'ood_kl_threshold': jnp.asarray(ood_threshold, jnp.float32),
-        'temperature': temperature, 'phase': jnp.ones((), jnp.float32),
+        'phase': jnp.ones((), jnp.float32),
     }
     return new_state, metrics
 
   return update_step
 
 
-_copy = learning_utils.copy_tree  # Targets must not alias the donated online params.
+_copy = learning_utils.copy_tree  # Targets start as copies (own buffers) of the online params.
 
 
 def init_state(networks: cpq_networks.CPQNetworks, config: cpq_config.CPQConfig,
                observation_size: int, action_size: int, key) -> TrainingState:
   """Fresh parameters, optimiser states and multipliers."""
   opts = _optimizers(config)
-  k_pi, k_r, k_c, k_vae, key = jax.random.split(key, 5)
-  obs = jnp.zeros((1, observation_size), jnp.float32)
-  act = jnp.zeros((1, action_size), jnp.float32)
-  policy_params = networks.policy.init(k_pi, obs)
-  reward_params = networks.reward_critic.init(k_r, obs, act)
-  cost_params = networks.cost_critic.init(k_c, obs, act)
-  cvae_params = networks.cvae.init(k_vae, obs, act)
-  log_temperature = jnp.log(jnp.asarray(config.init_temperature, jnp.float32))
+  (policy_params, reward_params, cost_params, cvae_params), key = learning_utils.init_params(
+      key, observation_size, action_size, lambda k, obs, _: networks.policy.init(k, obs),
+      networks.reward_critic.init, networks.cost_critic.init, networks.cvae.init)
   ood_threshold = config.ood_threshold if config.ood_threshold_mode == 'fixed' else 0.0
   return TrainingState(
       policy_params=policy_params, reward_params=reward_params,
@@ -254,8 +223,7 @@ def init_state(networks: cpq_networks.CPQNetworks, config: cpq_config.CPQConfig,
       cost_target=_copy(cost_params), cvae_params=cvae_params,
       policy_opt=opts.policy.init(policy_params), reward_opt=opts.critic.init(reward_params),
       cost_opt=opts.critic.init(cost_params), cvae_opt=opts.cvae.init(cvae_params),
-      alpha=lagrange.init(config.alpha), log_temperature=log_temperature,
-      temperature_opt=opts.temperature.init(log_temperature),
+      alpha=lagrange.init(config.alpha),
       ood_threshold=jnp.asarray(ood_threshold, jnp.float32),
       cvae_metrics={name: jnp.zeros((), jnp.float32) for name in METRICS[:4]},
       key=key, steps=jnp.zeros((), jnp.int32))
@@ -270,8 +238,7 @@ class CPQLearner(learning_utils.ScannedLearner):
     config.mask_threshold()  # A clear error now if the cost threshold is not set.
     self._config = config
     self._cvae_update = learning_utils.make_scanned_update(make_cvae_step(networks, config))
-    self._policy_update = learning_utils.make_scanned_update(
-        make_policy_step(networks, config, action_size))
+    self._policy_update = learning_utils.make_scanned_update(make_policy_step(networks, config))
     upc = config.updates_per_call
     self._cvae_updates = -(-config.cvae_steps // upc) * upc  # M rounded up to whole calls.
     self._steps = 0  # Host copy of state.steps: picks the phase without a device read.

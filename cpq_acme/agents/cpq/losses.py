@@ -14,8 +14,8 @@ The pieces:
 * `alpha_violation`: what the Lagrange multiplier alpha sees: target - mean OOD Q_c
   (alpha grows while the OOD actions' cost values are below the target).
 * `reward_target`, `cost_target`: the Bellman targets of Eqs. 5 and 4.
-* `actor_loss`: -E[1[Q_c(s, pi(s)) <= q] Q_r(s, pi(s))] (Eq. 7), with optional entropy and
-  unsafe-cost terms.
+* `actor_loss`: -E[1[Q_c(s, pi(s)) <= q] Q_r(s, pi(s))] (Eq. 7), with an optional
+  unsafe-cost term.
 """
 
 import jax
@@ -53,9 +53,9 @@ def cost_target(cost, discount, gamma, next_q_cost) -> jnp.ndarray:
   return critics.td_target(cost, discount, gamma, next_q_cost)
 
 
-def reward_target(reward, discount, gamma, next_q_reward, next_q_cost, threshold,
-                  next_entropy_bonus=0.0) -> jnp.ndarray:
-  """Eq. 5: y_r = r + gamma * discount * 1[Q_c'(s', a') <= q] * (min_i Q_r'_i(s', a') + bonus).
+def reward_target(reward, discount, gamma, next_q_reward, next_q_cost,
+                  threshold) -> jnp.ndarray:
+  """Eq. 5: y_r = r + gamma * discount * 1[Q_c'(s', a') <= q] * min_i Q_r'_i(s', a').
 
   Args:
     reward, discount: [B]; discount is 0 at a terminal s' (then y_r = r).
@@ -63,10 +63,9 @@ def reward_target(reward, discount, gamma, next_q_reward, next_q_cost, threshold
     next_q_reward: [num_reward_critics, B] target reward values at (s', a' ~ pi).
     next_q_cost: [B] target cost value at (s', a') (ensemble max taken).
     threshold: q, the mask threshold.
-    next_entropy_bonus: [B] or 0: -temperature * log pi(a' | s') for soft values.
   """
   mask = safety_mask(next_q_cost, threshold)
-  next_value = mask * (critics.ensemble_min(next_q_reward) + next_entropy_bonus)
+  next_value = mask * critics.ensemble_min(next_q_reward)
   return critics.td_target(reward, discount, gamma, next_value)
 
 
@@ -118,26 +117,19 @@ def alpha_violation(q_cost_ood: jnp.ndarray, flags: jnp.ndarray, target) -> jnp.
   return jnp.where(any_flagged, target - mean, 0.0)
 
 
-def actor_loss(q_reward: jnp.ndarray, q_cost: jnp.ndarray, threshold, log_prob=0.0,
-               temperature=0.0, cost_weight=0.0) -> jnp.ndarray:
-  """Eq. 7: -E[1[Q_c(s, a) <= q] Q_r(s, a)], a ~ pi(s), plus the optional terms.
+def actor_loss(q_reward: jnp.ndarray, q_cost: jnp.ndarray, threshold,
+               cost_weight=0.0) -> jnp.ndarray:
+  """Eq. 7: -E[1[Q_c(s, a) <= q] Q_r(s, a)], a ~ pi(s), plus the optional cost term.
 
   Args:
     q_reward: [B] min over the reward critics at (s, a ~ pi).
     q_cost: [B] max over the cost critics at (s, a ~ pi).
     threshold: q.
-    log_prob: [B] log pi(a | s), used with temperature > 0 (SAC-style entropy).
-    temperature: the entropy temperature (0: the paper's actor).
     cost_weight: lambda of + lambda * 1[Q_c > q] * Q_c, a gradient towards lower cost where
       the action is unsafe (0: the paper's actor, which has no gradient there).
   """
   mask = safety_mask(q_cost, threshold)
-  return jnp.mean(temperature * log_prob - mask * q_reward + cost_weight * (1.0 - mask) * q_cost)
-
-
-def temperature_loss(log_temperature, log_prob, target_entropy) -> jnp.ndarray:
-  """SAC's automatic temperature: the temperature grows while the entropy is below target."""
-  return -jnp.mean(log_temperature * jax.lax.stop_gradient(log_prob + target_entropy))
+  return jnp.mean(-mask * q_reward + cost_weight * (1.0 - mask) * q_cost)
 
 
 def batch_quantile(values: jnp.ndarray, quantile: float) -> jnp.ndarray:

@@ -1,17 +1,16 @@
 """CPQ's networks: a tanh-Gaussian actor, reward and cost critic ensembles, and the CVAE.
 
-The critics are `cpq_acme.networks.critic_ensemble`s whose apply also takes actions with
-extra leading axes: (obs [B, O], action [..., B, A]) -> [num_critics, ..., B], the state
-broadcast to every action. CPQ evaluates its cost critic on n + 1 actions per state (the
-data action and n policy samples) in one pass. (A variant with the members' weights
-stacked and applied as one batched matmul, and the state's share of the first layer
-computed once per state, was no faster on this CPU: launch/benchmark.py.)
+The critics are `cpq_acme.networks.multi_action_critic`s: (obs [B, O], action [..., B, A])
+-> [num_critics, ..., B], the state broadcast to every action. CPQ evaluates its cost
+critic on n + 1 actions per state (the data action and n policy samples) in one pass. (A
+variant with the members' weights stacked and applied as one batched matmul, and the
+state's share of the first layer computed once per state, was no faster on this CPU:
+launch/benchmark.py.)
 """
 
 import dataclasses
 
 import haiku as hk
-import jax.numpy as jnp
 
 from cpq_acme import cvae as cvae_lib
 from cpq_acme import networks as core_networks
@@ -34,23 +33,12 @@ class CPQNetworks:
   cvae: cvae_lib.CVAE
 
 
-def pairs_critic(num_critics: int, hidden=(256, 256), name: str = 'critic') -> hk.Transformed:
-  """A `core_networks.critic_ensemble` applied to (obs [B, O], action [..., B, A])."""
-  ensemble = core_networks.critic_ensemble(num_critics, hidden, name=name)
-
-  def apply(params, obs, action):
-    lead = action.shape[:-1]
-    flat_obs = jnp.broadcast_to(obs, lead + obs.shape[-1:]).reshape(-1, obs.shape[-1])
-    q = ensemble.apply(params, flat_obs, action.reshape(-1, action.shape[-1]))
-    return q.reshape((num_critics,) + lead)
-
-  return hk.Transformed(init=ensemble.init, apply=apply)
-
-
 def make_networks(action_size: int, config: cpq_config.CPQConfig) -> CPQNetworks:
   """CPQ's networks for actions of size `action_size`, sized by `config`."""
   return CPQNetworks(
       policy=core_networks.policy_network(action_size, config.hidden),
-      reward_critic=pairs_critic(config.num_reward_critics, config.hidden, name='reward_critic'),
-      cost_critic=pairs_critic(config.num_cost_critics, config.hidden, name='cost_critic'),
+      reward_critic=core_networks.multi_action_critic(
+          config.num_reward_critics, config.hidden, name='reward_critic'),
+      cost_critic=core_networks.multi_action_critic(
+          config.num_cost_critics, config.hidden, name='cost_critic'),
       cvae=cvae_lib.make_cvae(action_size, config.cvae_hidden, config.latent_size))

@@ -54,23 +54,17 @@ def make_update_step(networks: sac_networks.SACNetworks, config: sac_config.SACC
     next_qr = networks.reward_critic.apply(state.reward_target, batch.next_observation, next_action)
     y_r = critics.td_target(batch.reward, batch.discount, gamma,
                             critics.ensemble_min(next_qr) - alpha * next_log_prob)
-    reward_loss, reward_grads = jax.value_and_grad(
-        lambda p: critics.regression_loss(
-            networks.reward_critic.apply(p, batch.observation, batch.action), y_r))(
-                state.reward_params)
-    reward_params, reward_opt = learning_utils.apply_gradients(
-        critic_opt, reward_grads, state.reward_opt, state.reward_params)
+    reward_params, reward_opt, reward_loss = critics.regression_step(
+        networks.reward_critic, state.reward_params, state.reward_opt, critic_opt,
+        batch.observation, batch.action, y_r)
 
     # Cost critics (constrained only): policy evaluation of the cost, pessimistic max.
     if config.constrained:
       next_qc = networks.cost_critic.apply(state.cost_target, batch.next_observation, next_action)
       y_c = critics.td_target(batch.cost, batch.discount, gamma, critics.ensemble_max(next_qc))
-      cost_loss, cost_grads = jax.value_and_grad(
-          lambda p: critics.regression_loss(
-              networks.cost_critic.apply(p, batch.observation, batch.action), y_c))(
-                  state.cost_params)
-      cost_params, cost_opt = learning_utils.apply_gradients(
-          critic_opt, cost_grads, state.cost_opt, state.cost_params)
+      cost_params, cost_opt, cost_loss = critics.regression_step(
+          networks.cost_critic, state.cost_params, state.cost_opt, critic_opt,
+          batch.observation, batch.action, y_c)
     else:
       cost_loss, cost_params, cost_opt = jnp.zeros(()), state.cost_params, state.cost_opt
     lam = lagrange.value(state.lagrange, config.lagrange) if config.constrained else 0.0
@@ -86,16 +80,14 @@ def make_update_step(networks: sac_networks.SACNetworks, config: sac_config.SACC
       loss = losses.actor_loss(log_prob, qr, qc, alpha, lam)
       return loss, (log_prob, qc)
 
-    (actor_loss, (log_prob, qc_pi)), policy_grads = jax.value_and_grad(
-        actor_objective, has_aux=True)(state.policy_params)
-    policy_params, policy_opt_state = learning_utils.apply_gradients(
-        policy_opt, policy_grads, state.policy_opt, state.policy_params)
+    policy_params, policy_opt_state, (actor_loss, (log_prob, qc_pi)) = (
+        learning_utils.gradient_step(actor_objective, state.policy_params, state.policy_opt,
+                                     policy_opt, has_aux=True))
 
     # Temperature.
-    alpha_loss, alpha_grad = jax.value_and_grad(losses.temperature_loss)(
-        state.log_alpha, log_prob, target_entropy)
-    log_alpha, alpha_opt_state = learning_utils.apply_gradients(
-        alpha_opt, alpha_grad, state.alpha_opt, state.log_alpha)
+    log_alpha, alpha_opt_state, alpha_loss = learning_utils.gradient_step(
+        losses.temperature_loss, state.log_alpha, state.alpha_opt, alpha_opt, log_prob,
+        target_entropy)
 
     # Cost multiplier: grows while E[Q_c(s, pi(s))] exceeds the limit.
     if config.constrained:
@@ -127,19 +119,16 @@ def make_update_step(networks: sac_networks.SACNetworks, config: sac_config.SACC
   return update_step, optimizers
 
 
-_copy = learning_utils.copy_tree  # Targets must not alias the donated online params.
+_copy = learning_utils.copy_tree  # Targets start as copies (own buffers) of the online params.
 
 
 def init_state(networks: sac_networks.SACNetworks, config: sac_config.SACConfig,
                observation_size: int, action_size: int, key) -> TrainingState:
   """Fresh parameters, optimiser states, temperature and multiplier."""
   _, (policy_opt, critic_opt, alpha_opt) = make_update_step(networks, config, action_size)
-  k_pi, k_r, k_c, key = jax.random.split(key, 4)
-  obs = jnp.zeros((1, observation_size), jnp.float32)
-  act = jnp.zeros((1, action_size), jnp.float32)
-  policy_params = networks.policy.init(k_pi, obs)
-  reward_params = networks.reward_critic.init(k_r, obs, act)
-  cost_params = networks.cost_critic.init(k_c, obs, act)
+  (policy_params, reward_params, cost_params), key = learning_utils.init_params(
+      key, observation_size, action_size, lambda k, obs, _: networks.policy.init(k, obs),
+      networks.reward_critic.init, networks.cost_critic.init)
   log_alpha = jnp.log(jnp.asarray(config.init_alpha, jnp.float32))
   return TrainingState(
       policy_params=policy_params, reward_params=reward_params,
