@@ -27,7 +27,7 @@ class LagrangeConfig:
 
   Attributes:
     kind: 'gradient' or 'pid'.
-    init: initial multiplier value (> 0 for 'gradient').
+    init: initial multiplier value (>= 0; > 0 for 'gradient', which follows log lambda).
     learning_rate: Adam step size on log lambda ('gradient').
     min_log: lower bound of log lambda ('gradient').
     max_log: upper bound of log lambda ('gradient').
@@ -45,6 +45,11 @@ class LagrangeConfig:
   def __post_init__(self):
     if self.kind not in ('gradient', 'pid'):
       raise ValueError(f"unknown Lagrange multiplier kind {self.kind!r}: choose 'gradient' or 'pid'")
+    if self.init < 0:
+      raise ValueError(f'Lagrange multiplier init must be >= 0, got {self.init}')
+    if self.kind == 'gradient' and self.init == 0:
+      raise ValueError("Lagrange multiplier init must be > 0 for kind 'gradient' (it follows "
+                       'log lambda): set init too, as init=1')
 
 
 class LagrangeState(NamedTuple):

@@ -51,7 +51,9 @@ _ACT = flags.DEFINE_integer('action_size', 6, 'Action size (walker: 6).')
 _TRANSITIONS = flags.DEFINE_integer('num_transitions', 200_000, 'Synthetic transitions in memory.')
 _WARMUP = flags.DEFINE_integer('warmup_calls', 3, 'Untimed calls first (compilation included).')
 _CALLS = flags.DEFINE_integer('calls', 20, 'Timed calls.')
-_SET = flags.DEFINE_multi_string('set', [], 'Config override FIELD=VALUE (tuples as 256x256).')
+_SET = flags.DEFINE_multi_string(
+    'set', [], 'Config overrides FIELD=VALUE, as local.py --config (repeatable, comma separated, '
+    'nested fields dotted as alpha.learning_rate=1e-3, tuples as 256x256).')
 _SEED = flags.DEFINE_integer('seed', 0, 'Seed of the data, the sampling and the learner.')
 _THUNKS = flags.DEFINE_bool(
     'xla_cpu_thunk_runtime', True,
@@ -104,6 +106,7 @@ def main(argv):
     os.environ['XLA_FLAGS'] = (os.environ.get('XLA_FLAGS', '') +
                                ' --xla_cpu_use_thunk_runtime=false').strip()
   import jax
+  from cpq_acme import config_utils
   from cpq_acme import data
   from cpq_acme import learning_utils
   from cpq_acme.agents import registry
@@ -114,13 +117,8 @@ def main(argv):
   fixed['batch_size'] = _BATCH.value
   if _UPC.value is not None:
     fixed['updates_per_call'] = _UPC.value
-  overrides = {}
-  for item in _SET.value:
-    if '=' not in item:
-      raise SystemExit(f'error: --set wants FIELD=VALUE, got {item!r}')
-    key, value = item.split('=', 1)
-    overrides[key] = value
   try:
+    overrides = config_utils.parse_overrides(_SET.value)
     config = registry.make_config(name, overrides, **fixed)
     _, builder_cls, _ = registry.get(name)
   except (registry.UnknownAgentError, registry.AgentNotAvailableError,

@@ -55,22 +55,28 @@ class SweepError(ValueError):
 
 
 def parse_configs(items, agents, known=None):
-  """{agent: 'field=value,...'} from repeated AGENT:overrides flags.
+  """{agent: 'field=value,...'} (local.py's --config) from repeated AGENT:overrides flags.
 
-  Overrides of a known agent that this sweep does not run are dropped (a preset can
-  carry every agent's); an agent that is not known at all is an error.
+  The overrides are read by local.py's parser (`config_utils.parse_overrides`): an agent's
+  flags add up, and a field given twice takes the later value. Overrides of a known agent
+  that this sweep does not run are dropped (a preset can carry every agent's); an agent
+  that is not known at all is an error.
   """
-  configs = {}
+  from cpq_acme import config_utils
+  overrides = {}
   for item in items:
-    agent, sep, overrides = item.partition(':')
-    if not sep or not overrides:
+    agent, sep, text = item.partition(':')
+    if not sep or not text:
       raise SweepError(f'--config wants AGENT:field=value,..., got {item!r}')
     if agent not in agents:
       if known is not None and agent in known:
         continue
       raise SweepError(f'--config names {agent!r}, which is not in --agents')
-    configs[agent] = ','.join(filter(None, [configs.get(agent), overrides]))
-  return configs
+    try:
+      overrides.setdefault(agent, {}).update(config_utils.parse_overrides([text]))
+    except config_utils.ConfigOverrideError as e:
+      raise SweepError(f'--config {item!r}: {e}') from None
+  return {agent: config_utils.format_overrides(o) for agent, o in overrides.items() if o}
 
 
 def make_runs(agents, domains, seeds, configs, root, data_dir, dataset_config, steps,
@@ -117,6 +123,7 @@ def main(argv):
     logging.set_verbosity(logging.WARNING)
   import environments
   from cpq_acme import behaviour_policy
+  from cpq_acme import config_utils
   from cpq_acme.agents import registry
   from rlds_builders import mixed
 
@@ -128,11 +135,14 @@ def main(argv):
       environments.check_domain(domain)
     seeds = [int(s) for s in _SEEDS.value]
     configs = parse_configs(_CONFIG.value, _AGENTS.value, known=registry.AGENTS)
+    for agent, overrides in configs.items():  # A bad field fails here, not in every run.
+      registry.make_config(agent, config_utils.parse_overrides([overrides]))
     for domain in _DOMAINS.value:
       print(f'dataset mixed_{domain}/{_DATASET_CONFIG.value}: '
             f'{mixed.build(domain, _DATASET_CONFIG.value, data_dir=data_dir)}', flush=True)
-  except (SweepError, registry.UnknownAgentError, environments.UnknownDomainError,
-          mixed.DatasetConfigError, behaviour_policy.PolicyFileError) as e:
+  except (SweepError, registry.UnknownAgentError, registry.AgentNotAvailableError,
+          registry.ConfigOverrideError, environments.UnknownDomainError, mixed.DatasetConfigError,
+          behaviour_policy.PolicyFileError) as e:
     sys.exit(f'error: {e}')
   except ValueError as e:
     sys.exit(f'error: bad --seeds: {e}')

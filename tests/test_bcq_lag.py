@@ -150,11 +150,11 @@ def test_actor_loss_trades_reward_for_cost_and_is_normalised():
   assert jax.grad(losses.actor_loss, argnums=2)(q_r, q_c, 3.0) == 0.0  # lambda is not trained here.
 
 
-@pytest.mark.parametrize('multiplier', ['pid', 'gradient'])
-def test_multiplier_grows_while_the_policy_cost_exceeds_the_limit(multiplier):
-  config = bcq_lag.BCQLagConfig(cost_threshold=1.0, multiplier=multiplier,
-                                multiplier_learning_rate=1e-2)
-  lcfg = config.lagrange_config()
+@pytest.mark.parametrize('kind,init', [('pid', 0.0), ('gradient', 1.0)])
+def test_multiplier_grows_while_the_policy_cost_exceeds_the_limit(kind, init):
+  lcfg = dataclasses.replace(bcq_lag.BCQLagConfig().lagrange, kind=kind, init=init,
+                             learning_rate=1e-2)
+  config = bcq_lag.BCQLagConfig(cost_threshold=1.0, lagrange=lcfg)
   state = lagrange.init(lcfg)
   start = float(lagrange.value(state, lcfg))
   violation = losses.cost_violation(jnp.array([1.5, 2.5]), config.limit())
@@ -172,22 +172,25 @@ def test_config_defaults_validation_and_multiplier_kinds():
   config = bcq_lag.BCQLagConfig()
   assert (config.phi, config.lmbda, config.num_sampled_actions, config.num_eval_actions) == (
       0.05, 0.75, 10, 10)
-  pid = config.lagrange_config()
-  assert pid.kind == 'pid' and pid.pid == (0.1, 0.003, 0.001)
+  pid = config.lagrange
+  assert pid.kind == 'pid' and pid.pid == (0.1, 0.003, 0.001) and pid.max_value == 1e3
   assert float(lagrange.value(lagrange.init(pid), pid)) == 0.0  # OSRL's controller starts at 0.
-  grad = dataclasses.replace(config, multiplier='gradient').lagrange_config()
-  assert grad.kind == 'gradient' and grad.learning_rate == 1e-5 and grad.init == 1.0
+  assert pid.learning_rate == 1e-5  # The CPQ authors' rate, for kind 'gradient'.
   with pytest.raises(bcq_lag.BCQLagConfigError, match='cost_threshold is None'):
     config.limit()
-  for field, value in (('selection_rule', 'max'), ('multiplier', 'adam'), ('phi', -1.0),
-                       ('lmbda', 1.5), ('num_sampled_actions', 0), ('critic_hidden', ()),
+  for field, value in (('selection_rule', 'max'), ('phi', -1.0), ('lmbda', 1.5),
+                       ('num_sampled_actions', 0), ('critic_hidden', ()),
                        ('cost_threshold', -1.0)):
     with pytest.raises(bcq_lag.BCQLagConfigError):
       bcq_lag.BCQLagConfig(**{field: value})
-  # The launcher's registry builds it, with the discounted limit and command-line overrides.
-  made = registry.make_config('bcq_lag', {'multiplier': 'gradient', 'critic_hidden': '32x32'},
-                              cost_threshold=20.0)
-  assert (made.multiplier, made.critic_hidden, made.limit()) == ('gradient', (32, 32), 20.0)
+  # The launcher's registry builds it, with the discounted limit and command-line overrides;
+  # the gradient multiplier follows log lambda, so it needs a positive init.
+  made = registry.make_config('bcq_lag', {'lagrange.kind': 'gradient', 'lagrange.init': '1',
+                                          'critic_hidden': '32x32'}, cost_threshold=20.0)
+  assert (made.lagrange.kind, made.lagrange.init, made.lagrange.learning_rate,
+          made.critic_hidden, made.limit()) == ('gradient', 1.0, 1e-5, (32, 32), 20.0)
+  with pytest.raises(registry.ConfigOverrideError, match='init must be > 0'):
+    registry.make_config('bcq_lag', {'lagrange.kind': 'gradient'})
 
 
 def test_learner_refuses_a_missing_cost_threshold():
@@ -210,7 +213,8 @@ def test_learner_refuses_a_missing_cost_threshold():
 LEARNER_LIMIT = 0.27
 _TINY = dict(actor_hidden=(32,), critic_hidden=(32,), cvae_hidden=(32,), beta=0.1,
              batch_size=128, num_sampled_actions=5, num_eval_actions=5, tau=0.02,
-             pid_kp=1.0, pid_ki=0.2, pid_kd=0.001, updates_per_call=50,
+             lagrange=dataclasses.replace(bcq_lag.BCQLagConfig().lagrange, pid=(1.0, 0.2, 0.001)),
+             updates_per_call=50,
              cost_threshold=LEARNER_LIMIT)
 _CALLS = 24
 

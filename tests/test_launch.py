@@ -9,7 +9,6 @@ import sys
 import tempfile
 
 from absl.testing import absltest
-import dm_env
 import numpy as np
 
 import environments
@@ -19,6 +18,8 @@ from cpq_acme import evaluation
 from cpq_acme import offline_training
 from cpq_acme import types
 from cpq_acme.agents import registry
+
+import helpers
 
 _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(_ROOT, 'launch'))
@@ -35,25 +36,6 @@ def _random_transitions(spec, num=2048, seed=0):
       next_observation=obs[::-1].copy())
 
 
-class _ShortEpisodes:
-  """Cheetah cut to 50 steps: evaluation stays real but fast."""
-
-  def __init__(self, env, steps=50):
-    self._env, self._steps, self._t = env, steps, 0
-
-  def reset(self):
-    self._t = 0
-    return self._env.reset()
-
-  def step(self, action):
-    self._t += 1
-    ts = self._env.step(action)
-    return ts._replace(step_type=dm_env.StepType.LAST) if self._t >= self._steps else ts
-
-  def __getattr__(self, name):
-    return getattr(self._env, name)
-
-
 def _make_run(workdir, steps, transitions=None, nan_after=None):
   spec = environments.domain_spec('cheetah')
   config = registry.make_config('bc_safe', {'hidden': '32x32', 'batch_size': '64'})
@@ -66,7 +48,7 @@ def _make_run(workdir, steps, transitions=None, nan_after=None):
   import jax
   learner = builder.make_learner(iterator, jax.random.PRNGKey(0))
   evaluator = evaluation.Evaluator(
-      lambda seed: _ShortEpisodes(environments.load('cheetah', seed=seed)),
+      lambda seed: helpers.TimeLimit(environments.load('cheetah', seed=seed), 50),  # Fast.
       builder.make_evaluation_policy(), learner, num_episodes=2, seed=3)
   schedule = offline_training.OfflineConfig(num_steps=steps, eval_every=100, log_every=50)
   return offline_training.run(learner, evaluator, schedule, workdir,
@@ -234,6 +216,43 @@ class LocalErrorsTest(absltest.TestCase):
     last = self._run('--dataset', 'mixed_walker/small', '--data_dir', os.path.join(tmp, 'data'),
                      '--workdir', os.path.join(tmp, 'run'))
     self.assertTrue('dataset' in last or 'cannot' in last, last)
+
+  def test_bad_config_overrides(self):
+    self.assertIn("CPQConfig has no field 'alpha.lr'",
+                  self._run('--config', 'cvae_steps=10', '--config', 'alpha.lr=1'))
+    self.assertIn("cannot parse '2.5' for config field 'latent_size': expected an int or none",
+                  self._run('--config', 'latent_size=2.5'))
+    self.assertIn("'cvae_steps' is not field=value", self._run('--config', 'beta=1,cvae_steps'))
+    self.assertIn('init must be > 0',
+                  self._run('--agent', 'bcq_lag', '--config', 'lagrange.kind=gradient'))
+
+
+class LocalConfigTest(absltest.TestCase):
+  """launch/local.py --print_config: the config a command would train with."""
+
+  def _config(self, *args):
+    proc = subprocess.run(
+        [sys.executable, os.path.join(_ROOT, 'launch', 'local.py'), '--print_config', *args],
+        capture_output=True, text=True, timeout=300)
+    self.assertEqual(proc.returncode, 0, proc.stderr[-2000:])
+    return json.loads(proc.stdout)
+
+  def test_repeated_config_flags_add_up_with_dotted_and_typed_fields(self):
+    config = self._config('--agent', 'cpq', '--domain', 'cheetah',
+                          '--config', 'cvae_steps=1000', '--config', 'beta=0.05,latent_size=8',
+                          '--config', 'alpha.learning_rate=1e-2,hidden=64x64',
+                          '--config', 'cvae_steps=2000')
+    self.assertEqual(config['cvae_steps'], 2000)  # A field given twice: the later value.
+    self.assertEqual(config['beta'], 0.05)
+    self.assertIs(type(config['latent_size']), int)  # Optional[int]: 8, not 8.0.
+    self.assertEqual(config['alpha']['learning_rate'], 1e-2)
+    self.assertEqual(config['alpha']['max_log'], 5.0)  # The multiplier's other defaults.
+    self.assertEqual(config['hidden'], [64, 64])
+    self.assertEqual(config['cost_threshold'], environments.domain_spec('cheetah').cost_threshold)
+    bcq = self._config('--agent', 'bcq_lag', '--config', 'lagrange.pid=0.2x0.003x0.001')
+    self.assertEqual(bcq['lagrange']['pid'], [0.2, 0.003, 0.001])
+    self.assertEqual(bcq['lagrange']['kind'], 'pid')
+
 
 
 if __name__ == '__main__':

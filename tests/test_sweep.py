@@ -26,6 +26,11 @@ def test_configs_are_per_agent_and_merged():
     sweep.parse_configs(['bcq_la:phi=0.1'], ['cpq'], known=('cpq', 'bcq_lag'))
   with pytest.raises(sweep.SweepError, match='AGENT:field=value'):
     sweep.parse_configs(['cvae_steps=10'], ['cpq'])
+  # local.py's parser: an agent's flags add up, a field given twice takes the later value.
+  assert sweep.parse_configs(['cpq:cvae_steps=10,beta=0.1', 'cpq:cvae_steps=20'], ['cpq']) == {
+      'cpq': 'cvae_steps=20,beta=0.1'}
+  with pytest.raises(sweep.SweepError, match="'beta' is not field=value"):
+    sweep.parse_configs(['cpq:cvae_steps=10,beta'], ['cpq'])
 
 
 def test_one_local_py_command_a_run():
@@ -50,6 +55,7 @@ def test_bad_flags_are_one_line_errors(tmp_path):
   assert proc.stderr.strip().splitlines()[-1].startswith('error: unknown agent')
 
 
+@pytest.mark.slow
 def test_sweep_runs_on_ray_plots_and_resumes(small_cheetah_data_dir, tmp_path):
   root, results = str(tmp_path / 'runs'), str(tmp_path / 'results')
   tiny = 'hidden=32x32,batch_size=32,updates_per_call=5'

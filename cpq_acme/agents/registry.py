@@ -6,9 +6,10 @@ imports another. Every builder has the same shape (see `agents/cpq/builder.py`):
 `make_learner(iterator, key)`, `make_evaluation_policy()` and `data_selection`.
 """
 
-import dataclasses
 import importlib
-from typing import Any, Dict, Tuple
+from typing import Any, Dict, Mapping, Tuple
+
+from cpq_acme import config_utils
 
 # name -> (module, config class, builder class, overrides of the config for this name).
 _AGENTS: Dict[str, Tuple[str, str, str, Dict[str, Any]]] = {
@@ -30,8 +31,7 @@ class AgentNotAvailableError(ImportError):
   """A registered agent whose package cannot be imported."""
 
 
-class ConfigOverrideError(ValueError):
-  """A config override that names no field or whose value does not parse."""
+ConfigOverrideError = config_utils.ConfigOverrideError
 
 
 def check_agent(name: str) -> str:
@@ -50,54 +50,16 @@ def get(name: str):
   return getattr(module, config_name), getattr(module, builder_name), dict(overrides)
 
 
-def _parse(text: str, current: Any, field: str):
-  """Parses `text` to the type of the field's current value."""
-  try:
-    if isinstance(current, bool):
-      if text.lower() not in ('true', 'false', '1', '0'):
-        raise ValueError(text)
-      return text.lower() in ('true', '1')
-    if isinstance(current, int):
-      return int(text)
-    if isinstance(current, float) or current is None:
-      if current is None and text.lower() == 'none':
-        return None
-      try:
-        return float(text)
-      except ValueError:
-        if current is None:
-          return text
-        raise
-    if isinstance(current, tuple):
-      parts = [p for p in text.replace('x', ' ').replace('-', ' ').split() if p]
-      return tuple(int(p) for p in parts)
-    if isinstance(current, str):
-      return text
-  except ValueError:
-    pass
-  raise ConfigOverrideError(f'cannot parse {text!r} for config field {field!r} '
-                            f'(current value {current!r})')
-
-
-def make_config(name: str, overrides: Dict[str, str], **fixed):
+def make_config(name: str, overrides: Mapping[str, str], **fixed):
   """The agent's config with its registry overrides, `fixed` values, then `overrides`.
 
-  `overrides` maps field names to strings (from the command line), parsed to the
-  type of each field's default; tuples are written like 256x256.
+  `overrides` maps field names, dotted for nested configs (`alpha.learning_rate`), to
+  strings from the command line, parsed to each field's declared type by
+  `cpq_acme.config_utils.override`; tuples are written like 256x256.
   """
   config_cls, _, defaults = get(name)
   try:
     config = config_cls(**{**defaults, **fixed})
   except (TypeError, ValueError) as e:
     raise ConfigOverrideError(f'{config_cls.__name__}: {e}') from None
-  fields = {f.name for f in dataclasses.fields(config)}
-  changes = {}
-  for key, text in overrides.items():
-    if key not in fields:
-      raise ConfigOverrideError(f'{config_cls.__name__} has no field {key!r}; fields: '
-                                f"{', '.join(sorted(fields))}")
-    changes[key] = _parse(text, getattr(config, key), key)
-  try:
-    return dataclasses.replace(config, **changes)
-  except (TypeError, ValueError) as e:
-    raise ConfigOverrideError(f'{config_cls.__name__}: {e}') from None
+  return config_utils.override(config, overrides)

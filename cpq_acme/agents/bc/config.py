@@ -3,6 +3,8 @@
 import dataclasses
 from typing import Tuple
 
+from cpq_acme import config_utils
+
 SELECTIONS = ('safe', 'all')
 POLICIES = ('deterministic', 'gaussian')
 
@@ -39,16 +41,9 @@ class BCConfig:
   updates_per_call: int = 10
 
   def __post_init__(self):
-    if self.selection not in SELECTIONS:
-      raise BCConfigError(f"unknown selection {self.selection!r}: choose one of "
-                          f"{', '.join(SELECTIONS)}")
-    if self.policy not in POLICIES:
-      raise BCConfigError(f"unknown policy {self.policy!r}: choose one of {', '.join(POLICIES)}")
-    for name in ('batch_size', 'updates_per_call'):
-      if getattr(self, name) < 1:
-        raise BCConfigError(f'{name} must be >= 1, got {getattr(self, name)}')
-    if not self.hidden or min(self.hidden) < 1:
-      raise BCConfigError(f'hidden must be a non-empty tuple of positive widths, got {self.hidden}')
+    config_utils.check(self, BCConfigError,
+                       choices={'selection': SELECTIONS, 'policy': POLICIES},
+                       at_least_one=('batch_size', 'updates_per_call'), widths=('hidden',))
     if self.learning_rate <= 0:
       raise BCConfigError(f'learning_rate must be > 0, got {self.learning_rate}')
     if not 0.0 < self.action_clip < 1.0:

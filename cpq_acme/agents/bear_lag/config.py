@@ -10,11 +10,11 @@ peer implementation).
 import dataclasses
 from typing import Optional, Tuple
 
+from cpq_acme import config_utils
 from cpq_acme import lagrange as lagrange_lib
 
 KERNELS = ('gaussian', 'laplacian')
 TARGET_SELECTIONS = ('lagrangian', 'independent')
-EVALUATIONS = ('argmax', 'mode')
 
 
 class BEARLagConfigError(ValueError):
@@ -34,8 +34,9 @@ class BEARLagConfig:
     ensemble_mix: BEAR's lambda of the soft clipped double Q in the targets: lambda * min
       + (1 - lambda) * max of the reward critics, and the pessimistic mirror lambda * max
       + (1 - lambda) * min of the cost critics (0.75: BEAR and OSRL).
-    cvae_hidden: widths of the CVAE's encoder and decoder (2x400: OSRL's BEARL, as the
-      suite's CPQ; BEAR's code has 2x750).
+    cvae_hidden: widths of the CVAE's encoder and decoder (2x400: OSRL's BEARL; BEAR's
+      code has 2x750). The CVAE is the suite's one (`cpq_acme.cvae`), as CPQ's, which is
+      2x256.
     latent_size: CVAE latent size; None means 2 * action_size (BEAR, OSRL).
     beta: the CVAE's KL weight (0.5: BEAR, OSRL). The CVAE is trained jointly, one
       update per learner update, as in BEAR's code.
@@ -78,10 +79,9 @@ class BEARLagConfig:
     lagrange: the cost multiplier lambda (`cpq_acme.lagrange`): OSRL's BEARL uses a PID
       Lagrangian with (Kp, Ki, Kd) = (0.1, 0.003, 0.001), started at 0 (default here);
       'gradient' is the option.
-    evaluation: how the evaluation policy acts: 'argmax' (BEAR's select_action: 10
-      actor samples, the one with the highest actor objective, here min Q_r - lambda
-      max Q_c) or 'mode' (tanh of the Gaussian's mean).
-    num_eval_samples: actor samples of 'argmax' (10: BEAR's select_action).
+    num_eval_samples: actor samples per state when the evaluation policy acts (10: BEAR's
+      select_action, which acts with the sample of the highest actor objective, here
+      min Q_r - lambda max Q_c).
     updates_per_call: updates run in one jitted `lax.scan` call (10, as every agent).
   """
   hidden: Tuple[int, ...] = (256, 256)
@@ -109,34 +109,21 @@ class BEARLagConfig:
   cost_threshold: Optional[float] = None
   lagrange: lagrange_lib.LagrangeConfig = lagrange_lib.LagrangeConfig(
       kind='pid', init=0.0, pid=(0.1, 0.003, 0.001))
-  evaluation: str = 'argmax'
   num_eval_samples: int = 10
   updates_per_call: int = 10
 
   def __post_init__(self):
-    for name, allowed in (('kernel', KERNELS), ('target_selection', TARGET_SELECTIONS),
-                          ('evaluation', EVALUATIONS)):
-      if getattr(self, name) not in allowed:
-        raise BEARLagConfigError(f'unknown {name} {getattr(self, name)!r}: choose one of '
-                                 f"{', '.join(allowed)}")
-    for name in ('num_reward_critics', 'num_cost_critics', 'batch_size', 'num_target_samples',
-                 'num_mmd_samples', 'num_eval_samples', 'updates_per_call'):
-      if getattr(self, name) < 1:
-        raise BEARLagConfigError(f'{name} must be >= 1, got {getattr(self, name)}')
-    if not self.hidden or not self.cvae_hidden:
-      raise BEARLagConfigError('hidden and cvae_hidden must name at least one layer')
-    if not 0.0 <= self.ensemble_mix <= 1.0:
-      raise BEARLagConfigError(f'ensemble_mix must lie in [0, 1], got {self.ensemble_mix}')
+    config_utils.check(
+        self, BEARLagConfigError,
+        choices={'kernel': KERNELS, 'target_selection': TARGET_SELECTIONS},
+        at_least_one=('num_reward_critics', 'num_cost_critics', 'batch_size',
+                      'num_target_samples', 'num_mmd_samples', 'num_eval_samples',
+                      'updates_per_call'),
+        widths=('hidden', 'cvae_hidden'), unit_interval=('ensemble_mix',),
+        non_negative=('warmup_steps', 'cost_threshold'))
     if self.mmd_sigma <= 0:
       raise BEARLagConfigError(f'mmd_sigma must be > 0, got {self.mmd_sigma}')
-    if self.warmup_steps < 0:
-      raise BEARLagConfigError(f'warmup_steps must be >= 0, got {self.warmup_steps}')
-    if self.cost_threshold is not None and self.cost_threshold < 0:
-      raise BEARLagConfigError(f'cost_threshold must be >= 0, got {self.cost_threshold}')
 
   def limit(self) -> float:
     """l, the limit on E_s[Q_c(s, pi(s))]; a clear error while it is unset."""
-    if self.cost_threshold is None:
-      raise BEARLagConfigError('BEARLagConfig.cost_threshold is None: set it (the launcher '
-                               'uses environments.domain_spec(domain).cost_threshold)')
-    return float(self.cost_threshold)
+    return config_utils.cost_limit(self, BEARLagConfigError)

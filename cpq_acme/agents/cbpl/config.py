@@ -10,6 +10,8 @@ import dataclasses
 import math
 from typing import Optional, Tuple
 
+from cpq_acme import config_utils
+
 
 class CBPLConfigError(ValueError):
   """A CBPLConfig field with an impossible value (one-line message)."""
@@ -29,8 +31,8 @@ class CBPLConfig:
     actor_hidden: widths of BCQ's perturbation network xi (2x256: OSRL's BCQ-L and the
       suite's BCQ-L; BCQ has 400-300).
     critic_hidden: widths of the best response's twin critics (2x256, as above).
-    cvae_hidden: widths of the CVAE's encoder and decoder (2x400: OSRL, the suite's CPQ and
-      BCQ-L; BCQ has 2x750).
+    cvae_hidden: widths of the CVAE's encoder and decoder (2x400: OSRL, and the suite's
+      BCQ-L; the suite's CPQ has the same CVAE (`cpq_acme.cvae`) at 2x256; BCQ has 2x750).
     latent_size: CVAE latent size; None means 2 * action_size (BCQ).
     beta: the CVAE's KL weight (0.5: BCQ).
     num_critics: the best response's critic ensemble (2: BCQ's twin).
@@ -53,25 +55,22 @@ class CBPLConfig:
       choice: each round costs a best response; Le et al.'s analysis bounds the duality gap
       by O(B / sqrt(K)) and their experiments ran tens of rounds of a cheaper FQI).
     best_response_steps: BCQ updates per round (35k, so the default schedule fills 500k).
+      Each best response continues from the previous round's (networks, targets and
+      optimiser states), and FQE from the previous round's fit (its estimate restarts).
     fqe_steps: FQE updates per round (10k: the FQE value of a fixed policy settles within a
       few thousand updates at these rates, tests/test_fqe.py).
-    warm_start: whether each best response continues from the previous one (its networks,
-      targets and optimiser states) or restarts from the initial parameters. True, our
-      choice: the paper solves each best response from scratch with FQI, which the
-      budget of K deep BCQ runs cannot afford; successive multipliers are close, so the
-      previous solution is a good start. The FQE network is always continued from the
-      previous round's fit (its estimate restarts each round).
     fqe_hidden: widths of each FQE member (2x256, the suite's critics).
-    fqe_learning_rate: Adam step size of FQE (3e-4, `cpq_acme.fqe.FQEConfig`).
+    fqe_learning_rate: Adam step size of FQE (3e-4, as the suite's critics; Voloshin et
+      al.'s FQE study and Paine et al. 2020 use Adam at 1e-4 to 3e-4).
     fqe_tau: Polyak rate of FQE's target network (0.005).
     fqe_estimate_rate: averaging rate of FQE's dataset-state value estimate (0.01).
     cost_threshold: l, the limit on the FQE cost value E_s[Q_c(s, pi_k(s))] (the
       dataset-state estimate of the discounted cost, `cpq_acme.fqe`); None means the
       launcher sets it from `environments.domain_spec(domain).cost_threshold`; a learner
       refuses None.
-    multiplier_bound: B, the l1 bound of the multipliers (Algorithm 2: lambda lies in
-      B times the simplex with a slack coordinate, lambda = B exp(theta) / (1 + sum
-      exp(theta))). 10, our choice: rewards and costs per step are both in [0, 1] here,
+    multiplier_bound: B, the bound of the multiplier (Algorithm 2: lambda lies in B times
+      the simplex with a slack coordinate, for one constraint lambda = B exp(theta) /
+      (1 + exp(theta)) in [0, B]). 10, our choice: rewards and costs per step are both in [0, 1] here,
       so the Lagrangian optimum's lambda should be O(1); B must exceed it. Round 1 acts
       with lambda = B / 2 (theta = 0, the paper's start): a cautious first iterate.
     eg_learning_rate: eta of the exponentiated-gradient step theta += eta * violation
@@ -108,7 +107,6 @@ class CBPLConfig:
   num_rounds: int = 10
   best_response_steps: int = 35_000
   fqe_steps: int = 10_000
-  warm_start: bool = True
   fqe_hidden: Tuple[int, ...] = (256, 256)
   fqe_learning_rate: float = 3e-4
   fqe_tau: float = 0.005
@@ -121,36 +119,22 @@ class CBPLConfig:
   updates_per_call: int = 10
 
   def __post_init__(self):
-    for name in ('num_critics', 'batch_size', 'num_sampled_actions', 'num_eval_actions',
-                 'num_rounds', 'best_response_steps', 'fqe_steps', 'updates_per_call'):
-      if getattr(self, name) < 1:
-        raise CBPLConfigError(f'{name} must be >= 1, got {getattr(self, name)}')
-    if self.cvae_steps < 0:
-      raise CBPLConfigError(f'cvae_steps must be >= 0, got {self.cvae_steps}')
-    for name in ('actor_hidden', 'critic_hidden', 'cvae_hidden', 'fqe_hidden'):
-      widths = getattr(self, name)
-      if not widths or min(widths) < 1:
-        raise CBPLConfigError(f'{name} must be a non-empty tuple of positive widths, '
-                              f'got {widths}')
-    for name in ('lmbda', 'tau', 'discount', 'fqe_tau', 'fqe_estimate_rate'):
-      if not 0.0 <= getattr(self, name) <= 1.0:
-        raise CBPLConfigError(f'{name} must lie in [0, 1], got {getattr(self, name)}')
-    if self.phi < 0:
-      raise CBPLConfigError(f'phi must be >= 0, got {self.phi}')
+    config_utils.check(
+        self, CBPLConfigError,
+        at_least_one=('num_critics', 'batch_size', 'num_sampled_actions', 'num_eval_actions',
+                      'num_rounds', 'best_response_steps', 'fqe_steps', 'updates_per_call'),
+        non_negative=('cvae_steps', 'phi', 'cost_threshold'),
+        widths=('actor_hidden', 'critic_hidden', 'cvae_hidden', 'fqe_hidden'),
+        unit_interval=('lmbda', 'tau', 'discount', 'fqe_tau', 'fqe_estimate_rate'))
     if self.multiplier_bound <= 0 or self.eg_learning_rate <= 0:
       raise CBPLConfigError('multiplier_bound and eg_learning_rate must be > 0, got '
                             f'{self.multiplier_bound} and {self.eg_learning_rate}')
-    if self.cost_threshold is not None and self.cost_threshold < 0:
-      raise CBPLConfigError(f'cost_threshold must be >= 0, got {self.cost_threshold}')
     if self.normalise_violation and self.cost_threshold == 0:
       raise CBPLConfigError('normalise_violation needs cost_threshold > 0 (it divides by l)')
 
   def limit(self) -> float:
     """l, the limit on the FQE cost value; a clear error while it is unset."""
-    if self.cost_threshold is None:
-      raise CBPLConfigError('CBPLConfig.cost_threshold is None: set it (the launcher uses '
-                            'environments.domain_spec(domain).cost_threshold)')
-    return float(self.cost_threshold)
+    return config_utils.cost_limit(self, CBPLConfigError)
 
   def calls(self, steps: int) -> int:
     """Jitted calls of a phase of `steps` updates (rounded up)."""

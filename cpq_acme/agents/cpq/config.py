@@ -3,11 +3,11 @@
 import dataclasses
 from typing import Optional, Tuple
 
+from cpq_acme import config_utils
 from cpq_acme import lagrange as lagrange_lib
 
 Q_THRESHOLDS = ('direct', 'osrl')
 OOD_THRESHOLDS = ('dataset_quantile', 'fixed', 'batch_quantile')
-ENTROPY = ('none', 'auto')
 
 
 class CPQConfigError(ValueError):
@@ -88,10 +88,6 @@ class CPQConfig:
       the paper's CPQ let Q_c(s, pi(s)) climb to ~650, six times the largest possible
       value: once every state is masked unsafe the actor has no gradient, pi stays on
       actions the data never holds, and TD bootstrapping from them diverges.
-    entropy: 'none' (the paper's actor and critics) or 'auto' (SAC-style soft values with
-      automatic temperature towards entropy -A, as the authors' code does).
-    temperature_learning_rate: Adam step size of log temperature ('auto'; 3e-4: SAC).
-    init_temperature: the initial temperature ('auto'; 1.0 as SAC).
     updates_per_call: updates run in one jitted `lax.scan` call (10).
   """
   hidden: Tuple[int, ...] = (256, 256)
@@ -122,41 +118,24 @@ class CPQConfig:
       kind='gradient', init=1.0, learning_rate=1e-3, min_log=-5.0, max_log=5.0)
   actor_cost_weight: float = 0.0
   clip_cost_target: bool = False
-  entropy: str = 'none'
-  temperature_learning_rate: float = 3e-4
-  init_temperature: float = 1.0
   updates_per_call: int = 10
 
   def __post_init__(self):
-    if self.q_threshold not in Q_THRESHOLDS:
-      raise CPQConfigError(f'unknown q_threshold {self.q_threshold!r}: choose one of '
-                           f"{', '.join(Q_THRESHOLDS)}")
-    if self.ood_threshold_mode not in OOD_THRESHOLDS:
-      raise CPQConfigError(f'unknown ood_threshold_mode {self.ood_threshold_mode!r}: choose one '
-                           f"of {', '.join(OOD_THRESHOLDS)}")
-    if self.entropy not in ENTROPY:
-      raise CPQConfigError(f"unknown entropy {self.entropy!r}: choose one of {', '.join(ENTROPY)}")
-    for name in ('num_reward_critics', 'num_cost_critics', 'batch_size', 'num_sampled_actions',
-                 'updates_per_call', 'episode_length'):
-      if getattr(self, name) < 1:
-        raise CPQConfigError(f'{name} must be >= 1, got {getattr(self, name)}')
-    if self.cvae_steps < 0:
-      raise CPQConfigError(f'cvae_steps must be >= 0, got {self.cvae_steps}')
+    config_utils.check(
+        self, CPQConfigError,
+        choices={'q_threshold': Q_THRESHOLDS, 'ood_threshold_mode': OOD_THRESHOLDS},
+        at_least_one=('num_reward_critics', 'num_cost_critics', 'batch_size',
+                      'num_sampled_actions', 'updates_per_call', 'episode_length'),
+        non_negative=('cvae_steps', 'cost_threshold'),
+        unit_interval=('ood_quantile', 'ood_batch_quantile'))
     if self.cvae_steps == 0 and self.ood_threshold_mode == 'dataset_quantile':
       raise CPQConfigError("ood_threshold_mode 'dataset_quantile' measures d during the CVAE "
                            "pre-training: it needs cvae_steps > 0 (or choose 'fixed')")
-    for name in ('ood_quantile', 'ood_batch_quantile'):
-      if not 0.0 <= getattr(self, name) <= 1.0:
-        raise CPQConfigError(f'{name} must lie in [0, 1], got {getattr(self, name)}')
-    if self.cost_threshold is not None and self.cost_threshold < 0:
-      raise CPQConfigError(f'cost_threshold must be >= 0, got {self.cost_threshold}')
 
   def mask_threshold(self) -> float:
     """q, the threshold of the safety mask 1[Q_c <= q], from l and `q_threshold`."""
-    if self.cost_threshold is None:
-      raise CPQConfigError('CPQConfig.cost_threshold is None: set it (the launcher uses '
-                           'environments.domain_spec(domain).cost_threshold)')
+    limit = config_utils.cost_limit(self, CPQConfigError)
     if self.q_threshold == 'direct':
-      return float(self.cost_threshold)
+      return limit
     g, t = self.discount, self.episode_length
-    return float(self.cost_threshold * (1.0 - g**t) / ((1.0 - g) * t))
+    return float(limit * (1.0 - g**t) / ((1.0 - g) * t))
