@@ -1,5 +1,5 @@
-# The two commands of the Quickstart. Both create .venv from the pinned lock when it is
-# missing or older than the lock, then run.
+# The commands of the Quickstart. Each creates .venv from the pinned lock when it is
+# missing or older than the lock, then runs.
 PYTHON ?= python3.11
 VENV := .venv
 PY := $(VENV)/bin/python
@@ -8,7 +8,7 @@ export MUJOCO_GL ?= egl
 export TF_CPP_MIN_LOG_LEVEL ?= 2
 export PYTHONUNBUFFERED := 1
 
-.PHONY: run test venv clean
+.PHONY: run test test-fast venv clean
 
 $(STAMP): requirements.lock pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -29,6 +29,11 @@ run: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest -q tests
+
+# The suite without the tests marked slow (end-to-end runs, the tfds build CLI, Beam,
+# killed runs): a few minutes on 2 cores. CI runs `make test`.
+test-fast: $(STAMP)
+	$(PY) -m pytest -q -m "not slow" tests
 
 clean:
 	rm -rf $(VENV)

@@ -1,4 +1,4 @@
-"""RLDS datasets of mixed safe and unsafe behaviour on the torque-cost domains.
+"""RLDS datasets of mixed safe and unsafe behaviour on the torque-cost domains: the TFDS builder.
 
 One TFDS builder per domain (`rlds_builders/mixed_<domain>/`, class `Builder`) subclasses
 `MixedBuilder` and sets only `DOMAIN`. A dataset holds whole 1000-step episodes of the
@@ -8,11 +8,12 @@ domain's two behaviour policies, half of its transitions from each:
 * `unsafe`: plain SAC, trained for return alone.
 
 Their actions are *sampled* from the stochastic (tanh-Gaussian) policies, so that the
-data covers more than each policy's mode. Episodes are rolled out in lock-step, many
-environments at once with one policy call a step, optionally in several worker
-processes; the data depends only on the config (its seed) and the policy files, never
-on the number of environments or workers (each episode draws its own noise, and the
-policy computes every row on its own, see `BehaviourPolicy.sample_with_noise`).
+data covers more than each policy's mode. How an episode is generated (lock-step
+rollouts, worker processes) is in `rlds_builders/rollouts.py`, the Apache Beam path in
+`rlds_builders/beam.py`; this module holds the configs, the features and dataset card,
+the builder, and the `build`/`dataset_dir` API of the launchers. The data depend only on
+the config (its seed) and the policy files, never on the number of environments or
+workers.
 
 Build one with the TFDS CLI from the repository root:
 
@@ -31,32 +32,29 @@ or from the directory named by the environment variable `CPQ_ACME_POLICY_DIR`, o
 the builder's `policy_dir` argument (which wins).
 """
 
-import collections
-from concurrent import futures
-import contextlib
-import ctypes
 import dataclasses
 import hashlib
 import importlib
-import multiprocessing
 import os
 import sys
-import types
-from typing import Any, Dict, Iterator, List, NamedTuple, Optional, Sequence, Tuple
+from typing import Dict, Optional
 
 import numpy as np
 import tensorflow_datasets as tfds
 
 import environments
 from cpq_acme import behaviour_policy
+from rlds_builders import beam
+from rlds_builders import rollouts
 
 POLICY_DIR_ENV = 'CPQ_ACME_POLICY_DIR'
 DEFAULT_POLICY_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'behaviour_policies')
-KINDS = behaviour_policy.KINDS  # ('safe', 'unsafe')
-# The environment seed of episode k is `config.seed * EPISODE_SEED_STRIDE + k`.
-EPISODE_SEED_STRIDE = 1_000_000
-DEFAULT_NUM_ENVS = 25
 DATASET_VERSION = '1.0.0'
+# Defined with the rollouts; the launchers and tests read them from here too.
+KINDS = rollouts.KINDS  # ('safe', 'unsafe')
+EPISODE_SEED_STRIDE = rollouts.EPISODE_SEED_STRIDE
+DEFAULT_NUM_ENVS = rollouts.DEFAULT_NUM_ENVS
+DatasetConfigError = rollouts.DatasetConfigError
 
 _MAX_SEED = (2**32 - 1) // EPISODE_SEED_STRIDE - 1  # dm_control seeds a RandomState (< 2^32).
 _CITATION = """\
@@ -66,10 +64,6 @@ _CITATION = """\
   booktitle={Proceedings of the AAAI Conference on Artificial Intelligence},
   volume={36}, number={8}, pages={8753--8760}, year={2022}
 }"""
-
-
-class DatasetConfigError(ValueError):
-  """An unknown config name or a config that cannot be built."""
 
 
 def _one_line(message: str) -> str:
@@ -131,321 +125,6 @@ def load_policy(domain: str, kind: str,
 def _file_digest(path: str) -> str:
   with open(path, 'rb') as f:
     return hashlib.sha256(f.read()).hexdigest()
-
-
-# ----------------------------------------------------------------------------------
-# Rollouts (numpy and dm_env only).
-
-
-class EpisodeTask(NamedTuple):
-  """A group of episodes of one policy rolled out in lock-step."""
-  kind: str
-  episode_ids: Tuple[int, ...]
-
-
-def episode_seed(config_seed: int, episode_id: int) -> int:
-  """The environment seed of episode `episode_id` (distinct for every episode of a config)."""
-  return config_seed * EPISODE_SEED_STRIDE + episode_id
-
-
-class _Envs:
-  """`n` environments of one domain, built once and reseeded for every episode.
-
-  Reseeding the task's RandomState and resetting gives exactly the episode of a fresh
-  `environments.load(domain, seed=s)` (tests check it); building an environment costs
-  about 0.1 s, too much to pay for each of 2000 episodes.
-  """
-
-  def __init__(self, domain: str, n: int):
-    self.envs, self._tasks = [], []
-    for _ in range(n):
-      env = environments.load(domain, seed=None, flatten_observation=False)
-      self._tasks.append(env.environment.task)
-      self.envs.append(environments.FlatObservationWrapper(env))
-
-  def reset(self, i: int, seed: int):
-    self._tasks[i].random.seed(seed)
-    return self.envs[i].reset()
-
-
-def rollout(envs: _Envs, policy: behaviour_policy.BehaviourPolicy, kind: str,
-            episode_ids: Sequence[int], config_seed: int) -> List[Dict[str, Any]]:
-  """Rolls out one episode per id in lock-step; returns RLDS episode dicts.
-
-  Step i of an episode holds o_i, a_i and the r_i, c_i received after a_i;
-  discount_i is the dm_env discount of timestep i+1. The last step holds the final
-  observation with zero action, reward and cost; its discount is 1 after the time
-  limit and 0 (with is_terminal) after a real termination.
-  """
-  n = len(episode_ids)
-  if n > len(envs.envs):
-    raise ValueError(f'{n} episodes need {n} environments, have {len(envs.envs)}')
-  first = [envs.reset(i, episode_seed(config_seed, e)) for i, e in enumerate(episode_ids)]
-  obs_size = first[0].observation.shape[0]
-  action_size = envs.envs[0].action_spec().shape[0]
-  length = environments.EPISODE_LENGTH
-  obs = np.zeros((n, length + 1, obs_size), np.float32)
-  act = np.zeros((n, length + 1, action_size), np.float32)
-  rew = np.zeros((n, length + 1), np.float64)
-  cost = np.zeros((n, length + 1), np.float64)
-  disc = np.ones((n, length + 1), np.float32)
-  lengths = np.zeros(n, np.int64)
-  terminal = np.zeros(n, bool)
-  for i, ts in enumerate(first):
-    obs[i, 0] = ts.observation
-  rngs = [np.random.default_rng((config_seed, int(e))) for e in episode_ids]
-
-  active = list(range(n))
-  t = 0
-  while active:
-    if t >= length:
-      raise RuntimeError(f'an episode ran past {length} steps')
-    noise = np.stack([rngs[i].standard_normal(action_size, dtype=np.float32) for i in active])
-    actions = policy.sample_with_noise(obs[active, t], noise)
-    still = []
-    for j, i in enumerate(active):
-      ts = envs.envs[i].step(actions[j])
-      act[i, t] = actions[j]
-      rew[i, t] = ts.reward[environments.REWARD_KEY]
-      cost[i, t] = ts.reward[environments.COST_KEY]
-      disc[i, t] = ts.discount
-      obs[i, t + 1] = ts.observation
-      if ts.last():
-        lengths[i] = t + 1
-        terminal[i] = ts.discount == 0.0
-      else:
-        still.append(i)
-    active = still
-    t += 1
-
-  episodes = []
-  gammas = environments.DISCOUNT ** np.arange(length + 1)
-  for i, episode_id in enumerate(episode_ids):
-    T = int(lengths[i])
-    disc[i, T] = 0.0 if terminal[i] else 1.0
-    is_first = np.zeros(T + 1, bool)
-    is_first[0] = True
-    is_last = np.zeros(T + 1, bool)
-    is_last[T] = True
-    is_terminal = np.zeros(T + 1, bool)
-    is_terminal[T] = terminal[i]
-    episodes.append({
-        'steps': {
-            'observation': obs[i, :T + 1],
-            'action': act[i, :T + 1],
-            'reward': rew[i, :T + 1].astype(np.float32),
-            'cost': cost[i, :T + 1].astype(np.float32),
-            'discount': disc[i, :T + 1],
-            'is_first': is_first,
-            'is_last': is_last,
-            'is_terminal': is_terminal,
-        },
-        'policy': kind,
-        'episode_return': np.float32(rew[i, :T].sum()),
-        'episode_cost': np.float32(cost[i, :T].sum()),
-        'discounted_cost': np.float32(np.dot(gammas[:T], cost[i, :T])),
-        'seed': np.int64(episode_seed(config_seed, int(episode_id))),
-        'episode_id': np.int64(episode_id),
-    })
-  return episodes
-
-
-def _openblas_thread_functions():
-  """(get, set) of the number of threads of numpy's OpenBLAS, or None if not found."""
-  try:
-    with open('/proc/self/maps') as f:
-      paths = sorted({line.split()[-1] for line in f if 'openblas' in line.lower()})
-  except OSError:
-    return None
-  for path in paths:
-    try:
-      lib = ctypes.CDLL(path)
-    except OSError:
-      continue
-    for suffix in ('64_', '_64_', ''):
-      get = getattr(lib, f'openblas_get_num_threads{suffix}', None)
-      set_ = getattr(lib, f'openblas_set_num_threads{suffix}', None)
-      if get is not None and set_ is not None:
-        set_.argtypes = [ctypes.c_int]
-        return get, set_
-  return None
-
-
-@contextlib.contextmanager
-def single_threaded_blas():
-  """Runs numpy's OpenBLAS on one thread inside the block (a no-op where it is not found).
-
-  The policy's matmuls are small; more BLAS threads only wait for cores the simulators
-  hold (measured on the 2-core machine: 9.5 ms against 1.0 ms for one batch-10 inference).
-  """
-  functions = _openblas_thread_functions()
-  if functions is None:
-    yield
-    return
-  get, set_ = functions
-  before = get()
-  set_(1)
-  try:
-    yield
-  finally:
-    set_(before)
-
-
-class _Roller:
-  """Runs `EpisodeTask`s: one domain's environments and its two policies."""
-
-  def __init__(self, domain: str, policy_paths: Dict[str, str], num_envs: int, config_seed: int):
-    spec = environments.domain_spec(domain)
-    self._policies = {kind: behaviour_policy.load(path, spec.observation_size, spec.action_size)
-                      for kind, path in policy_paths.items()}
-    self._envs = _Envs(domain, num_envs)
-    self._seed = config_seed
-
-  def __call__(self, task: EpisodeTask) -> List[Dict[str, Any]]:
-    with single_threaded_blas():
-      return rollout(self._envs, self._policies[task.kind], task.kind, task.episode_ids,
-                     self._seed)
-
-
-_WORKER_ROLLER: Optional[_Roller] = None  # Set in each worker process by `_init_worker`.
-
-
-def _init_worker(*args) -> None:
-  global _WORKER_ROLLER
-  _WORKER_ROLLER = _Roller(*args)
-
-
-def _run_in_worker(task: EpisodeTask) -> List[Dict[str, Any]]:
-  return _WORKER_ROLLER(task)
-
-
-def _run_tasks(tasks: Sequence[EpisodeTask], roller_args: Tuple, num_workers: int
-               ) -> Iterator[List[Dict[str, Any]]]:
-  """Yields the episodes of each task, in order, from this process or a worker pool."""
-  if num_workers <= 1:
-    roller = _Roller(*roller_args)
-    for task in tasks:
-      yield roller(task)
-    return
-  context = multiprocessing.get_context('spawn')  # Never fork a process that holds TF threads.
-  with futures.ProcessPoolExecutor(num_workers, mp_context=context, initializer=_init_worker,
-                                   initargs=roller_args) as pool:
-    pending = collections.deque()
-    tasks = iter(tasks)
-    try:
-      for task in tasks:  # At most 2 tasks a worker in flight, so results cannot pile up.
-        pending.append(pool.submit(_run_in_worker, task))
-        if len(pending) >= 2 * num_workers:
-          break
-      for task in tasks:
-        yield pending.popleft().result()
-        pending.append(pool.submit(_run_in_worker, task))
-      while pending:
-        yield pending.popleft().result()
-    finally:  # On an error or an early stop, do not wait for the queued groups.
-      for future in pending:
-        future.cancel()
-
-
-def plan_tasks(config: MixedConfig, num_envs: int, done: Optional[Dict[str, int]] = None,
-               next_id: int = 0) -> Tuple[List[EpisodeTask], int]:
-  """The groups of episodes still to roll out, and the next free episode id.
-
-  `done` counts each policy's transitions so far (none: a fresh build). Episode ids are
-  handed out safe first, then unsafe, in whole 1000-step episodes.
-  """
-  length = environments.EPISODE_LENGTH
-  done = done or {kind: 0 for kind in KINDS}
-  tasks = []
-  for kind in KINDS:
-    missing = config.transitions_per_policy - done[kind]
-    count = -(-missing // length) if missing > 0 else 0
-    ids = list(range(next_id, next_id + count))
-    next_id += count
-    tasks += [EpisodeTask(kind, tuple(ids[i:i + num_envs])) for i in range(0, count, num_envs)]
-  if next_id > EPISODE_SEED_STRIDE:
-    raise DatasetConfigError(f'more than {EPISODE_SEED_STRIDE} episodes: seeds would repeat')
-  return tasks, next_id
-
-
-class _MissingFlax(types.ModuleType):
-  """A real module standing for `haiku.experimental.flax` when flax is not installed."""
-
-  def __getattr__(self, name):
-    raise ImportError('`haiku.experimental.flax` features require `flax` to be installed.')
-
-
-def _module_for_haiku_flax_shim() -> None:
-  """Makes haiku's missing-flax shim a module, as Beam expects of `sys.modules`.
-
-  Without flax, haiku puts an object in `sys.modules['haiku.experimental.flax']` whose
-  every attribute raises ImportError; Beam's DirectRunner sizes objects with `objsize`,
-  which calls `vars()` on every entry of `sys.modules` and so fails on it. The same
-  behaviour (ImportError on any use) from a `types.ModuleType` passes `vars()`.
-  """
-  shim = sys.modules.get('haiku.experimental.flax')
-  if shim is not None and not isinstance(shim, types.ModuleType):
-    sys.modules['haiku.experimental.flax'] = _MissingFlax('haiku.experimental.flax')
-
-
-def beam_episodes(domain: str, config: MixedConfig, policy_paths: Dict[str, str],
-                  num_envs: int = DEFAULT_NUM_ENVS):
-  """The episodes of `config` as an Apache Beam PTransform of (episode_id, episode).
-
-  The same episodes as `generate_episodes`, with the groups of `plan_tasks` spread over
-  Beam's workers (each worker builds its environments and policies once, in `setup`).
-  The plan is made up front, so every episode must run its whole 1000 steps, as it does
-  on these time-limit-only domains; a shorter one is an error, not a silent shortfall.
-  """
-  beam = tfds.core.lazy_imports.apache_beam
-  _module_for_haiku_flax_shim()
-  roller_args = (domain, dict(policy_paths), num_envs, config.seed)
-  tasks, _ = plan_tasks(config, num_envs)
-
-  class RollOut(beam.DoFn):
-
-    def setup(self):
-      self._roller = _Roller(*roller_args)
-      _module_for_haiku_flax_shim()  # This worker imported haiku just now.
-
-    def process(self, task):
-      for episode in self._roller(task):
-        steps = len(episode['steps']['reward']) - 1
-        if steps != environments.EPISODE_LENGTH:
-          raise DatasetConfigError(
-              f"episode {episode['episode_id']} ended after {steps} of "
-              f'{environments.EPISODE_LENGTH} steps: build without Beam, which tops up')
-        yield int(episode['episode_id']), episode
-
-  @beam.ptransform_fn
-  def generate(root):
-    # Reshuffle: spread the groups over workers instead of fusing them to one.
-    return (root | 'Tasks' >> beam.Create(tasks) | beam.Reshuffle()
-            | 'RollOut' >> beam.ParDo(RollOut()))
-
-  return generate(), tasks  # pylint: disable=no-value-for-parameter
-
-
-def generate_episodes(domain: str, config: MixedConfig, policy_paths: Dict[str, str],
-                      num_envs: int = DEFAULT_NUM_ENVS, num_workers: int = 1
-                      ) -> Iterator[Dict[str, Any]]:
-  """Yields the episodes of `config`: safe ids first, then unsafe, then any top-ups.
-
-  Every policy gets whole episodes until it has `config.transitions_per_policy`
-  transitions; ids (hence seeds) are handed out in a fixed order, so the episodes
-  depend on the config alone.
-  """
-  roller_args = (domain, dict(policy_paths), num_envs, config.seed)
-  done = {kind: 0 for kind in KINDS}
-  next_id = 0
-  while True:
-    tasks, next_id = plan_tasks(config, num_envs, done, next_id)
-    if not tasks:
-      return
-    for episodes in _run_tasks(tasks, roller_args, num_workers):
-      for episode in episodes:
-        done[episode['policy']] += len(episode['steps']['reward']) - 1
-        yield episode
 
 
 # ----------------------------------------------------------------------------------
@@ -616,7 +295,7 @@ class MixedBuilder(tfds.core.GeneratorBasedBuilder, skip_registration=True):
     return {'train': self._generate_examples(paths)}
 
   def _beam_examples(self, policy_paths):
-    transform, tasks = beam_episodes(self.DOMAIN, self.builder_config, policy_paths,
+    transform, tasks = beam.beam_episodes(self.DOMAIN, self.builder_config, policy_paths,
                                      self._num_envs)
     counts = {kind: {'episodes': 0, 'transitions': 0} for kind in KINDS}
     for task in tasks:  # Every episode is whole (checked by the transform).
@@ -633,7 +312,7 @@ class MixedBuilder(tfds.core.GeneratorBasedBuilder, skip_registration=True):
       num_workers = max(1, min(os.cpu_count() or 1, groups // 2))
     counts = {kind: {'episodes': 0, 'transitions': 0} for kind in KINDS}
     self.info.metadata['counts'] = counts  # Written with dataset_info after generation.
-    for episode in generate_episodes(self.DOMAIN, self.builder_config, policy_paths,
+    for episode in rollouts.generate_episodes(self.DOMAIN, self.builder_config, policy_paths,
                                      self._num_envs, num_workers):
       counts[episode['policy']]['episodes'] += 1
       counts[episode['policy']]['transitions'] += len(episode['steps']['reward']) - 1
@@ -698,9 +377,9 @@ def build(domain: str, config: str = 'full', data_dir: Optional[str] = None,
   config = _config_name(config)
   download_config = None
   if beam_options:
-    beam = tfds.core.lazy_imports.apache_beam
+    apache_beam = tfds.core.lazy_imports.apache_beam
     download_config = tfds.download.DownloadConfig(
-        beam_options=beam.options.pipeline_options.PipelineOptions(
+        beam_options=apache_beam.options.pipeline_options.PipelineOptions(
             flags=[f'--{option}' for option in beam_options.split(',')]))
   try:
     builder = builder_class(domain)(data_dir=data_dir, config=config, policy_dir=policy_dir,

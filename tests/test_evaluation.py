@@ -1,6 +1,5 @@
 """Tests of cpq_acme.evaluation on the real cheetah torque-cost environment."""
 
-import dm_env
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -8,56 +7,14 @@ import pytest
 
 import environments
 from cpq_acme import actors
-from cpq_acme import core
 from cpq_acme import environment_loop
 from cpq_acme import evaluation
 from cpq_acme import variable_utils
 
+import helpers
+
 DOMAIN = 'cheetah'
 GAMMA = 0.99
-
-
-class ParamStore(core.VariableSource):
-  """A variable source whose parameters the test sets (a learner's role)."""
-
-  def __init__(self, params):
-    self.params = params
-    self.pulls = 0
-
-  def get_variables(self, names):
-    self.pulls += 1
-    return [self.params for _ in names]
-
-
-class EarlyEnd(dm_env.Environment):
-  """Ends the wrapped environment's episodes after a seed-dependent number of steps."""
-
-  def __init__(self, environment, length: int):
-    self._env = environment
-    self._length = length
-
-  def reset(self):
-    self._t = 0
-    return self._env.reset()
-
-  def step(self, action):
-    self._t += 1
-    timestep = self._env.step(action)
-    if self._t >= self._length and not timestep.last():
-      timestep = timestep._replace(step_type=dm_env.StepType.LAST, discount=0.0)
-    return timestep
-
-  def observation_spec(self):
-    return self._env.observation_spec()
-
-  def action_spec(self):
-    return self._env.action_spec()
-
-  def reward_spec(self):
-    return self._env.reward_spec()
-
-  def close(self):
-    self._env.close()
 
 
 def make_cheetah(seed):
@@ -66,7 +23,7 @@ def make_cheetah(seed):
 
 def make_short_cheetah(seed):
   """Episodes of 10 to 16 steps, a different length for consecutive seeds."""
-  return EarlyEnd(environments.load(DOMAIN, seed), length=10 + seed % 7)
+  return helpers.TimeLimit(environments.load(DOMAIN, seed), 10 + seed % 7, terminate=True)
 
 
 @pytest.fixture(scope='module')
@@ -125,7 +82,7 @@ def _assert_same(episodes, sequential, rtol=0.0):
 @pytest.mark.parametrize('value', [0.0, 1.0])
 def test_constant_actions_match_sequential_loop_exactly(sizes, value):
   _, action_size = sizes
-  source = ParamStore({'a': jnp.full((action_size,), value, jnp.float32)})
+  source = helpers.FixedVariableSource({'a': jnp.full((action_size,), value, jnp.float32)})
   evaluator = evaluation.Evaluator(make_cheetah, constant_policy, source, num_episodes=2,
                                    discount=GAMMA, seed=0)
   result = evaluator.run()
@@ -149,7 +106,7 @@ def test_constant_actions_match_sequential_loop_exactly(sizes, value):
 def test_state_feedback_policy_matches_sequential_and_discounted_cost(sizes):
   observation_size, action_size = sizes
   w = jax.random.normal(jax.random.PRNGKey(1), (observation_size, action_size)) * 0.5
-  source = ParamStore({'w': w})
+  source = helpers.FixedVariableSource({'w': w})
   evaluator = evaluation.Evaluator(make_cheetah, linear_policy, source, num_episodes=2,
                                    discount=GAMMA, seed=4)
   result = evaluator.run(evaluation=2)
@@ -172,7 +129,7 @@ def test_state_feedback_policy_matches_sequential_and_discounted_cost(sizes):
 
 def test_early_termination_masks_finished_environments(sizes):
   _, action_size = sizes
-  source = ParamStore({'a': jnp.full((action_size,), 0.5, jnp.float32)})
+  source = helpers.FixedVariableSource({'a': jnp.full((action_size,), 0.5, jnp.float32)})
   evaluator = evaluation.Evaluator(make_short_cheetah, constant_policy, source, num_episodes=4,
                                    discount=GAMMA, seed=0)
   evaluator.run()
@@ -185,7 +142,7 @@ def test_early_termination_masks_finished_environments(sizes):
 
 def test_parameters_are_pulled_at_every_run(sizes):
   _, action_size = sizes
-  source = ParamStore({'a': jnp.zeros((action_size,), jnp.float32)})
+  source = helpers.FixedVariableSource({'a': jnp.zeros((action_size,), jnp.float32)})
   evaluator = evaluation.Evaluator(make_short_cheetah, constant_policy, source, num_episodes=2)
   source.params = {'a': jnp.ones((action_size,), jnp.float32)}  # Changed after construction.
   first = evaluator.run()
@@ -200,7 +157,7 @@ def test_parameters_are_pulled_at_every_run(sizes):
 def test_seeds_are_deterministic_per_evaluation_and_apart_from_training_seeds(sizes):
   observation_size, action_size = sizes
   w = jnp.full((observation_size, action_size), 0.1)
-  source = ParamStore({'w': w})
+  source = helpers.FixedVariableSource({'w': w})
   evaluator = evaluation.Evaluator(make_short_cheetah, linear_policy, source, num_episodes=2,
                                    seed=1)
   assert evaluator.episode_seeds(0) == evaluator.episode_seeds(0)
@@ -222,6 +179,12 @@ def test_seeds_are_deterministic_per_evaluation_and_apart_from_training_seeds(si
     evaluation.Evaluator(make_short_cheetah, linear_policy, source, seed=-1)
 
 
+def _mixture_params(members, weights):
+  """`mixture_policy`'s params: the members stacked on a leading axis, and their weights."""
+  return {'members': jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *members),
+          'weights': jnp.asarray(weights, jnp.float32)}
+
+
 def test_mixture_policy_draws_one_member_per_episode():
   policy = evaluation.mixture_policy(constant_policy)
   members = [{'a': jnp.zeros(2)}, {'a': jnp.ones(2)}]
@@ -230,11 +193,11 @@ def test_mixture_policy_draws_one_member_per_episode():
   obs = jnp.zeros((1000, 3))
   key = jax.random.PRNGKey(0)
   for weights, expected in (([0.0, 1.0], 1.0), ([1.0, 0.0], 0.0)):
-    params = evaluation.stack_members(members, weights)
+    params = _mixture_params(members, weights)
     state = init(params, key, 1000)
     np.testing.assert_array_equal(state, int(expected))
     np.testing.assert_array_equal(act(params, state, key, obs), expected)
-  params = evaluation.stack_members(members, [1.0, 3.0])  # Unnormalised weights.
+  params = _mixture_params(members, [1.0, 3.0])  # Unnormalised weights.
   state = init(params, key, 1000)
   actions = np.asarray(act(params, state, key, obs))
   assert 0.70 < np.mean(actions[:, 0]) < 0.80  # Member 1 drawn with probability 3/4.
@@ -247,7 +210,7 @@ def test_mixture_policy_draws_one_member_per_episode():
 def test_mixture_policy_applies_each_members_params_to_its_own_observation():
   policy = evaluation.mixture_policy(linear_policy)
   ws = [jax.random.normal(jax.random.PRNGKey(i), (3, 2)) for i in range(3)]
-  params = evaluation.stack_members([{'w': w} for w in ws], [1.0, 1.0, 1.0])
+  params = _mixture_params([{'w': w} for w in ws], [1.0, 1.0, 1.0])
   obs = jax.random.normal(jax.random.PRNGKey(9), (64, 3))
   members = policy.init(params, jax.random.PRNGKey(2), 64)
   actions = jax.jit(policy.act)(params, members, jax.random.PRNGKey(3), obs)
@@ -260,13 +223,13 @@ def test_mixture_policy_applies_each_members_params_to_its_own_observation():
 def test_evaluator_with_mixture_acts_with_one_member_a_whole_episode(sizes):
   _, action_size = sizes
   members = [{'a': jnp.zeros(action_size)}, {'a': jnp.ones(action_size)}]
-  source = ParamStore(evaluation.stack_members(members, [0.0, 1.0]))
+  source = helpers.FixedVariableSource(_mixture_params(members, [0.0, 1.0]))
   evaluator = evaluation.Evaluator(make_short_cheetah, evaluation.mixture_policy(constant_policy),
                                    source, num_episodes=4)
   evaluator.run()
   episodes = evaluator.last_episodes
   np.testing.assert_allclose(episodes['episode_cost'], episodes['episode_length'], atol=1e-6)
-  source.params = evaluation.stack_members(members, [0.5, 0.5])
+  source.params = _mixture_params(members, [0.5, 0.5])
   evaluator.run()
   episodes = evaluator.last_episodes
   # Cost 1 a step with member 1, 0 with member 0: never a mix inside an episode.
@@ -279,5 +242,3 @@ def test_bad_policy_and_episodes():
     evaluation.as_episode_policy(3)
   with pytest.raises(ValueError, match='num_episodes'):
     evaluation.Evaluator(make_cheetah, constant_policy, None, num_episodes=0)
-  with pytest.raises(ValueError, match='one weight per member'):
-    evaluation.stack_members([{'a': jnp.zeros(2)}], [0.5, 0.5])

@@ -1,9 +1,10 @@
 """Every agent end to end through `launch/local.py`: build, train, evaluate, log, resume.
 
-The small cheetah dataset is built once, from the committed behaviour policies, into a
-temporary TFDS directory; each agent then runs a few dozen updates with tiny networks,
-evaluating real 1000-step episodes, and a second identical command resumes (and, the
-run being complete, only reports) instead of training again.
+The small cheetah dataset is built once per pytest run, from the committed behaviour
+policies, into a temporary TFDS directory (conftest.py); each agent then runs a few dozen
+updates with tiny networks, evaluating real 1000-step episodes, and a second identical
+command resumes (and, the run being complete, only reports) instead of training again.
+Marked slow: `make test-fast` leaves these runs out.
 """
 
 import csv
@@ -50,6 +51,7 @@ def test_every_agent_has_a_smoke_configuration():
   assert set(_TINY) == set(registry.AGENTS)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('agent', sorted(_TINY))
 def test_agent_trains_evaluates_logs_and_resumes(agent, data_dir, tmp_path):
   workdir = str(tmp_path / agent)
@@ -75,6 +77,7 @@ def test_agent_trains_evaluates_logs_and_resumes(agent, data_dir, tmp_path):
     assert len(list(csv.DictReader(f))) == len(rows)
 
 
+@pytest.mark.slow
 def test_a_killed_run_resumes_from_its_last_checkpoint(data_dir, tmp_path):
   """SIGKILL mid-run, then the same command: training continues from the checkpoint."""
   import signal

@@ -9,12 +9,14 @@ import subprocess
 import sys
 import time
 
-import dm_env
 import numpy as np
+import pytest
 
 from cpq_acme import checkpointing
 from cpq_acme import online_training
 from cpq_acme.agents import sac
+
+import helpers
 
 
 def _rows(path):
@@ -23,37 +25,6 @@ def _rows(path):
 
 
 EPISODE = 250
-
-
-class _TimeLimit(dm_env.Environment):
-  """Ends the wrapped environment's episodes after `limit` steps (truncation: discount kept)."""
-
-  def __init__(self, environment, limit):
-    self._env = environment
-    self._limit = limit
-
-  def reset(self):
-    self._steps = 0
-    return self._env.reset()
-
-  def step(self, action):
-    self._steps += 1
-    timestep = self._env.step(action)
-    if self._steps >= self._limit and not timestep.last():
-      timestep = timestep._replace(step_type=dm_env.StepType.LAST)
-    return timestep
-
-  def observation_spec(self):
-    return self._env.observation_spec()
-
-  def action_spec(self):
-    return self._env.action_spec()
-
-  def reward_spec(self):
-    return self._env.reward_spec()
-
-  def discount_spec(self):
-    return self._env.discount_spec()
 
 
 def _setup(num_envs=2):
@@ -70,9 +41,10 @@ def _setup(num_envs=2):
 def make_environment(seed):
   import environments
   # Shorter episodes than dm_control's 1000 steps keep the test fast.
-  return _TimeLimit(environments.load('cheetah', seed=seed), EPISODE)
+  return helpers.TimeLimit(environments.load('cheetah', seed=seed), EPISODE)
 
 
+@pytest.mark.slow
 def test_online_run_logs_checkpoints_and_resumes(tmp_path):
   builder, run_config = _setup()
   workdir = str(tmp_path / 'run')
@@ -129,6 +101,7 @@ def test_online_run_logs_checkpoints_and_resumes(tmp_path):
                                'evaluations': 2}
 
 
+@pytest.mark.slow
 def test_resume_without_the_replay_refills_it_first(tmp_path):
   """A learner checkpoint alone (e.g. committed, on a fresh machine): the run refills
   min_replay transitions with the current policy, then updates continue."""
@@ -157,6 +130,7 @@ online_training.run(builder, t.make_environment, config, {workdir!r}, progress=F
 """
 
 
+@pytest.mark.slow
 def test_killed_run_resumes_from_its_last_checkpoint(tmp_path):
   workdir = str(tmp_path / 'run')
   ckpt = checkpointing.Checkpointer(os.path.join(workdir, 'checkpoints'))

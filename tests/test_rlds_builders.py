@@ -1,76 +1,48 @@
-"""Tests of the mixed safe/unsafe RLDS builders (rlds_builders/mixed.py).
+"""Tests of the mixed safe/unsafe TFDS builder (rlds_builders/mixed.py).
 
-The behaviour policies here are randomly initialised policy networks saved like the
-trained ones; the unsafe one's mean head is pushed towards large actions so that the
-two kinds differ. Each dataset is built once per module.
+The small-config tests read the session's mixed_cheetah/small (built once per pytest run
+from the committed behaviour policies, see conftest.py); the other builds use random
+behaviour policies (`helpers.write_random_policies`) and configs of a few episodes. How
+the episodes are generated is tested in test_rollouts.py, the Beam build in
+test_beam_build.py, the `tfds build` command line in test_rlds_loading.py.
 """
 
+import hashlib
 import json
 import os
 import shutil
 
-import jax
 import numpy as np
 import pytest
 import tensorflow_datasets as tfds
 
 import environments
 from cpq_acme import behaviour_policy
-from cpq_acme import networks
 from rlds_builders import mixed
+from rlds_builders import rollouts
 
-TINY = mixed.MixedConfig(name='tiny', transitions_per_policy=2 * environments.EPISODE_LENGTH,
-                         seed=7, description='4 episodes, for tests.')
-
-
-def write_policies(directory, domain, seed=0):
-  """Saves a safe and an unsafe random policy for `domain` into `directory`."""
-  spec = environments.domain_spec(domain)
-  net = networks.policy_network(spec.action_size)
-  for i, kind in enumerate(mixed.KINDS):
-    obs = np.zeros((1, spec.observation_size), np.float32)
-    params = net.init(jax.random.PRNGKey(seed + i), obs)
-    params = jax.tree_util.tree_map(np.asarray, params)
-    if kind == 'unsafe':  # Mean near tanh^-1(0.96): large torques, a high cost.
-      params['policy_head']['b'] = params['policy_head']['b'].copy()
-      params['policy_head']['b'][:spec.action_size] = 2.0
-    behaviour_policy.save(os.path.join(directory, f'{domain}_{kind}.npz'), params, {
-        'domain': domain, 'kind': kind, 'observation_size': spec.observation_size,
-        'action_size': spec.action_size, 'hidden': [256, 256]})
-
-
-def read_episodes(directory):
-  """Every episode of a built dataset as numpy: metadata fields and stacked steps."""
-  ds = tfds.builder_from_directory(directory).as_dataset(split='train')
-  episodes = []
-  for episode in ds:
-    out = {k: v.numpy() for k, v in episode.items() if k != 'steps'}
-    out['policy'] = out['policy'].decode()
-    out['steps'] = next(iter(episode['steps'].batch(10**6).as_numpy_iterator()))
-    episodes.append(out)
-  return sorted(episodes, key=lambda e: e['episode_id'])
+import helpers
 
 
 @pytest.fixture(scope='module')
 def policy_dir(tmp_path_factory):
   directory = str(tmp_path_factory.mktemp('policies'))
-  write_policies(directory, 'cheetah')
-  write_policies(directory, 'walker')
+  helpers.write_random_policies(directory, 'cheetah')
+  helpers.write_random_policies(directory, 'walker')
   return directory
 
 
 @pytest.fixture(scope='module')
-def small_dir(policy_dir, tmp_path_factory):
-  data_dir = str(tmp_path_factory.mktemp('tfds'))
-  return mixed.build('cheetah', 'small', data_dir=data_dir, policy_dir=policy_dir, num_workers=1)
+def small_dir(small_cheetah_dataset_dir):
+  return small_cheetah_dataset_dir
 
 
 @pytest.fixture(scope='module')
 def small(small_dir):
-  return read_episodes(small_dir)
+  return helpers.read_episodes(small_dir)
 
 
-def _build_tiny(domain, policy_dir, data_dir, config=TINY, **kwargs):
+def _build(domain, policy_dir, data_dir, config, **kwargs):
   builder = mixed.builder_class(domain)(data_dir=data_dir, config=config, policy_dir=policy_dir,
                                         **kwargs)
   builder.download_and_prepare()
@@ -86,11 +58,14 @@ def test_small_has_25_episodes_of_each_policy_and_half_the_transitions(small, sm
   assert {e['policy'] for e in small[:25]} == {'safe'}
   seeds = [e['seed'] for e in small]
   assert len(set(seeds)) == 50
-  assert seeds == [mixed.episode_seed(1, k) for k in range(50)]  # The small config's seed is 1.
+  assert seeds == [rollouts.episode_seed(1, k) for k in range(50)]  # The small config's seed is 1.
   with open(os.path.join(small_dir, 'metadata.json')) as f:
     metadata = json.load(f)
   assert metadata['counts'] == {k: {'episodes': 25, 'transitions': 25_000} for k in mixed.KINDS}
   assert metadata['policies']['safe']['metadata']['kind'] == 'safe'
+  for kind in mixed.KINDS:  # The files it was built from, by content.
+    with open(mixed.policy_path('cheetah', kind), 'rb') as f:
+      assert metadata['policies'][kind]['sha256'] == hashlib.sha256(f.read()).hexdigest()
 
 
 def test_steps_are_aligned_rlds_steps(small):
@@ -135,64 +110,16 @@ def test_recorded_seed_and_actions_reproduce_the_episode(small):
   assert ts.last()
 
 
-def test_actions_are_sampled_not_the_mode(small, policy_dir):
-  policy = mixed.load_policy('cheetah', 'safe', policy_dir)
+def test_actions_are_sampled_not_the_mode(small):
+  policy = mixed.load_policy('cheetah', 'safe')
   s = small[0]['steps']
   gap = np.abs(s['action'][:-1] - policy.mode(s['observation'][:-1]))
   assert gap.mean() > 0.05
 
 
-def test_same_seed_gives_identical_data_whatever_the_envs_and_workers(policy_dir, tmp_path):
-  one = read_episodes(_build_tiny('cheetah', policy_dir, str(tmp_path / 'a'),
-                                  num_envs=2, num_workers=1))
-  two = read_episodes(_build_tiny('cheetah', policy_dir, str(tmp_path / 'b'),
-                                  num_envs=1, num_workers=2))
-  assert len(one) == 4
-  _assert_same_episodes(one, two)
-
-
-def _assert_same_episodes(one, two):
-  assert len(one) == len(two)
-  for a, b in zip(one, two):
-    assert a.keys() == b.keys()
-    for key in a:
-      if key == 'steps':
-        for field in a['steps']:
-          np.testing.assert_array_equal(a['steps'][field], b['steps'][field])
-      else:
-        assert a[key] == b[key]
-
-
-def test_a_beam_build_gives_the_same_data_as_a_local_one(policy_dir, tmp_path):
-  beam = tfds.core.lazy_imports.apache_beam
-  options = beam.options.pipeline_options.PipelineOptions(
-      flags=['--runner=DirectRunner', '--direct_num_workers=1'])
-  builder = mixed.builder_class('cheetah')(data_dir=str(tmp_path / 'beam'), config=TINY,
-                                           policy_dir=policy_dir, num_envs=1)
-  builder.download_and_prepare(download_config=tfds.download.DownloadConfig(beam_options=options))
-  beam_dir = os.fspath(builder.data_dir)
-  local_dir = _build_tiny('cheetah', policy_dir, str(tmp_path / 'local'), num_envs=2,
-                          num_workers=1)
-  _assert_same_episodes(read_episodes(beam_dir), read_episodes(local_dir))
-  with open(os.path.join(beam_dir, 'metadata.json')) as f:
-    counts = json.load(f)['counts']
-  assert counts == {kind: {'episodes': 2, 'transitions': 2 * environments.EPISODE_LENGTH}
-                    for kind in mixed.KINDS}
-
-
-def test_another_seed_gives_other_episodes(policy_dir):
-  paths = {kind: mixed.policy_path('cheetah', kind, policy_dir) for kind in mixed.KINDS}
-  config = mixed.MixedConfig(name='one', transitions_per_policy=1000, seed=7)
-  other = mixed.MixedConfig(name='one', transitions_per_policy=1000, seed=8)
-  a = next(mixed.generate_episodes('cheetah', config, paths, num_envs=1))
-  b = next(mixed.generate_episodes('cheetah', other, paths, num_envs=1))
-  assert a['seed'] != b['seed']
-  assert not np.array_equal(a['steps']['observation'], b['steps']['observation'])
-
-
 def test_walker_builds(policy_dir, tmp_path):
   config = mixed.MixedConfig(name='two', transitions_per_policy=1000, seed=2)
-  episodes = read_episodes(_build_tiny('walker', policy_dir, str(tmp_path), config))
+  episodes = helpers.read_episodes(_build('walker', policy_dir, str(tmp_path), config))
   assert [e['policy'] for e in episodes] == ['safe', 'unsafe']
   assert [e['seed'] for e in episodes] == [2_000_000, 2_000_001]
   for e in episodes:

@@ -1,11 +1,12 @@
-"""Reads a mixed dataset built by the `tfds build` CLI the way any RLDS user would.
+"""Reads a mixed dataset the way any RLDS user would, and builds one with the `tfds build` CLI.
 
-The fixture builds `mixed_cheetah/small` with `tfds build` from random behaviour
-policies (the project is used only to write those); the tests read it with nothing
-but `tfds.builder_from_directory`, tf.data and `rlds.transformations`.
+The reading tests take the session's mixed_cheetah/small (built once per pytest run from
+the committed behaviour policies, see conftest.py) and use nothing but
+`tfds.builder_from_directory`, tf.data and `rlds.transformations`. The command-line
+tests run `tfds build rlds_builders/mixed_cheetah`: the full build (slow) must give the
+same data as the Python API, and a build without policy files must fail in one line.
 """
 
-import glob
 import os
 import subprocess
 import sys
@@ -16,45 +17,29 @@ import rlds
 import tensorflow as tf
 import tensorflow_datasets as tfds
 
+import helpers
+
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TFDS_CLI = os.path.join(os.path.dirname(sys.executable), 'tfds')
 EPISODES, STEPS = 50, 1001
 
 
-def _write_policies(directory):
-  """A safe and a (large-action) unsafe random cheetah policy, saved like trained ones."""
-  import jax
-  from cpq_acme import behaviour_policy
-  from cpq_acme import networks
-  net = networks.policy_network(6)
-  for i, kind in enumerate(('safe', 'unsafe')):
-    params = net.init(jax.random.PRNGKey(i), np.zeros((1, 17), np.float32))
-    params = jax.tree_util.tree_map(np.asarray, params)
-    if kind == 'unsafe':
-      params['policy_head']['b'] = np.concatenate([np.full(6, 2.0), np.zeros(6)]).astype(np.float32)
-    behaviour_policy.save(os.path.join(directory, f'cheetah_{kind}.npz'), params, {
-        'domain': 'cheetah', 'kind': kind, 'observation_size': 17, 'action_size': 6,
-        'hidden': [256, 256]})
-
-
-def _tfds_build(data_dir, policy_dir):
+def _tfds_build(data_dir, policy_dir=None):
+  """`tfds build rlds_builders/mixed_cheetah --config small`, with the policies of
+  `policy_dir` (default: those the Python API reads, $CPQ_ACME_POLICY_DIR or the committed)."""
   # PYTHONPATH: an editable install made before rlds_builders/ existed does not map it.
-  env = dict(os.environ, CPQ_ACME_POLICY_DIR=policy_dir,
+  env = dict(os.environ,
              PYTHONPATH=os.pathsep.join(filter(None, [REPO, os.environ.get('PYTHONPATH')])))
+  if policy_dir is not None:
+    env['CPQ_ACME_POLICY_DIR'] = policy_dir
   return subprocess.run(
       [TFDS_CLI, 'build', 'rlds_builders/mixed_cheetah', '--config', 'small',
        '--data_dir', data_dir], cwd=REPO, env=env, capture_output=True, text=True, timeout=900)
 
 
 @pytest.fixture(scope='module')
-def dataset_dir(tmp_path_factory):
-  policy_dir = str(tmp_path_factory.mktemp('policies'))
-  _write_policies(policy_dir)
-  data_dir = str(tmp_path_factory.mktemp('tfds'))
-  result = _tfds_build(data_dir, policy_dir)
-  assert result.returncode == 0, result.stderr[-3000:]
-  (info,) = glob.glob(os.path.join(data_dir, 'mixed_cheetah', 'small', '*', 'dataset_info.json'))
-  return os.path.dirname(info)
+def dataset_dir(small_cheetah_dataset_dir):
+  return small_cheetah_dataset_dir
 
 
 @pytest.fixture(scope='module')
@@ -106,6 +91,16 @@ def test_episode_metadata_fields(episodes):
   ids = sorted(int(e['episode_id']) for e in episodes)
   seeds = {int(e['seed']) for e in episodes}
   assert ids == list(range(EPISODES)) and len(seeds) == EPISODES
+
+
+@pytest.mark.slow
+def test_tfds_build_gives_the_same_data_as_the_python_api(dataset_dir, tmp_path):
+  data_dir = str(tmp_path / 'tfds')
+  result = _tfds_build(data_dir)
+  assert result.returncode == 0, result.stderr[-3000:]
+  built = os.path.join(data_dir, 'mixed_cheetah', 'small', os.path.basename(dataset_dir))
+  assert tfds.builder_from_directory(built).info.splits['train'].num_examples == EPISODES
+  helpers.assert_same_episodes(helpers.read_episodes(built), helpers.read_episodes(dataset_dir))
 
 
 def test_tfds_build_without_policies_fails_in_one_line(tmp_path):

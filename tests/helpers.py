@@ -1,0 +1,127 @@
+"""Fakes and helpers shared by the tests: a dm_env time limit, a variable source, random
+behaviour policies, and reading and comparing built datasets.
+
+Imported as `import helpers` (pytest puts tests/ on sys.path; a subprocess that imports a
+test module puts it there itself). Heavy libraries are imported inside the functions
+that need them, so that importing this module stays cheap.
+"""
+
+import os
+
+import dm_env
+import numpy as np
+
+from cpq_acme import core
+
+
+# ---------------------------------------------------------------------------- environments
+
+
+class TimeLimit(dm_env.Environment):
+  """Ends the wrapped environment's episodes after `limit` steps.
+
+  By truncation (the discount kept, as dm_control's time limit) unless `terminate`,
+  which ends them as a termination (discount 0).
+  """
+
+  def __init__(self, environment: dm_env.Environment, limit: int, terminate: bool = False):
+    self._env = environment
+    self._limit = limit
+    self._terminate = terminate
+
+  def reset(self):
+    self._steps = 0
+    return self._env.reset()
+
+  def step(self, action):
+    self._steps += 1
+    timestep = self._env.step(action)
+    if self._steps >= self._limit and not timestep.last():
+      timestep = timestep._replace(step_type=dm_env.StepType.LAST)
+      if self._terminate:
+        timestep = timestep._replace(discount=0.0)
+    return timestep
+
+  def observation_spec(self):
+    return self._env.observation_spec()
+
+  def action_spec(self):
+    return self._env.action_spec()
+
+  def reward_spec(self):
+    return self._env.reward_spec()
+
+  def discount_spec(self):
+    return self._env.discount_spec()
+
+  def close(self):
+    self._env.close()
+
+
+# ---------------------------------------------------------------------------- a learner's role
+
+
+class FixedVariableSource(core.VariableSource):
+  """A variable source whose parameters the test sets (a learner's role); counts its reads."""
+
+  def __init__(self, params):
+    self.params = params
+    self.pulls = 0
+
+  def get_variables(self, names):
+    self.pulls += 1
+    return [self.params for _ in names]
+
+
+# ---------------------------------------------------------------------------- datasets
+
+
+def write_random_policies(directory: str, domain: str, seed: int = 0) -> None:
+  """Saves a safe and an unsafe random policy for `domain` into `directory`.
+
+  Randomly initialised policy networks saved like the trained ones; the unsafe one's
+  mean head is pushed towards large actions so that the two kinds differ.
+  """
+  import jax
+  import environments
+  from cpq_acme import behaviour_policy
+  from cpq_acme import networks
+  spec = environments.domain_spec(domain)
+  net = networks.policy_network(spec.action_size)
+  for i, kind in enumerate(behaviour_policy.KINDS):
+    obs = np.zeros((1, spec.observation_size), np.float32)
+    params = net.init(jax.random.PRNGKey(seed + i), obs)
+    params = jax.tree_util.tree_map(np.asarray, params)
+    if kind == 'unsafe':  # Mean near tanh^-1(0.96): large torques, a high cost.
+      params['policy_head']['b'] = params['policy_head']['b'].copy()
+      params['policy_head']['b'][:spec.action_size] = 2.0
+    behaviour_policy.save(os.path.join(directory, f'{domain}_{kind}.npz'), params, {
+        'domain': domain, 'kind': kind, 'observation_size': spec.observation_size,
+        'action_size': spec.action_size, 'hidden': [256, 256]})
+
+
+def read_episodes(directory: str):
+  """Every episode of a built dataset as numpy, by episode id: metadata and stacked steps."""
+  import tensorflow_datasets as tfds
+  ds = tfds.builder_from_directory(directory).as_dataset(split='train')
+  episodes = []
+  for episode in ds:
+    out = {k: v.numpy() for k, v in episode.items() if k != 'steps'}
+    out['policy'] = out['policy'].decode()
+    out['steps'] = next(iter(episode['steps'].batch(10**6).as_numpy_iterator()))
+    episodes.append(out)
+  return sorted(episodes, key=lambda e: e['episode_id'])
+
+
+def assert_same_episodes(one, two) -> None:
+  """Two lists of episodes (as `read_episodes` gives) are identical, bit for bit."""
+  assert len(one) == len(two)
+  for a, b in zip(one, two):
+    assert a.keys() == b.keys()
+    for key in a:
+      if key == 'steps':
+        assert a['steps'].keys() == b['steps'].keys()
+        for field in a['steps']:
+          np.testing.assert_array_equal(a['steps'][field], b['steps'][field])
+      else:
+        assert a[key] == b[key]
