@@ -1,10 +1,14 @@
 """The offline training run: a learner on a fixed dataset, evaluated by separate actors.
 
 The learner pulls batches from its iterator and runs `updates_per_call` updates per
-`step()`; every `eval_every` learner updates an `evaluation.Evaluator` pulls the latest
-policy parameters (through the learner as a variable source) and runs episodes of the
-cost environment. The run checkpoints the learner and its counters at every evaluation
-and every few minutes, and resumes from the newest checkpoint in `workdir`.
+`step()`; every `eval_every` learner updates the run requests an evaluation of that
+step's policy parameters. Evaluations run inline (an `evaluation.Evaluator` reading the
+learner as its variable source, or `remote_evaluation.InlineEvaluations`) or in
+evaluator processes (`remote_evaluation.RayEvaluations`: the learner never waits; each
+result is logged with the learner step it evaluated when it arrives). The run checkpoints
+the learner, its counters and the evaluations not yet answered at every evaluation and
+every few minutes, and resumes from the newest checkpoint in `workdir` (re-submitting
+those evaluations).
 """
 
 import dataclasses
@@ -15,6 +19,7 @@ from typing import Any, Callable, Dict, Optional
 import numpy as np
 
 from cpq_acme import checkpointing
+from cpq_acme import evaluation
 from cpq_acme import learning_utils
 from cpq_acme import loggers
 
@@ -41,6 +46,32 @@ class OfflineConfig:
   checkpoint_minutes: float = 5.0
 
 
+class _LearnerEvaluations:
+  """An `evaluation.Evaluator` that reads the learner directly, run inline."""
+
+  def __init__(self, evaluator: evaluation.Evaluator):
+    self._evaluator = evaluator
+    self._done = []
+
+  def submit(self, index, step, params):
+    del params  # The evaluator pulls the same parameters from the learner.
+    summary = dict(self._evaluator.run(evaluation=index))
+    summary['learner_steps'] = step
+    self._done.append(summary)
+
+  def poll(self):
+    done, self._done = self._done, []
+    return done
+
+  drain = poll
+
+  def pending(self):
+    return []
+
+  def close(self):
+    pass
+
+
 def run(learner, evaluator, config: OfflineConfig, workdir: str,
         updates_per_call: int, progress: bool = True,
         on_evaluation: Optional[Callable[[Dict[str, float]], None]] = None,
@@ -52,7 +83,8 @@ def run(learner, evaluator, config: OfflineConfig, workdir: str,
 
   Args:
     learner: a `core.Learner` whose `step()` runs `updates_per_call` updates.
-    evaluator: an `evaluation.Evaluator` reading the learner's parameters.
+    evaluator: an `evaluation.Evaluator` reading the learner's parameters, or an
+      evaluations object of `cpq_acme.remote_evaluation` (inline or evaluator processes).
     config: the schedule.
     workdir: CSV and TensorBoard logs and checkpoints go here; a run resumes from it.
     updates_per_call: updates per `learner.step()`; eval_every and log_every are
@@ -63,14 +95,18 @@ def run(learner, evaluator, config: OfflineConfig, workdir: str,
   """
   import tqdm
 
+  evaluations = (_LearnerEvaluations(evaluator) if isinstance(evaluator, evaluation.Evaluator)
+                 else evaluator)
   os.makedirs(workdir, exist_ok=True)
   ckpt = checkpointing.Checkpointer(os.path.join(workdir, 'checkpoints'))
   restored = ckpt.restore_latest()
   counters = {'learner_steps': 0, 'evaluations': 0}
   last_evaluation = None
+  resubmit = []
   if restored is not None:
     counters.update(restored[2]['counters'])
     last_evaluation = restored[2].get('last_evaluation')
+    resubmit = restored[2].get('pending_evaluations', [])
     learner.restore(restored[1])
 
   learner_log = loggers.make_default_logger(workdir, 'learner', step_key='learner_steps')
@@ -85,22 +121,30 @@ def run(learner, evaluator, config: OfflineConfig, workdir: str,
   def save():
     ckpt.save(counters['learner_steps'], learner.save(),
               {'counters': dict(counters), 'last_evaluation': last['eval'],
-               **(extra_state or {})})
+               'pending_evaluations': evaluations.pending(), **(extra_state or {})})
     last['ckpt_time'] = time.time()
 
+  def record(results):
+    for summary in results:
+      eval_log.write(summary)
+      if last['eval'] is None or summary['learner_steps'] >= last['eval']['learner_steps']:
+        last['eval'] = summary
+      bar.set_postfix(ret=f"{summary['episode_return']:.1f}",
+                      cost=f"{summary['episode_cost']:.1f}",
+                      dcost=f"{summary['discounted_cost']:.2f}", refresh=False)
+      if on_evaluation is not None:
+        on_evaluation(summary)
+
   def evaluate():
-    summary = dict(evaluator.run(evaluation=counters['evaluations']))
-    summary['learner_steps'] = counters['learner_steps']
+    """Requests an evaluation of the current parameters (inline: runs it now)."""
+    (params,) = learner.get_variables(['policy'])
+    evaluations.submit(counters['evaluations'], counters['learner_steps'], params)
     counters['evaluations'] += 1
-    eval_log.write(summary)
-    last['eval'] = summary
-    bar.set_postfix(ret=f"{summary['episode_return']:.1f}",
-                    cost=f"{summary['episode_cost']:.1f}",
-                    dcost=f"{summary['discounted_cost']:.2f}", refresh=False)
-    if on_evaluation is not None:
-      on_evaluation(summary)
+    record(evaluations.poll())
 
   try:
+    for request in resubmit:  # Evaluations a stopped run had asked for and not received.
+      evaluations.submit(*request)
     if counters['learner_steps'] == 0 and restored is None:
       evaluate()  # The untrained policy: the curves start at step 0, as in the paper.
     while counters['learner_steps'] < config.num_steps:
@@ -116,13 +160,17 @@ def run(learner, evaluator, config: OfflineConfig, workdir: str,
               f"non-finite {', '.join(bad)} at learner step {steps}; the checkpoint at step "
               f'{ckpt.latest_step()} is kept (lower the learning rates or check the data)')
         learner_log.write({**row, 'learner_steps': steps})
+        record(evaluations.poll())
       if steps % eval_every == 0 or steps >= config.num_steps:
         evaluate()
         save()
       elif time.time() - last['ckpt_time'] >= 60 * config.checkpoint_minutes:
         save()
-    if last['eval'] is None:  # A finished run from a checkpoint without its evaluation.
-      evaluate()
+    if last['eval'] is None and not evaluations.pending():
+      evaluate()  # A finished run from a checkpoint without its evaluation.
+    if evaluations.pending():
+      record(evaluations.drain())
+      save()  # The final checkpoint holds the final evaluation.
   finally:
     bar.close()
     learner_log.close()

@@ -3,7 +3,11 @@
     python launch/local.py --agent cpq                      # walker, full dataset, 0.5M steps
     python launch/local.py --agent bcq_lag --domain hopper --seed 1
     python launch/local.py --agent cpq --dataset mixed_walker/small --steps 20000 \
-        --config cvae_steps=2000,num_sampled_actions=5
+        --config cvae_steps=2000,num_sampled_actions=5 --config alpha.learning_rate=3e-4
+    python launch/local.py --agent bcq_lag --config lagrange.pid=0.2x0.003x0.001 --print_config
+
+`--config` flags add up; nested configs (each Lagrange multiplier) take dotted names, and
+each value is read as its field's declared type (`cpq_acme.config_utils`).
 
 The dataset is built on first use if absent (rlds_builders/, from the committed
 behaviour policies). Logs (CSV and TensorBoard), checkpoints and `run.json` go to
@@ -11,6 +15,7 @@ behaviour policies). Logs (CSV and TensorBoard), checkpoints and `run.json` go t
 Evaluation follows the paper: every 5000 learner steps, 10 episodes.
 """
 
+import dataclasses
 import json
 import os
 import sys
@@ -33,11 +38,21 @@ _DATA_DIR = flags.DEFINE_string(
     'data_dir', None, 'TFDS data directory (default $TFDS_DATA_DIR or ~/tensorflow_datasets).')
 _WORKDIR = flags.DEFINE_string(
     'workdir', None, 'Run directory (default runs/<agent>/<dataset>/seed_<seed>).')
-_CONFIG = flags.DEFINE_list(
-    'config', [], 'Agent config overrides, field=value (tuples as 256x256), comma separated.')
+_CONFIG = flags.DEFINE_multi_string(
+    'config', [], 'Agent config overrides field=value, comma separated and repeatable (the flags '
+    'add up; a field given twice takes the later value); nested fields dotted, as '
+    'alpha.learning_rate=1e-3; tuples as 256x256.')
+_PRINT_CONFIG = flags.DEFINE_bool(
+    'print_config', False, 'Print the agent config this command would train with (JSON) and '
+    'exit without training.')
 _LOG_EVERY = flags.DEFINE_integer('log_every', 1_000, 'Learner updates between metric rows.')
 _CHECKPOINT_MINUTES = flags.DEFINE_float('checkpoint_minutes', 5.0, 'Minutes between checkpoints.')
 _PROGRESS = flags.DEFINE_bool('progress', True, 'Show a progress bar.')
+_EVALUATORS = flags.DEFINE_enum(
+    'evaluators', 'inline', ['inline', 'process'],
+    'Where evaluations run: in the learner process between learner calls (inline), or in '
+    'evaluator actors in their own processes (Ray) while the learner goes on.')
+_NUM_EVALUATORS = flags.DEFINE_integer('num_evaluators', 1, 'Evaluator processes (process).')
 _LABEL = flags.DEFINE_string('label', None, 'Name of the run in plots and tables (default the '
                              'agent): tells variants of one agent apart.')
 
@@ -71,14 +86,12 @@ def _check_workdir(workdir: str, settings: dict) -> None:
 
 
 def train(agent_name: str, domain: str) -> dict:
-  import dataclasses
-
   import jax
 
   import environments
   from cpq_acme import data
-  from cpq_acme import evaluation
   from cpq_acme import offline_training
+  from cpq_acme import remote_evaluation
   from cpq_acme.agents import registry
   from rlds_builders import mixed
 
@@ -91,12 +104,8 @@ def train(agent_name: str, domain: str) -> dict:
     raise data.DatasetError(f'dataset {dataset} is of domain {data_domain}, not {domain}')
   spec = environments.domain_spec(domain)
 
-  overrides = dict(_parse_override(o) for o in _CONFIG.value)
-  config_cls, builder_cls, _ = registry.get(agent_name)
-  fixed = {}
-  if 'cost_threshold' in {f.name for f in dataclasses.fields(config_cls)}:
-    fixed['cost_threshold'] = spec.cost_threshold
-  config = registry.make_config(agent_name, overrides, **fixed)
+  config = make_config(agent_name, domain)
+  _, builder_cls, _ = registry.get(agent_name)
   workdir = _WORKDIR.value or os.path.join(
       _ROOT, 'runs', agent_name, dataset.replace('/', '_'), f'seed_{_SEED.value}')
   settings = {'agent': agent_name, 'label': _LABEL.value or agent_name, 'domain': domain,
@@ -123,26 +132,62 @@ def train(agent_name: str, domain: str) -> dict:
   iterator = data.make_iterator(transitions, builder.iterator_batch_size,
                                 seed=int(jax.random.randint(k_data, (), 0, 2**31 - 1)))
   learner = builder.make_learner(iterator, k_learner)
-  evaluator = evaluation.Evaluator(
-      lambda seed: environments.load(domain, seed=seed), builder.make_evaluation_policy(),
-      learner, num_episodes=_EVAL_EPISODES.value, discount=spec.discount,
-      seed=10_000 + _SEED.value)
+  make_evaluator = _evaluator_factory(agent_name, config, domain, _EVAL_EPISODES.value,
+                                      10_000 + _SEED.value)
+  if _EVALUATORS.value == 'process':
+    import ray
+    os.environ.setdefault('RAY_worker_niceness', '0')  # Ray's default 15 starves them here.
+    ray.init(include_dashboard=False, log_to_driver=False, configure_logging=False)
+    evaluator = remote_evaluation.RayEvaluations(make_evaluator, _NUM_EVALUATORS.value)
+  else:
+    evaluator = remote_evaluation.InlineEvaluations(make_evaluator)
   schedule = offline_training.OfflineConfig(
       num_steps=_STEPS.value, eval_every=_EVAL_EVERY.value, log_every=_LOG_EVERY.value,
       checkpoint_minutes=_CHECKPOINT_MINUTES.value)
-  summary = offline_training.run(
-      learner, evaluator, schedule, workdir, builder.config.updates_per_call,
-      progress=_PROGRESS.value)
+  try:
+    summary = offline_training.run(
+        learner, evaluator, schedule, workdir, builder.config.updates_per_call,
+        progress=_PROGRESS.value)
+  finally:
+    evaluator.close()
+    if _EVALUATORS.value == 'process':
+      ray.shutdown()
   summary['cost_threshold'] = spec.cost_threshold
   return summary
 
 
-def _parse_override(text: str):
+def _evaluator_factory(agent_name, config, domain, num_episodes, seed):
+  """source -> the run's Evaluator; holds only names and the config, so an evaluator
+  process (Ray pickles it) builds its own environments and policy from them."""
+
+  def make_evaluator(source):
+    import environments
+    from cpq_acme import evaluation
+    from cpq_acme.agents import registry
+    spec = environments.domain_spec(domain)
+    _, builder_cls, _ = registry.get(agent_name)
+    builder = builder_cls(config, spec.observation_size, spec.action_size)
+    return evaluation.Evaluator(
+        lambda s: environments.load(domain, seed=s), builder.make_evaluation_policy(), source,
+        num_episodes=num_episodes, discount=spec.discount, seed=seed)
+
+  return make_evaluator
+
+
+def make_config(agent_name: str, domain: str):
+  """The agent's config: its defaults, the domain's cost threshold, then the --config flags."""
+  import environments
+  from cpq_acme import config_utils
   from cpq_acme.agents import registry
-  key, sep, value = text.partition('=')
-  if not sep or not key:
-    raise registry.ConfigOverrideError(f'config override {text!r} is not field=value')
-  return key.strip(), value.strip()
+
+  registry.check_agent(agent_name)
+  environments.check_domain(domain)
+  overrides = config_utils.parse_overrides(_CONFIG.value)
+  config_cls, _, _ = registry.get(agent_name)
+  fixed = {}
+  if 'cost_threshold' in {f.name for f in dataclasses.fields(config_cls)}:
+    fixed['cost_threshold'] = environments.domain_spec(domain).cost_threshold
+  return registry.make_config(agent_name, overrides, **fixed)
 
 
 def _user_errors():
@@ -168,6 +213,10 @@ def main(argv):
   if not flags.FLAGS['verbosity'].present:
     logging.set_verbosity(logging.WARNING)
   try:
+    if _PRINT_CONFIG.value:
+      config = make_config(_AGENT.value, _DOMAIN.value)
+      print(json.dumps(dataclasses.asdict(config), indent=2, sort_keys=True, default=str))
+      return
     summary = train(_AGENT.value, _DOMAIN.value)
   except _user_errors() as e:
     sys.exit(f'error: {e}')
