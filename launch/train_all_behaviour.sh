@@ -1,21 +1,53 @@
 #!/usr/bin/env bash
-# Trains the six behaviour policies, two at a time (each process pinned to one XLA
-# thread, so two fill this 2-core machine). Re-running resumes every unfinished run
-# from its latest checkpoint; finished runs return at once.
+# Trains the behaviour policies of data version 2, two at a time (each process pinned to
+# one XLA thread, so two fill this 2-core machine), and snapshots them into the repository.
 #
-#   nohup launch/train_all_behaviour.sh > runs/behaviour/queue.log 2>&1 &
+#   nohup launch/train_all_behaviour.sh > runs/behaviour_v2/queue.log 2>&1 &
+#   launch/train_all_behaviour.sh snapshot     # copy each run's state into the repository
 #
-# The unsafe policies get the larger budget (they must reach a high return); the safe
-# ones only need to learn to satisfy the cost limit at a modest return. Longest first.
+# Each job is domain:kind:steps[:extra train_behavior.py flags, comma separated]. A run
+# lives in runs/behaviour_v2/<domain>_<kind>[_<tag>] and resumes from its checkpoint there;
+# on a fresh clone it starts from the committed snapshot
+# (rlds_builders/behaviour_policies/v2/<run>/: the newest learner checkpoint, the policy
+# and the curves), refilling the replay first (the Reverb table is too big to commit).
+# Finished runs return at once.
 set -u
 cd "$(dirname "$0")/.."
 export PY=${PY:-.venv/bin/python}
 export MUJOCO_GL=${MUJOCO_GL:-egl} TF_CPP_MIN_LOG_LEVEL=${TF_CPP_MIN_LOG_LEVEL:-2}
-mkdir -p runs/behaviour
-JOBS=${JOBS:-"walker:unsafe:80000 walker:safe:40000 hopper:unsafe:100000 cheetah:unsafe:60000
-cheetah:safe:30000 hopper:safe:40000"}
+RUNS=runs/behaviour_v2
+SNAP=rlds_builders/behaviour_policies/v2
+mkdir -p "$RUNS" "$SNAP"
+
+if [ "${1:-}" = snapshot ]; then
+  for dir in "$RUNS"/*/; do
+    run=$(basename "$dir")
+    [ -d "$dir/checkpoints" ] || continue
+    mkdir -p "$SNAP/$run/checkpoints"
+    latest=$(ls "$dir"/checkpoints/ckpt_*.pkl 2>/dev/null | sort | tail -1)
+    [ -n "$latest" ] || continue
+    rm -f "$SNAP/$run"/checkpoints/ckpt_*.pkl
+    cp "$latest" "$SNAP/$run/checkpoints/"
+    for f in policy.npz evaluation.csv train_episodes.csv learner.csv; do
+      [ -f "$dir/$f" ] && cp "$dir/$f" "$SNAP/$run/"
+    done
+    echo "snapshot $run: $(basename "$latest")"
+  done
+  exit 0
+fi
+
+JOBS=${JOBS:-"hopper:unsafe:1000000 cheetah:unsafe:300000 walker:unsafe:300000"}
 printf '%s\n' $JOBS | xargs -P "${PARALLEL:-2}" -I{} bash -c '
-  IFS=: read -r domain kind steps <<< "{}"
+  IFS=: read -r domain kind steps extra <<< "{}"
+  run=${domain}_${kind}${TAG:+_$TAG}
+  dir='"$RUNS"'/$run
+  if [ ! -d "$dir/checkpoints" ] && [ -d '"$SNAP"'/$run/checkpoints ]; then
+    mkdir -p "$dir" && cp -r '"$SNAP"'/$run/checkpoints "$dir/"
+    for f in evaluation.csv train_episodes.csv learner.csv; do
+      [ -f '"$SNAP"'/$run/$f ] && cp '"$SNAP"'/$run/$f "$dir/"
+    done
+  fi
   $PY launch/train_behavior.py --domain "$domain" --kind "$kind" --steps "$steps" \
-    > "runs/behaviour/${domain}_${kind}.log" 2>&1
-  echo "$(date -Is) ${domain}_${kind} exit $?"'
+    --eval_every 20000 --checkpoint_minutes 10 --progress=false --workdir "$dir" \
+    --output "$dir/policy.npz" ${extra//,/ } > "$dir.log" 2>&1
+  echo "$(date -Is) $run exit $?"'
