@@ -84,8 +84,9 @@ def main(argv):
 
   workdir = tempfile.mkdtemp(prefix='benchmark_online_')
   try:
+    warmup = min(5_000, _WARMUP.value)  # Random actions, then updates from here on.
     run_config = online_training.OnlineConfig(
-        total_steps=_WARMUP.value + _MEASURE.value, random_steps=5_000, min_replay=5_000,
+        total_steps=_WARMUP.value + _MEASURE.value, random_steps=warmup, min_replay=warmup,
         eval_every=10**12, eval_episodes=1, checkpoint_minutes=10**6, num_envs=_NUM_ENVS.value)
     online_training.run(builder, lambda seed: environments.load(domain, seed=seed), run_config,
                         workdir, progress=False)

@@ -1,0 +1,32 @@
+"""The benchmark launchers run and end with their figure line (tiny budgets)."""
+
+import os
+import subprocess
+import sys
+
+import pytest
+
+_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _run(script, *flags):
+  result = subprocess.run([sys.executable, os.path.join(_ROOT, 'launch', script), *flags],
+                          capture_output=True, text=True, timeout=600, cwd=_ROOT)
+  assert result.returncode == 0, result.stderr[-2000:]
+  return result.stdout.strip().splitlines()
+
+
+@pytest.mark.slow
+def test_learner_benchmark_prints_updates_per_second():
+  lines = _run('benchmark.py', '--agent', 'bc_safe', '--calls', '2', '--warmup_calls', '1',
+               '--num_transitions', '5000', '--set', 'hidden=32x32')
+  assert lines[-1].startswith('updates_per_second: ') and float(lines[-1].split()[-1]) > 0
+  assert any('overrides' in line and 'hidden' in line for line in lines)
+
+
+@pytest.mark.slow
+def test_online_benchmark_prints_env_steps_per_second():
+  lines = _run('benchmark_online.py', '--domain', 'cheetah', '--num_envs', '2',
+               '--update_calls', '2', '--warmup_steps', '1000', '--measure_steps', '1000')
+  assert any(line.startswith('update_only_updates_per_second: ') for line in lines)
+  assert lines[-1].startswith('env_steps_per_second: ') and float(lines[-1].split()[-1]) > 0
