@@ -19,6 +19,9 @@ _DOMAINS = flags.DEFINE_list('domains', ['hopper', 'cheetah', 'walker'], 'Domain
 _EPISODES = flags.DEFINE_integer('episodes', 10, 'Episodes per policy and mode.')
 _POLICY_DIR = flags.DEFINE_string(
     'policy_dir', os.path.join(_ROOT, 'rlds_builders', 'behaviour_policies'), 'Policy files.')
+_PATTERN = flags.DEFINE_string(
+    'policy_path', '{policy_dir}/{domain}_{kind}.npz',
+    'Where each policy file is; v2 runs: rlds_builders/behaviour_policies/v2/{domain}_{kind}/policy.npz.')
 _OUTPUT = flags.DEFINE_string('output', os.path.join(_ROOT, 'results', 'behaviour_policies.csv'),
                               'CSV table to write.')
 _SEED = flags.DEFINE_integer('seed', 20_000, 'Seed of the evaluation episodes.')
@@ -36,7 +39,7 @@ def main(argv):
     except environments.UnknownDomainError as e:
       sys.exit(f'error: {e}')
     for kind in behaviour_policy.KINDS:
-      path = os.path.join(_POLICY_DIR.value, f'{domain}_{kind}.npz')
+      path = _PATTERN.value.format(policy_dir=_POLICY_DIR.value, domain=domain, kind=kind)
       try:
         policy = behaviour_policy.load(path, spec.observation_size, spec.action_size)
       except behaviour_policy.PolicyFileError as e:

@@ -23,9 +23,9 @@ if [ "${1:-}" = snapshot ]; then
   for dir in "$RUNS"/*/; do
     run=$(basename "$dir")
     [ -d "$dir/checkpoints" ] || continue
-    mkdir -p "$SNAP/$run/checkpoints"
     latest=$(ls "$dir"/checkpoints/ckpt_*.pkl 2>/dev/null | sort | tail -1)
     [ -n "$latest" ] || continue
+    mkdir -p "$SNAP/$run/checkpoints"
     rm -f "$SNAP/$run"/checkpoints/ckpt_*.pkl
     cp "$latest" "$SNAP/$run/checkpoints/"
     for f in policy.npz evaluation.csv train_episodes.csv learner.csv; do

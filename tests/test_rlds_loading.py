@@ -103,6 +103,7 @@ def test_tfds_build_gives_the_same_data_as_the_python_api(dataset_dir, tmp_path)
   helpers.assert_same_episodes(helpers.read_episodes(built), helpers.read_episodes(dataset_dir))
 
 
+@pytest.mark.slow
 def test_tfds_build_without_policies_fails_in_one_line(tmp_path):
   result = _tfds_build(str(tmp_path / 'tfds'), str(tmp_path / 'no_policies'))
   assert result.returncode != 0
