@@ -30,8 +30,8 @@ run: $(STAMP)
 test: $(STAMP)
 	$(PY) -m pytest -q tests
 
-# The suite without the tests marked slow (end-to-end runs, the tfds build CLI, Beam,
-# killed runs): a few minutes on 2 cores. CI runs `make test`.
+# The suite without the tests marked slow (end-to-end runs, Ray, the tfds build CLI, Beam,
+# killed runs, the longest tiny-CMDP learning runs): a few minutes on 2 cores. CI runs `make test`.
 test-fast: $(STAMP)
 	$(PY) -m pytest -q -m "not slow" tests
 

@@ -250,6 +250,7 @@ def _score(builder, params):
       lambda obs: np.asarray(policy(params, jax.random.PRNGKey(7), jnp.asarray(obs))))
 
 
+@pytest.mark.slow
 def test_bcq_lag_ends_safe_inside_the_support():
   builder, learner, _, history = _trained()
   params = learner.get_variables(['policy'])[0]

@@ -107,6 +107,7 @@ def _config():
       lagrange=lagrange.LagrangeConfig(kind='pid', init=0.0, pid=(1.0, 0.1, 0.0)))
 
 
+@pytest.mark.slow
 def test_bear_lag_learns_the_tiny_cmdp_safely_and_round_trips(tmp_path):
   config = _config()
   builder = bear_lag.BEARLagBuilder(config, tiny_cmdp.OBSERVATION_SIZE, tiny_cmdp.ACTION_SIZE)

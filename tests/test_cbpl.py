@@ -152,6 +152,7 @@ def _member_scores(builder, mixture):
   return scores
 
 
+@pytest.mark.slow
 def test_schedule_runs_every_phase_in_order_then_stops():
   builder, learner, iterator, initial, phases, _ = _trained()
   config = builder.config

@@ -37,6 +37,7 @@ def _trained(num_updates: int = 1500):
   return builder, learner, jax.device_get(history)
 
 
+@pytest.mark.slow
 def test_cpq_finds_the_safe_optimum_inside_the_support():
   builder, learner, _ = _trained()
   policy = jax.jit(builder.make_evaluation_policy())
