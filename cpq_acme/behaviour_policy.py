@@ -101,16 +101,6 @@ def load(path: str, observation_size: int = None, action_size: int = None) -> Be
   return BehaviourPolicy(params=params, metadata=metadata, hidden=tuple(metadata['hidden']))
 
 
-class _FixedSource:
-  """A variable source that always serves the same parameters."""
-
-  def __init__(self, params):
-    self._params = params
-
-  def get_variables(self, names):
-    return [self._params for _ in names]
-
-
 def evaluate(policy: BehaviourPolicy, make_environment, num_episodes: int, discount: float,
              seed: int, sampled: bool = True) -> Dict[str, float]:
   """Runs `num_episodes` episodes side by side (`evaluation.Evaluator`).
@@ -120,12 +110,14 @@ def evaluate(policy: BehaviourPolicy, make_environment, num_episodes: int, disco
   standard deviations of return, episode cost and discounted cost).
   """
   from cpq_acme import evaluation  # pylint: disable=g-import-not-at-top
+  from cpq_acme import remote_evaluation  # pylint: disable=g-import-not-at-top
   net = networks.policy_network(int(policy.params['policy_head']['w'].shape[1]) // 2,
                                 policy.hidden)
   if sampled:
     act = lambda p, k, o: networks.tanh_gaussian_sample(net.apply(p, o), k)[0]
   else:
     act = lambda p, k, o: networks.tanh_gaussian_mode(net.apply(p, o))
-  evaluator = evaluation.Evaluator(make_environment, act, _FixedSource(policy.params),
+  evaluator = evaluation.Evaluator(make_environment, act,
+                                   remote_evaluation.FixedSource(policy.params),
                                    num_episodes=num_episodes, discount=discount, seed=seed)
   return evaluator.run()
