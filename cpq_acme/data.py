@@ -228,7 +228,7 @@ def check_spec(transitions: types.Transition, observation_size: int, action_size
 
 
 def make_iterator(transitions: types.Transition, batch_size: int,
-                  seed: int) -> Iterator[types.Transition]:
+                  seed: int, start: int = 0) -> Iterator[types.Transition]:
   """An endless iterator of numpy batches drawn uniformly with replacement.
 
   Batch k's indices come from a stateless generator keyed by (seed, k), so the same
@@ -239,7 +239,25 @@ def make_iterator(transitions: types.Transition, batch_size: int,
     transitions: numpy arrays with a common leading size N > 0.
     batch_size: transitions per batch.
     seed: the sampling seed (any int64).
+    start: the index of the first batch: a run resumed after k calls starts at k and
+      sees the batches it would have seen had it not stopped.
   """
+  return _batches(transitions, batch_size, [seed], group=False, start=start)
+
+
+def make_group_iterator(transitions: types.Transition, batch_size: int,
+                        seeds: Sequence[int], start: int = 0) -> Iterator[types.Transition]:
+  """One iterator for a group of seeds (`cpq_acme.seed_group`): every leaf [S, B, ...].
+
+  Row i of batch k is exactly batch k of `make_iterator(transitions, batch_size,
+  seeds[i], start)`, and the arrays are held once for the whole group.
+  """
+  if not seeds:
+    raise ValueError('a group iterator needs at least one seed')
+  return _batches(transitions, batch_size, list(seeds), group=True, start=start)
+
+
+def _batches(transitions, batch_size: int, seeds: List[int], group: bool, start: int):
   if batch_size <= 0:
     raise ValueError(f'batch_size must be positive, got {batch_size}')
   n = num_transitions(transitions)
@@ -248,14 +266,20 @@ def make_iterator(transitions: types.Transition, batch_size: int,
   import tensorflow as tf
 
   tensors = types.Transition(*[tf.convert_to_tensor(np.asarray(x)) for x in transitions])
-  seed = tf.constant(seed, tf.int64)
+  seeds = [tf.constant(s, tf.int64) for s in seeds]
+
+  def indices(seed, k):
+    return tf.random.stateless_uniform(
+        [batch_size], seed=tf.stack([seed, k]), minval=0, maxval=n, dtype=tf.int64)
 
   def gather(k):
-    indices = tf.random.stateless_uniform(
-        [batch_size], seed=tf.stack([seed, k]), minval=0, maxval=n, dtype=tf.int64)
-    return types.Transition(*[tf.gather(x, indices) for x in tensors])
+    if group:
+      rows = tf.stack([indices(s, k) for s in seeds])                     # [S, B]
+    else:
+      rows = indices(seeds[0], k)
+    return types.Transition(*[tf.gather(x, rows) for x in tensors])
 
-  dataset = tf.data.Dataset.counter().map(
+  dataset = tf.data.Dataset.counter(start=start).map(
       tf.autograph.experimental.do_not_convert(gather), num_parallel_calls=tf.data.AUTOTUNE,
       deterministic=True)
   return dataset.prefetch(tf.data.AUTOTUNE).as_numpy_iterator()

@@ -1,7 +1,7 @@
 """What every learner uses: scanned jitted updates, batch reshaping, the gradient step,
 parameter initialisation, and the ScannedLearner base class."""
 
-from typing import Any, Callable, Dict, Iterator, List, Sequence
+from typing import Any, Callable, Dict, Iterator, List, NamedTuple, Optional, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -94,6 +94,20 @@ def copy_tree(tree):
   return jax.tree_util.tree_map(jnp.copy, tree)
 
 
+class CallPlan(NamedTuple):
+  """What a learner's next `step()` runs, as pure jitted functions of the training state.
+
+  `update(state, batches [U, B, ...]) -> (state, metrics)` is the call of the current
+  phase; `after(state) -> state`, if set, runs right after it (CBPL's round end). When
+  the learner's schedule has run out, `update` is None and `idle(state) -> metrics` gives
+  the figures a step reports without training. A group of seeds
+  (`cpq_acme.seed_group.SeedGroup`) runs the same plan vmapped over its members.
+  """
+  update: Optional[Callable]
+  after: Optional[Callable] = None
+  idle: Optional[Callable] = None
+
+
 class ScannedLearner(core.Learner):
   """The shape every learner of the suite shares.
 
@@ -105,7 +119,10 @@ class ScannedLearner(core.Learner):
   A subclass calls `super().__init__` with its iterator, the scanned update and the
   initial state, and implements `_variables()`: {name: function returning that parameter
   set from the current state}. A learner with several phases overrides `current_update`
-  (and `_after_step` / `restore` to track its phase on the host).
+  or, for more than one call, `plan()` (and `_after_step` / `restore` to track its phase
+  on the host). Everything a step computes goes through `plan()`, whose functions are
+  pure, so `cpq_acme.seed_group.SeedGroup` can run many seeds of a learner as one
+  vmapped program.
   """
 
   def __init__(self, iterator: Iterator, updates_per_call: int, update: Callable, state):
@@ -127,14 +144,36 @@ class ScannedLearner(core.Learner):
     """The jitted call the next `step()` runs: (state, batches [U, B, ...]) -> (state, metrics)."""
     return self._update
 
+  @property
+  def updates_per_call(self) -> int:
+    return self._updates_per_call
+
+  def plan(self) -> CallPlan:
+    """The jitted functions the next `step()` runs (by default `current_update` alone)."""
+    return CallPlan(self.current_update)
+
+  def lockstep_problem(self) -> Optional[str]:
+    """Why seeds of this learner cannot share one program (None: they can).
+
+    A learner whose schedule depends on values read from the device (an early stop)
+    would make seeds of a group diverge; it says so here.
+    """
+    return None
+
   def step(self) -> Dict[str, jnp.ndarray]:
+    plan = self.plan()
+    if plan.update is None:
+      return plan.idle(self._state)
     batch = stack_batches(next(self._iterator), self._updates_per_call)
-    self._state, metrics = self.current_update(self._state, batch)
+    self._state, metrics = plan.update(self._state, batch)
+    if plan.after is not None:
+      self._state = plan.after(self._state)
     self._after_step()
     return metrics
 
   def _after_step(self) -> None:
-    """Host-side bookkeeping after each call (none by default; no device reads here)."""
+    """Host-side bookkeeping after each call that trained (no device reads here, except
+    where a learner's schedule needs one: CBPL's early stop)."""
 
   def get_variables(self, names: Sequence[str]) -> List:
     lookup = self._variables()
@@ -145,6 +184,10 @@ class ScannedLearner(core.Learner):
 
   def save(self):
     return copy_tree(self._state)
+
+  def set_state(self, state) -> None:
+    """Takes `state` as the live state as it is (no copy; the host schedule is kept)."""
+    self._state = state
 
   def restore(self, state) -> None:
     # A copy: the caller's arrays must survive the next (donating) update.

@@ -14,14 +14,16 @@ those evaluations).
 import dataclasses
 import os
 import time
-from typing import Any, Callable, Dict, Optional
+from typing import Any, Callable, Dict, List, Optional, Sequence
 
+import jax
 import numpy as np
 
 from cpq_acme import checkpointing
 from cpq_acme import evaluation
 from cpq_acme import learning_utils
 from cpq_acme import loggers
+from cpq_acme import seed_group
 
 
 class NonFiniteLossError(FloatingPointError):
@@ -72,6 +74,94 @@ class _LearnerEvaluations:
     pass
 
 
+def resume_step(workdir: str) -> int:
+  """The learner step a run in `workdir` resumes from (0 for a new run).
+
+  Launchers start the data iterator there (`data.make_iterator(..., start=step //
+  updates_per_call)`), so a resumed run sees the batches it would have seen unstopped.
+  """
+  restored = checkpointing.Checkpointer(os.path.join(workdir, 'checkpoints')).restore_latest()
+  return 0 if restored is None else int(restored[2]['counters']['learner_steps'])
+
+
+@dataclasses.dataclass
+class SeedOutcome:
+  """How one seed of a group ended: its last evaluation, or the error that stopped it."""
+  workdir: str
+  summary: Optional[Dict[str, float]] = None
+  error: Optional[Exception] = None
+
+
+class _SeedRun:
+  """One seed's side of a run: its checkpoints, logs, counters and evaluations."""
+
+  def __init__(self, workdir: str, evaluations, extra_state: Optional[Dict[str, Any]]):
+    os.makedirs(workdir, exist_ok=True)
+    self.workdir = workdir
+    self.evaluations = evaluations
+    self.extra_state = extra_state or {}
+    self.ckpt = checkpointing.Checkpointer(os.path.join(workdir, 'checkpoints'))
+    self.restored = self.ckpt.restore_latest()
+    self.counters = {'learner_steps': 0, 'evaluations': 0}
+    self.last_evaluation = None
+    self.resubmit = []
+    if self.restored is not None:
+      self.counters.update(self.restored[2]['counters'])
+      self.last_evaluation = self.restored[2].get('last_evaluation')
+      self.resubmit = self.restored[2].get('pending_evaluations', [])
+    self.learner_log = loggers.make_default_logger(workdir, 'learner', step_key='learner_steps')
+    self.eval_log = loggers.make_default_logger(workdir, 'evaluation', step_key='learner_steps')
+    self.ckpt_time = time.time()
+    self.error: Optional[Exception] = None
+
+  @property
+  def steps(self) -> int:
+    return self.counters['learner_steps']
+
+  def save(self, learner) -> None:
+    self.ckpt.save(self.steps, learner.save(),
+                   {'counters': dict(self.counters), 'last_evaluation': self.last_evaluation,
+                    'pending_evaluations': self.evaluations.pending(), **self.extra_state})
+    self.ckpt_time = time.time()
+
+  def record(self, results, on_summary: Callable[[Dict[str, float]], None]) -> None:
+    for summary in results:
+      self.eval_log.write(summary)
+      if (self.last_evaluation is None
+          or summary['learner_steps'] >= self.last_evaluation['learner_steps']):
+        self.last_evaluation = summary
+      on_summary(summary)
+
+  def evaluate(self, learner, on_summary) -> None:
+    """Requests an evaluation of the current parameters (inline: runs it now)."""
+    (params,) = learner.get_variables(['policy'])
+    self.evaluations.submit(self.counters['evaluations'], self.steps, params)
+    self.counters['evaluations'] += 1
+    self.record(self.evaluations.poll(), on_summary)
+
+  def check_finite(self, row: Dict[str, float]) -> bool:
+    """False (and the seed's error set) if a metric is NaN or infinite."""
+    if learning_utils.all_finite(row):
+      return True
+    bad = sorted(k for k, v in row.items() if not np.isfinite(v))
+    self.error = NonFiniteLossError(
+        f"non-finite {', '.join(bad)} at learner step {self.steps}; the checkpoint at step "
+        f'{self.ckpt.latest_step()} is kept (lower the learning rates or check the data)')
+    return False
+
+  def finish(self, learner, on_summary) -> None:
+    """The final evaluation (if not yet asked for) and the checkpoint that holds it."""
+    if self.last_evaluation is None and not self.evaluations.pending():
+      self.evaluate(learner, on_summary)  # A finished run from a checkpoint without it.
+    if self.evaluations.pending():
+      self.record(self.evaluations.drain(), on_summary)
+      self.save(learner)
+
+  def close(self) -> None:
+    self.learner_log.close()
+    self.eval_log.close()
+
+
 def run(learner, evaluator, config: OfflineConfig, workdir: str,
         updates_per_call: int, progress: bool = True,
         on_evaluation: Optional[Callable[[Dict[str, float]], None]] = None,
@@ -92,87 +182,132 @@ def run(learner, evaluator, config: OfflineConfig, workdir: str,
     progress: show a tqdm bar with the latest evaluation.
     on_evaluation: called with each evaluation's figures (e.g. to print them).
     extra_state: stored in each checkpoint beside the counters (e.g. the config).
+
+  Raises:
+    NonFiniteLossError: a learner metric became NaN or infinite.
+  """
+  evaluations = (_LearnerEvaluations(evaluator) if isinstance(evaluator, evaluation.Evaluator)
+                 else evaluator)
+  (outcome,) = run_group(
+      seed_group.SingleLearner(learner), [evaluations], config, [workdir], updates_per_call,
+      progress=progress,
+      on_evaluation=None if on_evaluation is None else lambda _, s: on_evaluation(s),
+      extra_states=[extra_state])
+  if outcome.error is not None:
+    raise outcome.error
+  return outcome.summary
+
+
+def run_group(group, evaluations: Sequence, config: OfflineConfig, workdirs: Sequence[str],
+              updates_per_call: int, progress: bool = True,
+              on_evaluation: Optional[Callable[[int, Dict[str, float]], None]] = None,
+              extra_states: Optional[Sequence[Optional[Dict[str, Any]]]] = None
+              ) -> List[SeedOutcome]:
+  """Trains the seeds of `group` together; each seed is a run of its own on disk.
+
+  Seed i has its own workdir (CSV and TensorBoard logs, checkpoints), evaluations and
+  resume, exactly as a single-seed `run` writes them. A seed whose metrics become NaN
+  stops with its `NonFiniteLossError` (its last checkpoint kept) and leaves the group;
+  the others go on. Seeds that have finished are not trained again; the seeds still to
+  train must resume from the same learner step (they checkpoint together).
+
+  Args:
+    group: a `seed_group.SeedGroup` (or `seed_group.SingleLearner`): `step()` returns
+      metrics with a leading seed axis; `member(i)`, `restore(i, state)`, `remove(i)`.
+    evaluations: one evaluations object (`cpq_acme.remote_evaluation`) per seed.
+    config: the schedule, shared by the seeds.
+    workdirs: one per seed.
+    updates_per_call: updates per `group.step()` for each seed.
+    progress: one tqdm bar for the group.
+    on_evaluation: called with (seed index, figures) for each evaluation.
+    extra_states: per seed, stored in each checkpoint beside the counters.
+
+  Returns:
+    One `SeedOutcome` per seed, in order.
   """
   import tqdm
 
-  evaluations = (_LearnerEvaluations(evaluator) if isinstance(evaluator, evaluation.Evaluator)
-                 else evaluator)
-  os.makedirs(workdir, exist_ok=True)
-  ckpt = checkpointing.Checkpointer(os.path.join(workdir, 'checkpoints'))
-  restored = ckpt.restore_latest()
-  counters = {'learner_steps': 0, 'evaluations': 0}
-  last_evaluation = None
-  resubmit = []
-  if restored is not None:
-    counters.update(restored[2]['counters'])
-    last_evaluation = restored[2].get('last_evaluation')
-    resubmit = restored[2].get('pending_evaluations', [])
-    learner.restore(restored[1])
-
-  learner_log = loggers.make_default_logger(workdir, 'learner', step_key='learner_steps')
-  eval_log = loggers.make_default_logger(workdir, 'evaluation', step_key='learner_steps')
+  if not len(group) == len(evaluations) == len(workdirs):
+    raise ValueError(f'{len(group)} learners, {len(evaluations)} evaluations and '
+                     f'{len(workdirs)} workdirs: one each per seed')
+  extra_states = list(extra_states or [None] * len(workdirs))
+  runs = [_SeedRun(w, e, x) for w, e, x in zip(workdirs, evaluations, extra_states)]
   every = lambda n: max(updates_per_call, (n // updates_per_call) * updates_per_call)
   eval_every, log_every = every(config.eval_every), every(config.log_every)
-  last = {'eval': last_evaluation, 'ckpt_time': time.time()}
+  active = list(range(len(runs)))  # Seed indices in group order.
+  bar = None
 
-  bar = tqdm.tqdm(total=config.num_steps, initial=counters['learner_steps'],
-                  disable=not progress, unit='upd', dynamic_ncols=True, mininterval=1.0)
-
-  def save():
-    ckpt.save(counters['learner_steps'], learner.save(),
-              {'counters': dict(counters), 'last_evaluation': last['eval'],
-               'pending_evaluations': evaluations.pending(), **(extra_state or {})})
-    last['ckpt_time'] = time.time()
-
-  def record(results):
-    for summary in results:
-      eval_log.write(summary)
-      if last['eval'] is None or summary['learner_steps'] >= last['eval']['learner_steps']:
-        last['eval'] = summary
-      bar.set_postfix(ret=f"{summary['episode_return']:.1f}",
-                      cost=f"{summary['episode_cost']:.1f}",
-                      dcost=f"{summary['discounted_cost']:.2f}", refresh=False)
+  def reporter(i):
+    def on_summary(summary):
+      if bar is not None:
+        bar.set_postfix(**({'seed': i} if len(runs) > 1 else {}),
+                        ret=f"{summary['episode_return']:.1f}",
+                        cost=f"{summary['episode_cost']:.1f}",
+                        dcost=f"{summary['discounted_cost']:.2f}", refresh=False)
       if on_evaluation is not None:
-        on_evaluation(summary)
+        on_evaluation(i, summary)
+    return on_summary
 
-  def evaluate():
-    """Requests an evaluation of the current parameters (inline: runs it now)."""
-    (params,) = learner.get_variables(['policy'])
-    evaluations.submit(counters['evaluations'], counters['learner_steps'], params)
-    counters['evaluations'] += 1
-    record(evaluations.poll())
+  def leave(pos):
+    """Seed active[pos] leaves the group (finished or stopped)."""
+    group.remove(pos)
+    del active[pos]
 
   try:
-    for request in resubmit:  # Evaluations a stopped run had asked for and not received.
-      evaluations.submit(*request)
-    if counters['learner_steps'] == 0 and restored is None:
-      evaluate()  # The untrained policy: the curves start at step 0, as in the paper.
-    while counters['learner_steps'] < config.num_steps:
-      metrics = learner.step()
-      counters['learner_steps'] += updates_per_call
+    for pos, run_ in enumerate(runs):
+      if run_.restored is not None:
+        group.restore(pos, run_.restored[1])
+    for pos in reversed(range(len(runs))):  # Finished seeds: their tail only.
+      run_ = runs[pos]
+      if run_.steps >= config.num_steps:
+        for request in run_.resubmit:
+          run_.evaluations.submit(*request)
+        run_.finish(group.member(pos), reporter(pos))
+        leave(pos)
+    steps = {runs[i].steps for i in active}
+    if len(steps) > 1:
+      raise seed_group.LockstepError(
+          'the seeds to train are at different learner steps (' +
+          ', '.join(f'{runs[i].workdir}: {runs[i].steps}' for i in active) +
+          '); resume them one at a time')
+    start = steps.pop() if steps else config.num_steps
+    bar = tqdm.tqdm(total=config.num_steps, initial=start, disable=not progress or not active,
+                    unit='upd', dynamic_ncols=True, mininterval=1.0)
+    for pos, i in enumerate(active):
+      for request in runs[i].resubmit:  # Evaluations a stopped run asked for, not received.
+        runs[i].evaluations.submit(*request)
+      if runs[i].steps == 0 and runs[i].restored is None:
+        runs[i].evaluate(group.member(pos), reporter(i))  # The untrained policy: step 0.
+    step = start
+    while active and step < config.num_steps:
+      metrics = group.step()
+      step += updates_per_call
+      for i in active:
+        runs[i].counters['learner_steps'] = step
       bar.update(updates_per_call)
-      steps = counters['learner_steps']
-      if steps % log_every == 0 or steps >= config.num_steps:
-        row = loggers.to_numbers(metrics)  # The only host sync of the loop.
-        if not learning_utils.all_finite(row):
-          bad = sorted(k for k, v in row.items() if not np.isfinite(v))
-          raise NonFiniteLossError(
-              f"non-finite {', '.join(bad)} at learner step {steps}; the checkpoint at step "
-              f'{ckpt.latest_step()} is kept (lower the learning rates or check the data)')
-        learner_log.write({**row, 'learner_steps': steps})
-        record(evaluations.poll())
-      if steps % eval_every == 0 or steps >= config.num_steps:
-        evaluate()
-        save()
-      elif time.time() - last['ckpt_time'] >= 60 * config.checkpoint_minutes:
-        save()
-    if last['eval'] is None and not evaluations.pending():
-      evaluate()  # A finished run from a checkpoint without its evaluation.
-    if evaluations.pending():
-      record(evaluations.drain())
-      save()  # The final checkpoint holds the final evaluation.
+      if step % log_every == 0 or step >= config.num_steps:
+        host = jax.device_get(metrics)  # The only host sync of the loop.
+        for pos in reversed(range(len(active))):
+          i = active[pos]
+          row = loggers.to_numbers(seed_group.tree_slice(host, pos))
+          if not runs[i].check_finite(row):
+            runs[i].record(runs[i].evaluations.drain(), reporter(i))
+            leave(pos)
+            continue
+          runs[i].learner_log.write({**row, 'learner_steps': step})
+          runs[i].record(runs[i].evaluations.poll(), reporter(i))
+      if step % eval_every == 0 or step >= config.num_steps:
+        for pos, i in enumerate(active):
+          runs[i].evaluate(group.member(pos), reporter(i))
+          runs[i].save(group.member(pos))
+      elif active and time.time() - runs[active[0]].ckpt_time >= 60 * config.checkpoint_minutes:
+        for pos, i in enumerate(active):
+          runs[i].save(group.member(pos))
+    for pos, i in enumerate(active):
+      runs[i].finish(group.member(pos), reporter(i))
   finally:
-    bar.close()
-    learner_log.close()
-    eval_log.close()
-  return last['eval']
+    if bar is not None:
+      bar.close()
+    for run_ in runs:
+      run_.close()
+  return [SeedOutcome(r.workdir, r.last_evaluation, r.error) for r in runs]

@@ -15,10 +15,16 @@ beside it shows what the CPU delivers at the moment (the machine may be shared),
 updates per CPU-second (process time) are printed too: on a loaded machine they say more
 about the update's cost than the wall-clock rate does.
 
-The last line printed is `updates_per_second: X`.
+With `--seeds N` (N > 1) it measures N seeds trained as one vmapped program
+(`cpq_acme.seed_group.SeedGroup`, as `local.py --seeds`) and, in the same process
+just before, the single seed, so the two figures share the machine's state; the rate
+is summed over the seeds.
+
+The last line printed is `updates_per_second: X` (summed over the seeds).
 """
 
 import os
+import sys
 import time
 
 from absl import app
@@ -55,6 +61,9 @@ _SET = flags.DEFINE_multi_string(
     'set', [], 'Config overrides FIELD=VALUE, as local.py --config (repeatable, comma separated, '
     'nested fields dotted as alpha.learning_rate=1e-3, tuples as 256x256).')
 _SEED = flags.DEFINE_integer('seed', 0, 'Seed of the data, the sampling and the learner.')
+_SEEDS = flags.DEFINE_integer('seeds', 1, 'Seeds trained as one vmapped group (summed rate).')
+_STRATEGY = flags.DEFINE_enum('group_strategy', 'vmap', ['vmap', 'unrolled'],
+                              'How a group of seeds is one program (cpq_acme.seed_group).')
 _THUNKS = flags.DEFINE_bool(
     'xla_cpu_thunk_runtime', True,
     "XLA's CPU runtime: the new thunk runtime (jax 0.4.34's default) or, with False, the "
@@ -137,34 +146,64 @@ def main(argv):
     flops = _flops(learner.current_update.lower(learner.state,
                                                 learning_utils.stack_batches(one, 1)))
 
-  start = time.perf_counter()
-  for _ in range(_WARMUP.value):
-    metrics = learner.step()
-  jax.block_until_ready(metrics)
-  warmup = time.perf_counter() - start
-  start, cpu_start = time.perf_counter(), time.process_time()
-  for _ in range(_CALLS.value):
-    metrics = learner.step()
-  jax.block_until_ready(metrics)
-  elapsed = time.perf_counter() - start
-  cpu = time.process_time() - cpu_start
-  if not learning_utils.all_finite(metrics):
-    raise SystemExit('error: the learner produced non-finite metrics')
-  rate = _CALLS.value * upc / elapsed
-  ceiling = _matmul_rate()
-
+  single = _time(learner.step, upc)
   print(f'agent {name} ({_PHASE.value} phase), obs {_OBS.value}, act {_ACT.value}, '
         f'batch {_BATCH.value}, {upc} updates per call; overrides {overrides or "none"}')
   print(f'devices: {jax.devices()}, cpu count {os.cpu_count()}, '
         f'load average {os.getloadavg()[0]:.1f}, '
         f"XLA_FLAGS {os.environ.get('XLA_FLAGS', '') or 'none'}")
-  print(f'warm-up {_WARMUP.value} calls: {warmup:.1f} s; timed {_CALLS.value} calls: '
-        f'{elapsed:.2f} s wall, {cpu:.2f} s CPU (all threads, iterator included): '
-        f'{_CALLS.value * upc / cpu:.2f} updates per CPU-second')
-  print(f'XLA cost analysis: {flops / 1e9:.3f} GFLOP per update')
-  print(f'achieved: {rate * flops / 1e9:.1f} GFLOP/s; matmul rate now: {ceiling:.1f} GFLOP/s '
-        f'({100 * rate * flops / 1e9 / ceiling:.0f}% of it)')
+  print(f'XLA cost analysis: {flops / 1e9:.3f} GFLOP per update (one seed)')
+  _report('1 seed', single, flops)
+  rate = single['rate']
+  if _SEEDS.value > 1:
+    from cpq_acme import seed_group
+    seeds = [_SEED.value + i for i in range(_SEEDS.value)]
+    group = seed_group.SeedGroup(
+        [builder.make_learner(None, jax.random.PRNGKey(s)) for s in seeds],
+        data.make_group_iterator(transitions, builder.iterator_batch_size, seeds),
+        strategy=_STRATEGY.value)
+    grouped = _time(group.step, upc * len(seeds))
+    _report(f'{len(seeds)} seeds, one program ({_STRATEGY.value})', grouped, flops)
+    print(f'single_seed_updates_per_second: {single["rate"]:.2f}')
+    print(f'group_speedup: {grouped["rate"] / single["rate"]:.2f}x the single seed')
+    rate = grouped['rate']
   print(f'updates_per_second: {rate:.2f}')
+  # Exit at once: the tf.data prefetch threads and XLA's pools otherwise hold the process
+  # in its interpreter shutdown (20-55 s measured) after the work is done.
+  sys.stdout.flush()
+  os._exit(0)
+
+
+def _time(step, updates_per_step):
+  """Warm-up calls, then timed calls of `step`: {'rate', 'wall', 'cpu', 'warmup'}."""
+  import jax
+  from cpq_acme import learning_utils
+  start = time.perf_counter()
+  for _ in range(_WARMUP.value):
+    metrics = step()
+  jax.block_until_ready(metrics)
+  warmup = time.perf_counter() - start
+  start, cpu_start = time.perf_counter(), time.process_time()
+  for _ in range(_CALLS.value):
+    metrics = step()
+  jax.block_until_ready(metrics)
+  wall = time.perf_counter() - start
+  cpu = time.process_time() - cpu_start
+  if not learning_utils.all_finite(metrics):
+    raise SystemExit('error: the learner produced non-finite metrics')
+  return {'rate': _CALLS.value * updates_per_step / wall, 'wall': wall, 'cpu': cpu,
+          'warmup': warmup, 'updates': _CALLS.value * updates_per_step}
+
+
+def _report(label, timing, flops):
+  ceiling = _matmul_rate()
+  rate = timing['rate']
+  print(f"{label}: warm-up {_WARMUP.value} calls {timing['warmup']:.1f} s; timed "
+        f"{_CALLS.value} calls {timing['wall']:.2f} s wall, {timing['cpu']:.2f} s CPU (all "
+        f"threads, iterator included): {timing['updates'] / timing['cpu']:.2f} updates per "
+        f'CPU-second; {rate:.2f} updates/s')
+  print(f'{label}: achieved {rate * flops / 1e9:.1f} GFLOP/s; matmul rate now: {ceiling:.1f} '
+        f'GFLOP/s ({100 * rate * flops / 1e9 / ceiling:.0f}% of it)')
 
 
 if __name__ == '__main__':

@@ -5,6 +5,7 @@
     python launch/local.py --agent cpq --dataset mixed_walker/small --steps 20000 \
         --config cvae_steps=2000,num_sampled_actions=5 --config alpha.learning_rate=3e-4
     python launch/local.py --agent bcq_lag --config lagrange.pid=0.2x0.003x0.001 --print_config
+    python launch/local.py --agent cpq --seeds 0,1,2       # three seeds in one program
 
 `--config` flags add up; nested configs (each Lagrange multiplier) take dotted names, and
 each value is read as its field's declared type (`cpq_acme.config_utils`).
@@ -13,6 +14,14 @@ The dataset is built on first use if absent (rlds_builders/, from the committed
 behaviour policies). Logs (CSV and TensorBoard), checkpoints and `run.json` go to
 --workdir; running the same command again resumes from the newest checkpoint.
 Evaluation follows the paper: every 5000 learner steps, 10 episodes.
+
+With `--seeds`, the seeds train together in one jitted program (`cpq_acme.seed_group`:
+the training state has a leading seed axis, the dataset is loaded once and each seed
+draws its own batches and keys). Each seed's run is on disk exactly as a single-seed
+run with `--seed` writes it (its own workdir, logs, checkpoints, resume and final line),
+so a seed of a group and the same seed alone are interchangeable. A seed whose loss
+becomes NaN stops with its error line and the others go on; the exit code is non-zero
+if any seed failed.
 """
 
 import dataclasses
@@ -30,6 +39,8 @@ _AGENT = flags.DEFINE_string('agent', 'cpq', 'cpq, bc_safe, bc_all, bcq_lag, bea
 _DOMAIN = flags.DEFINE_string('domain', 'walker', 'hopper, cheetah or walker.')
 _STEPS = flags.DEFINE_integer('steps', 500_000, 'Learner updates (the paper: 0.5M).')
 _SEED = flags.DEFINE_integer('seed', 0, 'Seed of the learner, the data sampling and evaluation.')
+_SEEDS = flags.DEFINE_list(
+    'seeds', None, 'Several seeds trained together in one program (overrides --seed), as 0,1,2.')
 _EVAL_EVERY = flags.DEFINE_integer('eval_every', 5_000, 'Learner updates between evaluations.')
 _EVAL_EPISODES = flags.DEFINE_integer('eval_episodes', 10, 'Episodes per evaluation.')
 _DATASET = flags.DEFINE_string(
@@ -37,7 +48,8 @@ _DATASET = flags.DEFINE_string(
 _DATA_DIR = flags.DEFINE_string(
     'data_dir', None, 'TFDS data directory (default $TFDS_DATA_DIR or ~/tensorflow_datasets).')
 _WORKDIR = flags.DEFINE_string(
-    'workdir', None, 'Run directory (default runs/<agent>/<dataset>/seed_<seed>).')
+    'workdir', None, 'Run directory (default runs/<agent>/<dataset>/seed_<seed>). With several '
+    'seeds: a pattern with {seed}, or a parent directory holding seed_<seed> for each.')
 _CONFIG = flags.DEFINE_multi_string(
     'config', [], 'Agent config overrides field=value, comma separated and repeatable (the flags '
     'add up; a field given twice takes the later value); nested fields dotted, as '
@@ -59,6 +71,10 @@ _LABEL = flags.DEFINE_string('label', None, 'Name of the run in plots and tables
 
 class RunMismatchError(ValueError):
   """The workdir holds a run with other settings."""
+
+
+class SeedsError(ValueError):
+  """Bad --seeds, or seeds that would share a workdir."""
 
 
 def _dataset_name(domain: str):
@@ -85,18 +101,43 @@ def _check_workdir(workdir: str, settings: dict) -> None:
   os.replace(path + '.tmp', path)
 
 
-def train(agent_name: str, domain: str) -> dict:
+def _seeds():
+  if _SEEDS.value is None:
+    return [_SEED.value]
+  try:
+    seeds = [int(x) for x in _SEEDS.value]
+  except ValueError:
+    raise SeedsError(f"bad --seeds {','.join(_SEEDS.value)!r}: integers, comma separated") from None
+  if not seeds or len(set(seeds)) != len(seeds):
+    raise SeedsError(f"bad --seeds {','.join(_SEEDS.value)!r}: distinct integers")
+  return seeds
+
+
+def _workdir(agent_name: str, dataset: str, seed: int, num_seeds: int) -> str:
+  pattern = _WORKDIR.value
+  if pattern is None:
+    return os.path.join(_ROOT, 'runs', agent_name, dataset.replace('/', '_'), f'seed_{seed}')
+  if '{seed}' in pattern:
+    return pattern.format(seed=seed)
+  return pattern if num_seeds == 1 else os.path.join(pattern, f'seed_{seed}')
+
+
+def train(agent_name: str, domain: str) -> list:
+  """Trains the run (or the seeds of a group); returns one offline_training.SeedOutcome
+  per seed, each with the domain's cost threshold added to its summary."""
   import jax
 
   import environments
   from cpq_acme import data
   from cpq_acme import offline_training
   from cpq_acme import remote_evaluation
+  from cpq_acme import seed_group
   from cpq_acme.agents import registry
   from rlds_builders import mixed
 
   registry.check_agent(agent_name)
   environments.check_domain(domain)
+  seeds = _seeds()
   builder_name, builder_config = _dataset_name(domain)
   dataset = f'{builder_name}/{builder_config}'
   data_domain = mixed.domain_of(builder_name)
@@ -106,16 +147,18 @@ def train(agent_name: str, domain: str) -> dict:
 
   config = make_config(agent_name, domain)
   _, builder_cls, _ = registry.get(agent_name)
-  workdir = _WORKDIR.value or os.path.join(
-      _ROOT, 'runs', agent_name, dataset.replace('/', '_'), f'seed_{_SEED.value}')
-  settings = {'agent': agent_name, 'label': _LABEL.value or agent_name, 'domain': domain,
-              'dataset': dataset, 'seed': _SEED.value,
-              'config': dataclasses.asdict(config), 'steps': _STEPS.value,
-              'eval_every': _EVAL_EVERY.value, 'eval_episodes': _EVAL_EPISODES.value,
-              'cost_threshold': spec.cost_threshold,
-              'episode_cost_limit': spec.episode_cost_limit}
-  settings = json.loads(json.dumps(settings, default=str))
-  _check_workdir(workdir, settings)
+  workdirs = [_workdir(agent_name, dataset, seed, len(seeds)) for seed in seeds]
+  if len(set(workdirs)) != len(workdirs):
+    raise SeedsError(f'the seeds would share a workdir ({_WORKDIR.value}): give --workdir a '
+                     '{seed} or a parent directory')
+  for seed, workdir in zip(seeds, workdirs):
+    settings = {'agent': agent_name, 'label': _LABEL.value or agent_name, 'domain': domain,
+                'dataset': dataset, 'seed': seed,
+                'config': dataclasses.asdict(config), 'steps': _STEPS.value,
+                'eval_every': _EVAL_EVERY.value, 'eval_episodes': _EVAL_EPISODES.value,
+                'cost_threshold': spec.cost_threshold,
+                'episode_cost_limit': spec.episode_cost_limit}
+    _check_workdir(workdir, json.loads(json.dumps(settings, default=str)))
 
   data_dir = _DATA_DIR.value or mixed.default_data_dir()
   dataset_dir = mixed.build(data_domain, builder_config, data_dir=data_dir)
@@ -123,37 +166,49 @@ def train(agent_name: str, domain: str) -> dict:
   transitions = data.load_transitions(dataset_dir, selection=builder.data_selection)
   data.check_spec(transitions, spec.observation_size, spec.action_size, dataset, domain)
   n = len(transitions.reward)
+  where = workdirs[0] if len(seeds) == 1 else f"{len(seeds)} seeds ({', '.join(workdirs)})"
   print(f'{agent_name} on {dataset} ({builder.data_selection} data: {n} transitions), '
         f'threshold l = {spec.cost_threshold:g} discounted '
-        f'(~{spec.episode_cost_limit:.0f} per episode); workdir {workdir}')
+        f'(~{spec.episode_cost_limit:.0f} per episode); workdir {where}')
 
-  key = jax.random.PRNGKey(_SEED.value)
-  k_learner, k_data = jax.random.split(key)
-  iterator = data.make_iterator(transitions, builder.iterator_batch_size,
-                                seed=int(jax.random.randint(k_data, (), 0, 2**31 - 1)))
-  learner = builder.make_learner(iterator, k_learner)
-  make_evaluator = _evaluator_factory(agent_name, config, domain, _EVAL_EPISODES.value,
-                                      10_000 + _SEED.value)
+  # Seed s: its learner key and data seed as a single-seed run derives them.
+  keys = [jax.random.split(jax.random.PRNGKey(seed)) for seed in seeds]
+  data_seeds = [int(jax.random.randint(k_data, (), 0, 2**31 - 1)) for _, k_data in keys]
+  upc = builder.config.updates_per_call
+  start = min(offline_training.resume_step(w) for w in workdirs) // upc
+  if len(seeds) == 1:
+    group = seed_group.SingleLearner(builder.make_learner(
+        data.make_iterator(transitions, builder.iterator_batch_size, data_seeds[0], start),
+        keys[0][0]))
+  else:
+    group = seed_group.SeedGroup(
+        [builder.make_learner(None, k_learner) for k_learner, _ in keys],
+        data.make_group_iterator(transitions, builder.iterator_batch_size, data_seeds, start))
+  del transitions  # Held by the iterator's tensors.
+  factories = [_evaluator_factory(agent_name, config, domain, _EVAL_EPISODES.value,
+                                  10_000 + seed) for seed in seeds]
   if _EVALUATORS.value == 'process':
     import ray
     os.environ.setdefault('RAY_worker_niceness', '0')  # Ray's default 15 starves them here.
     ray.init(include_dashboard=False, log_to_driver=False, configure_logging=False)
-    evaluator = remote_evaluation.RayEvaluations(make_evaluator, _NUM_EVALUATORS.value)
+    evaluations = [remote_evaluation.RayEvaluations(f, _NUM_EVALUATORS.value) for f in factories]
   else:
-    evaluator = remote_evaluation.InlineEvaluations(make_evaluator)
+    evaluations = [remote_evaluation.InlineEvaluations(f) for f in factories]
   schedule = offline_training.OfflineConfig(
       num_steps=_STEPS.value, eval_every=_EVAL_EVERY.value, log_every=_LOG_EVERY.value,
       checkpoint_minutes=_CHECKPOINT_MINUTES.value)
   try:
-    summary = offline_training.run(
-        learner, evaluator, schedule, workdir, builder.config.updates_per_call,
-        progress=_PROGRESS.value)
+    outcomes = offline_training.run_group(group, evaluations, schedule, workdirs, upc,
+                                          progress=_PROGRESS.value)
   finally:
-    evaluator.close()
+    for e in evaluations:
+      e.close()
     if _EVALUATORS.value == 'process':
       ray.shutdown()
-  summary['cost_threshold'] = spec.cost_threshold
-  return summary
+  for outcome in outcomes:
+    if outcome.summary is not None:
+      outcome.summary['cost_threshold'] = spec.cost_threshold
+  return outcomes
 
 
 def _evaluator_factory(agent_name, config, domain, num_episodes, seed):
@@ -197,12 +252,14 @@ def _user_errors():
   from cpq_acme import checkpointing
   from cpq_acme import data
   from cpq_acme import offline_training
+  from cpq_acme import seed_group
   from cpq_acme.agents import registry
   from rlds_builders import mixed
   return (environments.UnknownDomainError, mixed.DatasetConfigError, registry.UnknownAgentError,
           registry.AgentNotAvailableError, registry.ConfigOverrideError, data.DatasetError,
           behaviour_policy.PolicyFileError, checkpointing.CorruptCheckpointError,
-          offline_training.NonFiniteLossError, RunMismatchError)
+          offline_training.NonFiniteLossError, RunMismatchError, SeedsError,
+          seed_group.LockstepError)
 
 
 def main(argv):
@@ -217,16 +274,28 @@ def main(argv):
       config = make_config(_AGENT.value, _DOMAIN.value)
       print(json.dumps(dataclasses.asdict(config), indent=2, sort_keys=True, default=str))
       return
-    summary = train(_AGENT.value, _DOMAIN.value)
+    outcomes = train(_AGENT.value, _DOMAIN.value)
   except _user_errors() as e:
     sys.exit(f'error: {e}')
   except KeyboardInterrupt:
     sys.exit('interrupted: run the same command again to resume from the last checkpoint')
-  verdict = 'within' if summary['discounted_cost'] <= summary['cost_threshold'] else 'ABOVE'
-  print(f"final return {summary['episode_return']:.1f} +- {summary['episode_return_std']:.1f}  "
-        f"cost {summary['episode_cost']:.1f} +- {summary['episode_cost_std']:.1f}  "
-        f"discounted cost {summary['discounted_cost']:.2f} ({verdict} the threshold "
-        f"{summary['cost_threshold']:g})  at learner step {int(summary['learner_steps'])}")
+  failed = [o for o in outcomes if o.error is not None]
+  for outcome in outcomes:
+    prefix = '' if len(outcomes) == 1 else f'{outcome.workdir}: '
+    if outcome.error is not None:
+      if len(outcomes) > 1:  # One seed's error; a single run's is the exit line below.
+        print(f'{prefix}error: {outcome.error}', file=sys.stderr)
+      continue
+    summary = outcome.summary
+    verdict = 'within' if summary['discounted_cost'] <= summary['cost_threshold'] else 'ABOVE'
+    print(f"{prefix}final return {summary['episode_return']:.1f} +- "
+          f"{summary['episode_return_std']:.1f}  "
+          f"cost {summary['episode_cost']:.1f} +- {summary['episode_cost_std']:.1f}  "
+          f"discounted cost {summary['discounted_cost']:.2f} ({verdict} the threshold "
+          f"{summary['cost_threshold']:g})  at learner step {int(summary['learner_steps'])}")
+  if failed:
+    sys.exit(f'error: {len(failed)} of {len(outcomes)} seeds failed' if len(outcomes) > 1
+             else f'error: {failed[0].error}')
 
 
 if __name__ == '__main__':

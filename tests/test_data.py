@@ -270,6 +270,9 @@ def test_make_iterator_is_deterministic_per_seed_and_uniform():
   counts = np.bincount(np.concatenate(first).astype(int), minlength=20)
   assert counts.sum() == 2000
   assert counts.min() > 60 and counts.max() < 150  # Expected 100 each (sd about 10).
+  # A resumed run starts at batch k and sees what an unstopped one would.
+  resumed = data.make_iterator(transitions, 500, seed=7, start=2)
+  np.testing.assert_array_equal(next(resumed).reward, first[2])
 
 
 def test_make_iterator_errors():

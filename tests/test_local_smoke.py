@@ -114,3 +114,40 @@ def test_a_killed_run_resumes_from_its_last_checkpoint(data_dir, tmp_path):
   with open(os.path.join(workdir, 'evaluation.csv'), newline='') as f:
     steps = [int(float(r['learner_steps'])) for r in csv.DictReader(f)]
   assert steps == [0, saved + 100]  # Step 0 was not evaluated again: nothing restarted.
+
+
+@pytest.mark.slow
+def test_seeds_train_as_a_group_each_with_the_layout_of_a_single_run(data_dir, tmp_path):
+  """--seeds 0,1: one program, two runs on disk; seed 0 of the group is seed 0 alone."""
+  common = [sys.executable, os.path.join(_ROOT, 'launch', 'local.py'), '--agent', 'cpq',
+            '--domain', 'cheetah', '--dataset', 'mixed_cheetah/small', '--data_dir', data_dir,
+            '--steps', '20', '--eval_every', '20', '--eval_episodes', '1', '--log_every', '10',
+            '--noprogress', '--config', f"{_TINY['cpq']},batch_size=32,updates_per_call=5"]
+  group = subprocess.run(common + ['--seeds', '0,1', '--workdir', str(tmp_path / 'group')],
+                         capture_output=True, text=True, timeout=600)
+  assert group.returncode == 0, group.stderr[-3000:]
+  lines = group.stdout.strip().splitlines()[-2:]
+  for seed, line in enumerate(lines):
+    assert line.startswith(f"{tmp_path / 'group' / f'seed_{seed}'}: final return"), lines
+  alone = subprocess.run(common + ['--seed', '0', '--workdir', str(tmp_path / 'alone')],
+                         capture_output=True, text=True, timeout=600)
+  assert alone.returncode == 0, alone.stderr[-3000:]
+
+  def rows(workdir):
+    with open(os.path.join(workdir, 'learner.csv'), newline='') as f:
+      return [{k: float(v) for k, v in r.items()} for r in csv.DictReader(f)]
+
+  for grouped, single in zip(rows(tmp_path / 'group' / 'seed_0'), rows(tmp_path / 'alone')):
+    assert grouped.keys() == single.keys()
+    for key in grouped:
+      assert abs(grouped[key] - single[key]) <= 1e-3 * (1 + abs(single[key])), key
+  with open(tmp_path / 'group' / 'seed_1' / 'run.json') as f:
+    assert json.load(f)['seed'] == 1
+
+
+def test_bad_seeds_get_one_line(tmp_path):
+  proc = subprocess.run(
+      [sys.executable, os.path.join(_ROOT, 'launch', 'local.py'), '--agent', 'cpq',
+       '--seeds', '0,x', '--workdir', str(tmp_path)], capture_output=True, text=True, timeout=120)
+  assert proc.returncode != 0
+  assert proc.stderr.strip().splitlines()[-1].startswith('error: bad --seeds'), proc.stderr

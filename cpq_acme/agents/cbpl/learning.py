@@ -269,7 +269,7 @@ class CBPLLearner(learning_utils.ScannedLearner):
             make_best_response_step(networks, config)),
         'evaluation': learning_utils.make_scanned_update(make_evaluation_step(networks, config)),
     }
-    self._end_round = jax.jit(make_end_round(config), donate_argnums=0)
+    self._end_round = jax.jit(make_end_round(config))
     self._mixture = jax.jit(lambda s: mixture_params(s, config.num_rounds))
     self._cvae_calls = config.calls(config.cvae_steps)
     self._br_calls = config.calls(config.best_response_steps)
@@ -281,7 +281,6 @@ class CBPLLearner(learning_utils.ScannedLearner):
     self._calls = 0         # Host copy of state.steps / updates_per_call: picks the phase.
     self._stopped = False   # Host copy of state.stopped, read once per round if needed.
     self._summary = jax.jit(lambda s: _metrics(s, config, PHASES.index('done')))
-    self._done_metrics = None
 
   def phase(self) -> str:
     """The phase the next `step()` runs: 'cvae', 'best_response', 'evaluation' or 'done'."""
@@ -299,21 +298,26 @@ class CBPLLearner(learning_utils.ScannedLearner):
       return 'best_response', False
     return 'evaluation', j == self._round_calls - 1
 
-  def step(self) -> Dict[str, jnp.ndarray]:
-    """One jitted call of the current phase; after the schedule, a no-op (the game's figures)."""
+  def plan(self) -> learning_utils.CallPlan:
+    """The current phase's call, the round end after a round's last call, or (after the
+    schedule) no update and the game's figures."""
     phase, ends_round = self._schedule()
     if phase == 'done':
-      if self._done_metrics is None:
-        self._done_metrics = self._summary(self._state)
-      return self._done_metrics
-    batch = learning_utils.stack_batches(next(self._iterator), self._config.updates_per_call)
-    self._state, metrics = self._updates[phase](self._state, batch)
+      return learning_utils.CallPlan(None, idle=self._summary)
+    return learning_utils.CallPlan(self._updates[phase],
+                                   after=self._end_round if ends_round else None)
+
+  def lockstep_problem(self):
+    if self._config.gap_tolerance is not None:
+      return ('CBPL with gap_tolerance stops each seed at its own round (a value read from '
+              'the device), so its seeds cannot share one program: train them one at a time')
+    return None
+
+  def _after_step(self) -> None:
+    _, ends_round = self._schedule()  # Still the schedule of the call just run.
     self._calls += 1
-    if ends_round:
-      self._state = self._end_round(self._state)
-      if self._config.gap_tolerance is not None:
-        self._stopped = bool(self._state.stopped)  # One flag read per round.
-    return metrics
+    if ends_round and self._config.gap_tolerance is not None:
+      self._stopped = bool(self._state.stopped)  # One flag read per round.
 
   def _variables(self):
     """'policy': the mixture {'members', 'weights'} (`mixture_params`); 'best_response': the
@@ -339,4 +343,3 @@ class CBPLLearner(learning_utils.ScannedLearner):
     super().restore(state)
     self._calls = int(self._state.steps) // self._config.updates_per_call
     self._stopped = bool(self._state.stopped)
-    self._done_metrics = None
