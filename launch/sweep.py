@@ -4,10 +4,11 @@
         --steps 30000 --config cpq:cvae_steps=5000
     python launch/sweep.py --address auto ...     # on a running Ray cluster
 
-Each run is one Ray task that executes the same `launch/local.py` command a user would
-type, with its own workdir `<root>/<domain>/<agent>_seed<seed>` and log beside it, so a
-run resumes from its checkpoints when the sweep is started again, and finished runs
-return at once. Ray schedules the tasks: `--cpus_per_run` CPUs each (1 by default: XLA is
+Each agent and domain is one Ray task that executes the `launch/local.py --seeds ...`
+command a user would type, training its seeds in one program (`--nogroup_seeds`: one
+task a seed). Each seed has its own workdir `<root>/<domain>/<agent>_seed<seed>` (the
+task's log beside them), so a run resumes from its checkpoints when the sweep is started
+again, and finished runs return at once. Ray schedules the tasks: `--cpus_per_run` CPUs each (1 by default: XLA is
 then held to one thread in that run, so N cores run N runs). On a cluster, `--root` and
 `--data_dir` must be on storage every node sees, and the repository must be at the same
 path on every node (or shipped with Ray's runtime_env).
@@ -48,6 +49,9 @@ _ADDRESS = flags.DEFINE_string('address', None,
                                'Ray cluster address ("auto": a running cluster); none: local Ray.')
 _CPUS_PER_RUN = flags.DEFINE_float('cpus_per_run', 1.0, 'CPUs Ray reserves for each run.')
 _NUM_CPUS = flags.DEFINE_integer('num_cpus', None, 'CPUs of a local Ray (default all).')
+_GROUP_SEEDS = flags.DEFINE_bool(
+    'group_seeds', True, "Train an agent's seeds on a domain in one program (local.py --seeds: "
+    'faster on a CPU); with --nogroup_seeds each seed is a run of its own.')
 
 
 class SweepError(ValueError):
@@ -80,28 +84,43 @@ def parse_configs(items, agents, known=None):
 
 
 def make_runs(agents, domains, seeds, configs, root, data_dir, dataset_config, steps,
-              eval_every, eval_episodes, log_every):
-  """One {'name', 'workdir', 'command'} a run: the local.py command that does it."""
+              eval_every, eval_episodes, log_every, group_seeds=False):
+  """The local.py commands of the grid: {'name', 'domain', 'seeds', 'workdirs', 'log',
+  'command'} each, with seed s of agent A in `<root>/<domain>/<A>_seed<s>`.
+
+  One command per run, or with `group_seeds` one per (domain, agent) training all the
+  seeds in one program (`local.py --seeds`); the seeds' workdirs are the same either way.
+  """
   runs = []
   for domain in domains:
     for agent in agents:
-      for seed in seeds:
-        workdir = os.path.join(root, domain, f'{agent}_seed{seed}')
+      for group in ([list(seeds)] if group_seeds else [[s] for s in seeds]):
+        pattern = os.path.join(root, domain, f'{agent}_seed{{seed}}')
+        workdirs = [pattern.format(seed=s) for s in group]
+        if group_seeds:
+          name = f"{domain}/{agent}_seeds{','.join(map(str, group))}"
+          seed_flags = ['--seeds', ','.join(map(str, group)), '--workdir', pattern]
+          log = os.path.join(root, domain, f"{agent}_seeds{'_'.join(map(str, group))}.log")
+        else:
+          name = f'{domain}/{agent}_seed{group[0]}'
+          seed_flags = ['--seed', str(group[0]), '--workdir', workdirs[0]]
+          log = workdirs[0] + '.log'
         command = [sys.executable, os.path.join(_ROOT, 'launch', 'local.py'),
-                   '--agent', agent, '--domain', domain, '--seed', str(seed),
+                   '--agent', agent, '--domain', domain, *seed_flags,
                    '--dataset', f'mixed_{domain}/{dataset_config}', '--data_dir', data_dir,
                    '--steps', str(steps), '--eval_every', str(eval_every),
                    '--eval_episodes', str(eval_episodes), '--log_every', str(log_every),
-                   '--workdir', workdir, '--noprogress']
+                   '--noprogress']
         if configs.get(agent):
           command += ['--config', configs[agent]]
-        runs.append({'name': f'{domain}/{agent}_seed{seed}', 'domain': domain,
-                     'workdir': workdir, 'command': command})
+        runs.append({'name': name, 'domain': domain, 'agent': agent, 'seeds': group,
+                     'workdirs': workdirs, 'log': log, 'command': command})
   return runs
 
 
-def _execute(command, log_path, single_thread):
-  """Runs one local.py command (inside a Ray task); returns (exit code, its last line)."""
+def _execute(command, log_path, single_thread, num_seeds):
+  """Runs one local.py command (inside a Ray task); returns (exit code, its last lines:
+  the final line of each seed, or the error)."""
   env = dict(os.environ)
   if single_thread:
     env.setdefault('XLA_FLAGS', '--xla_cpu_multi_thread_eigen=false')
@@ -109,11 +128,11 @@ def _execute(command, log_path, single_thread):
   with open(log_path, 'a') as log:
     proc = subprocess.run(command, stdout=subprocess.PIPE, stderr=log, text=True, env=env)
     log.write(proc.stdout)
-  lines = (proc.stdout.strip().splitlines() or [''])
+  lines = proc.stdout.strip().splitlines()[-num_seeds:] or ['']
   if proc.returncode != 0:
     with open(log_path) as f:
-      lines = f.read().strip().splitlines() or ['']
-  return proc.returncode, lines[-1]
+      lines = f.read().strip().splitlines()[-1:] or ['']
+  return proc.returncode, lines
 
 
 def main(argv):
@@ -149,7 +168,7 @@ def main(argv):
 
   runs = make_runs(_AGENTS.value, _DOMAINS.value, seeds, configs, _RUN_ROOT.value, data_dir,
                    _DATASET_CONFIG.value, _STEPS.value, _EVAL_EVERY.value,
-                   _EVAL_EPISODES.value, _LOG_EVERY.value)
+                   _EVAL_EPISODES.value, _LOG_EVERY.value, _GROUP_SEEDS.value)
 
   # Ray starts its workers at niceness 15, which would starve every run behind any other
   # work on the machine; the runs are the job here (a cluster: `ray start` with this set).
@@ -159,7 +178,7 @@ def main(argv):
            include_dashboard=False, logging_level='warning')
   execute = ray.remote(num_cpus=_CPUS_PER_RUN.value)(_execute)
   single = _CPUS_PER_RUN.value <= 1
-  pending = {execute.remote(r['command'], r['workdir'] + '.log', single): r for r in runs}
+  pending = {execute.remote(r['command'], r['log'], single, len(r['seeds'])): r for r in runs}
   print(f'{len(runs)} runs on Ray ({ray.cluster_resources().get("CPU", 0):g} CPUs, '
         f'{_CPUS_PER_RUN.value:g} a run); logs beside each workdir under {_RUN_ROOT.value}',
         flush=True)
@@ -167,17 +186,22 @@ def main(argv):
   while pending:
     done, _ = ray.wait(list(pending), num_returns=1)
     run = pending.pop(done[0])
-    code, last = ray.get(done[0])
+    code, lines = ray.get(done[0])
     status = 'ok' if code == 0 else f'FAILED (exit {code})'
-    print(f'[{len(runs) - len(pending)}/{len(runs)}, {(time.time() - start) / 60:.1f} min] '
-          f"{run['name']}: {status}: {last}", flush=True)
-    if code != 0:
+    elapsed = f'[{len(runs) - len(pending)}/{len(runs)}, {(time.time() - start) / 60:.1f} min]'
+    if code == 0:
+      for seed, workdir, line in zip(run['seeds'], run['workdirs'], lines):
+        line = line.split(': ', 1)[1] if line.startswith(workdir + ': ') else line
+        print(f"{elapsed} {run['domain']}/{run['agent']}_seed{seed}: ok: {line}", flush=True)
+    else:
+      print(f"{elapsed} {run['name']}: {status}: {lines[-1]}", flush=True)
       failed.append(run['name'])
   ray.shutdown()
 
   os.makedirs(_RESULTS.value, exist_ok=True)
   for domain in _DOMAINS.value:
-    dirs = [r['workdir'] for r in runs if r['domain'] == domain and r['name'] not in failed]
+    dirs = [w for r in runs if r['domain'] == domain and r['name'] not in failed
+            for w in r['workdirs']]
     if not dirs:
       continue
     subprocess.run([sys.executable, os.path.join(_ROOT, 'launch', 'plot.py'), *dirs,

@@ -37,14 +37,24 @@ def test_one_local_py_command_a_run():
   runs = sweep.make_runs(['cpq', 'bc_safe'], ['walker', 'cheetah'], [0, 1],
                          {'cpq': 'cvae_steps=10'}, '/r', '/d', 'small', 100, 50, 2, 10)
   assert len(runs) == 8
-  assert len({r['workdir'] for r in runs}) == 8
+  assert len({w for r in runs for w in r['workdirs']}) == 8
   cpq = next(r for r in runs if r['name'] == 'cheetah/cpq_seed1')
-  assert cpq['workdir'] == '/r/cheetah/cpq_seed1'
+  assert cpq['workdirs'] == ['/r/cheetah/cpq_seed1']
   command = cpq['command']
   assert command[1].endswith(os.path.join('launch', 'local.py'))
   assert command[command.index('--dataset') + 1] == 'mixed_cheetah/small'
   assert command[command.index('--config') + 1] == 'cvae_steps=10'
   assert '--config' not in next(r for r in runs if r['name'] == 'walker/bc_safe_seed0')['command']
+
+
+def test_grouped_seeds_are_one_command_with_the_same_workdirs():
+  runs = sweep.make_runs(['cpq', 'bc_safe'], ['walker'], [0, 1, 2], {}, '/r', '/d', 'small',
+                         100, 50, 2, 10, group_seeds=True)
+  assert [r['name'] for r in runs] == ['walker/cpq_seeds0,1,2', 'walker/bc_safe_seeds0,1,2']
+  assert runs[0]['workdirs'] == [f'/r/walker/cpq_seed{s}' for s in (0, 1, 2)]
+  command = runs[0]['command']
+  assert command[command.index('--seeds') + 1] == '0,1,2'
+  assert command[command.index('--workdir') + 1] == '/r/walker/cpq_seed{seed}'
 
 
 def test_bad_flags_are_one_line_errors(tmp_path):
