@@ -1,8 +1,11 @@
-"""Several seeds of one learner trained as one jitted program, the seed a leading batch axis.
+"""Several seeds of one learner trained together in one process, the seed a batch axis.
 
-On this CPU one learner update is a chain of small matmuls that leaves much of the two
-cores idle; N seeds vmapped into one call make each matmul N times larger and cost
-well under N single-seed calls (figures in results/benchmark_learners.md).
+On this CPU one learner update is a chain of matmuls too small for XLA's intra-op
+threads to help (one seed: 38.1 updates/s with two threads, 36.8 with one), so a
+single-seed run uses about one core. A group vmaps its seeds into one call (each matmul
+N times larger: 1.24x the single seed's rate on one core) and splits them into
+`num_threads` parts, each part's vmapped call run from its own host thread, so both
+cores work (figures in results/benchmark_learners.md).
 
     learners = [builder.make_learner(None, key_i) for key_i in keys]   # one per seed
     group = SeedGroup(learners, data.make_group_iterator(transitions, batch, seeds))
@@ -21,6 +24,7 @@ A single-seed run uses `SingleLearner`, the same interface around one learner's 
 `step()`, so it runs the program it always ran.
 """
 
+import concurrent.futures
 from typing import Dict, Iterator, List, Sequence
 
 import jax
@@ -28,9 +32,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from cpq_acme import learning_utils
-
-
-STRATEGIES = ('vmap', 'unrolled')
 
 
 class LockstepError(ValueError):
@@ -42,18 +43,9 @@ def stack_trees(trees: Sequence):
   return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *trees)
 
 
-def tree_slice(tree, i: int):
-  """Member i of a tree with a leading group axis."""
+def tree_slice(tree, i):
+  """Member i (or the members of an index array) of a tree with a leading group axis."""
   return jax.tree_util.tree_map(lambda x: x[i], tree)
-
-
-def _unrolled(fn, num: int):
-  """fn applied to each of `num` members of its arguments' leading axis, in one program."""
-
-  def group_fn(*args):
-    return stack_trees([fn(*(tree_slice(a, i) for a in args)) for i in range(num)])
-
-  return group_fn
 
 
 def stack_group_batches(batch, num: int):
@@ -62,38 +54,48 @@ def stack_group_batches(batch, num: int):
       lambda x: np.reshape(x, (np.shape(x)[0], num, -1) + np.shape(x)[2:]), batch)
 
 
+def concat_trees(trees: Sequence):
+  """Trees with leading axes [N_1], [N_2], ... -> one tree with [N_1 + N_2 + ...]."""
+  if len(trees) == 1:
+    return trees[0]
+  return jax.tree_util.tree_map(lambda *xs: np.concatenate([np.asarray(x) for x in xs]), *trees)
+
+
 class SeedGroup:
-  """N single-seed `ScannedLearner`s trained in one vmapped call per step.
+  """N single-seed `ScannedLearner`s trained together, vmapped, one call per part a step.
 
   Args:
     learners: one learner per seed, of one class and config (their own iterators are not
       used; pass None).
     iterator: yields group batches, every leaf [N, updates_per_call * batch_size, ...],
       seed i's batch at [i] (`cpq_acme.data.make_group_iterator`).
-    strategy: 'vmap' (one batched program: each matmul of the update N times larger) or
-      'unrolled' (the N single-seed updates side by side in one program, which XLA may
-      run concurrently).
+    num_threads: the seeds are split into this many parts (at most N), each a vmapped
+      call of its own, run concurrently from host threads. XLA's intra-op threads should
+      then be off (`--xla_cpu_multi_thread_eigen=false`), so that each part holds a core.
   """
 
   def __init__(self, learners: Sequence[learning_utils.ScannedLearner], iterator: Iterator,
-               strategy: str = 'vmap'):
-    if strategy not in STRATEGIES:
-      raise ValueError(f'unknown strategy {strategy!r}: one of {STRATEGIES}')
-    self._strategy = strategy
+               num_threads: int = 1):
     if not learners:
       raise LockstepError('a seed group needs at least one learner')
     kinds = {type(m) for m in learners}
     if len(kinds) > 1:
-      raise LockstepError(f'a seed group holds one kind of learner, got {sorted(k.__name__ for k in kinds)}')
+      raise LockstepError('a seed group holds one kind of learner, got '
+                          f'{sorted(k.__name__ for k in kinds)}')
     problem = learners[0].lockstep_problem()
     if problem is not None and len(learners) > 1:
       raise LockstepError(problem)
+    if num_threads < 1:
+      raise ValueError(f'num_threads must be at least 1, got {num_threads}')
     self._members: List[learning_utils.ScannedLearner] = list(learners)
     self._iterator = iterator
     self._rows = list(range(len(learners)))  # Member i's row in the iterator's batches.
     self._num_rows = len(learners)
-    self._vmapped: Dict[int, object] = {}
-    self._state = None    # The members' states stacked on a leading [N] axis.
+    self._num_threads = num_threads
+    self._pool = None
+    self._compiled: Dict[tuple, object] = {}
+    self._parts: List[List[int]] = []  # Member indices of each part.
+    self._states: List = []            # Each part's members' states, stacked.
     self._synced = set()  # Members whose own state is their current slice of the group's.
     self._restack()
 
@@ -107,42 +109,72 @@ class SeedGroup:
   @property
   def state(self):
     """The group's training state: the members' states stacked on a leading [N] axis."""
-    return self._state
+    return concat_trees(self._states) if self._states else None
 
   def _restack(self) -> None:
-    """Takes the members' own states as the group's."""
-    self._state = stack_trees([m.state for m in self._members]) if self._members else None
-    self._synced = set(range(len(self._members)))
+    """Takes the members' own states as the group's, split into parts."""
+    n = len(self._members)
+    parts = min(self._num_threads, n)
+    bounds = [round(k * n / parts) for k in range(parts + 1)] if n else [0]
+    self._parts = [list(range(a, b)) for a, b in zip(bounds[:-1], bounds[1:])]
+    self._states = [stack_trees([self._members[i].state for i in part]) for part in self._parts]
+    self._synced = set(range(n))
+    if len(self._parts) > 1 and self._pool is None:
+      self._pool = concurrent.futures.ThreadPoolExecutor(self._num_threads)
 
-  def _group_fn(self, fn):
-    """fn over the group axis in one jitted call, cached per function and group size."""
-    key = (id(fn), len(self._members))
-    if key not in self._vmapped:
-      if self._strategy == 'vmap':
-        group_fn = jax.vmap(fn)
-      else:
-        group_fn = _unrolled(fn, len(self._members))
-      self._vmapped[key] = (fn, jax.jit(group_fn))  # Holding fn keeps its id unique.
-    return self._vmapped[key][1]
+  def _locate(self, i: int):
+    for p, part in enumerate(self._parts):
+      if i in part:
+        return p, part.index(i)
+    raise IndexError(i)
+
+  def _group_fn(self, fn, size: int):
+    """jit(vmap(fn)) for `size` members, cached per function and size."""
+    key = (id(fn), size)
+    if key not in self._compiled:
+      self._compiled[key] = (fn, jax.jit(jax.vmap(fn)))  # Holding fn keeps its id unique.
+    return self._compiled[key][1]
+
+  def _run_part(self, plan, p: int, batches):
+    size = len(self._parts[p])
+    state = self._states[p]
+    if plan.update is None:
+      return state, self._group_fn(plan.idle, size)(state)
+    state, metrics = self._group_fn(plan.update, size)(state, batches)
+    if plan.after is not None:
+      state = self._group_fn(plan.after, size)(state)
+    if len(self._parts) > 1:  # Hold this thread until the part's call is done.
+      jax.block_until_ready((state, metrics))
+    return state, metrics
 
   def step(self):
     """One call of every member's current plan; metrics with a leading [N] axis."""
     plan = self._members[0].plan()
-    if plan.update is None:
-      return self._group_fn(plan.idle)(self._state)
-    batches = stack_group_batches(self._next_batches(), self.updates_per_call)
-    self._state, metrics = self._group_fn(plan.update)(self._state, batches)
-    if plan.after is not None:
-      self._state = self._group_fn(plan.after)(self._state)
-    self._synced = set()
-    for member in self._members:
-      member._after_step()  # pylint: disable=protected-access
-    return metrics
+    batches = None
+    if plan.update is not None:
+      batches = stack_group_batches(self._next_batches(), self.updates_per_call)
+    part_batches = [None if batches is None else
+                    (batches if len(self._parts) == 1 else tree_slice(batches, np.asarray(part)))
+                    for part in self._parts]
+    if len(self._parts) == 1:
+      results = [self._run_part(plan, 0, part_batches[0])]
+    else:
+      results = list(self._pool.map(lambda p: self._run_part(plan, p, part_batches[p]),
+                                    range(len(self._parts))))
+    self._states = [state for state, _ in results]
+    if plan.update is not None:
+      self._synced = set()
+      for member in self._members:
+        member._after_step()  # pylint: disable=protected-access
+    if len(results) == 1:
+      return results[0][1]
+    return jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), *[m for _, m in results])
 
   def member(self, i: int) -> learning_utils.ScannedLearner:
     """Learner i holding seed i's current state (for save, get_variables, restore)."""
     if i not in self._synced:
-      self._members[i].set_state(tree_slice(self._state, i))
+      p, j = self._locate(i)
+      self._members[i].set_state(tree_slice(self._states[p], j))
       self._synced.add(i)
     return self._members[i]
 

@@ -15,10 +15,11 @@ beside it shows what the CPU delivers at the moment (the machine may be shared),
 updates per CPU-second (process time) are printed too: on a loaded machine they say more
 about the update's cost than the wall-clock rate does.
 
-With `--seeds N` (N > 1) it measures N seeds trained as one vmapped program
-(`cpq_acme.seed_group.SeedGroup`, as `local.py --seeds`) and, in the same process
-just before, the single seed, so the two figures share the machine's state; the rate
-is summed over the seeds.
+With `--seeds N` (N > 1) it measures N seeds trained together in one process
+(`cpq_acme.seed_group.SeedGroup`, as `local.py --seeds`: vmapped, split over
+`--group_threads` host threads with XLA's intra-op threads off) and, in the same process
+just before, the single seed with the same XLA flags, so the two figures share the
+machine's state; the rate is summed over the seeds.
 
 The last line printed is `updates_per_second: X` (summed over the seeds).
 """
@@ -62,8 +63,9 @@ _SET = flags.DEFINE_multi_string(
     'nested fields dotted as alpha.learning_rate=1e-3, tuples as 256x256).')
 _SEED = flags.DEFINE_integer('seed', 0, 'Seed of the data, the sampling and the learner.')
 _SEEDS = flags.DEFINE_integer('seeds', 1, 'Seeds trained as one vmapped group (summed rate).')
-_STRATEGY = flags.DEFINE_enum('group_strategy', 'vmap', ['vmap', 'unrolled'],
-                              'How a group of seeds is one program (cpq_acme.seed_group).')
+_GROUP_THREADS = flags.DEFINE_integer(
+    'group_threads', None, 'Host threads of a group of seeds (cpq_acme.seed_group; default: '
+    "local.py's, min(seeds, CPUs)); above 1, XLA's intra-op threads are turned off.")
 _THUNKS = flags.DEFINE_bool(
     'xla_cpu_thunk_runtime', True,
     "XLA's CPU runtime: the new thunk runtime (jax 0.4.34's default) or, with False, the "
@@ -111,6 +113,10 @@ def _matmul_rate(seconds: float = 1.0) -> float:
 
 def main(argv):
   del argv
+  threads = _GROUP_THREADS.value or min(_SEEDS.value, os.cpu_count() or 1)
+  if _SEEDS.value > 1 and threads > 1:  # Each thread's part holds one core.
+    os.environ['XLA_FLAGS'] = (os.environ.get('XLA_FLAGS', '') +
+                               ' --xla_cpu_multi_thread_eigen=false').strip()
   if not _THUNKS.value:
     os.environ['XLA_FLAGS'] = (os.environ.get('XLA_FLAGS', '') +
                                ' --xla_cpu_use_thunk_runtime=false').strip()
@@ -161,9 +167,9 @@ def main(argv):
     group = seed_group.SeedGroup(
         [builder.make_learner(None, jax.random.PRNGKey(s)) for s in seeds],
         data.make_group_iterator(transitions, builder.iterator_batch_size, seeds),
-        strategy=_STRATEGY.value)
+        num_threads=threads)
     grouped = _time(group.step, upc * len(seeds))
-    _report(f'{len(seeds)} seeds, one program ({_STRATEGY.value})', grouped, flops)
+    _report(f'{len(seeds)} seeds, one process ({threads} threads)', grouped, flops)
     print(f'single_seed_updates_per_second: {single["rate"]:.2f}')
     print(f'group_speedup: {grouped["rate"] / single["rate"]:.2f}x the single seed')
     rate = grouped['rate']

@@ -47,6 +47,9 @@ _DATASET = flags.DEFINE_string(
     'dataset', None, 'Builder and config, as mixed_walker/small (default mixed_<domain>/full).')
 _DATA_DIR = flags.DEFINE_string(
     'data_dir', None, 'TFDS data directory (default $TFDS_DATA_DIR or ~/tensorflow_datasets).')
+_GROUP_THREADS = flags.DEFINE_integer(
+    'group_threads', None, 'With --seeds: host threads the group is split over (default '
+    "min(seeds, CPUs)); above 1, XLA's intra-op threads are turned off so each holds a core.")
 _WORKDIR = flags.DEFINE_string(
     'workdir', None, 'Run directory (default runs/<agent>/<dataset>/seed_<seed>). With several '
     'seeds: a pattern with {seed}, or a parent directory holding seed_<seed> for each.')
@@ -111,6 +114,10 @@ def _seeds():
   if not seeds or len(set(seeds)) != len(seeds):
     raise SeedsError(f"bad --seeds {','.join(_SEEDS.value)!r}: distinct integers")
   return seeds
+
+
+def _group_threads(num_seeds: int) -> int:
+  return max(1, _GROUP_THREADS.value or min(num_seeds, os.cpu_count() or 1))
 
 
 def _workdir(agent_name: str, dataset: str, seed: int, num_seeds: int) -> str:
@@ -183,7 +190,8 @@ def train(agent_name: str, domain: str) -> list:
   else:
     group = seed_group.SeedGroup(
         [builder.make_learner(None, k_learner) for k_learner, _ in keys],
-        data.make_group_iterator(transitions, builder.iterator_batch_size, data_seeds, start))
+        data.make_group_iterator(transitions, builder.iterator_batch_size, data_seeds, start),
+        num_threads=_group_threads(len(seeds)))
   del transitions  # Held by the iterator's tensors.
   factories = [_evaluator_factory(agent_name, config, domain, _EVAL_EPISODES.value,
                                   10_000 + seed) for seed in seeds]
@@ -274,6 +282,12 @@ def main(argv):
       config = make_config(_AGENT.value, _DOMAIN.value)
       print(json.dumps(dataclasses.asdict(config), indent=2, sort_keys=True, default=str))
       return
+    seeds = _seeds()
+    if len(seeds) > 1 and _group_threads(len(seeds)) > 1:
+      # Before jax starts: one update's matmuls gain nothing from XLA's intra-op threads
+      # here, so each of the group's threads holds a core instead.
+      os.environ['XLA_FLAGS'] = (os.environ.get('XLA_FLAGS', '') +
+                                 ' --xla_cpu_multi_thread_eigen=false').strip()
     outcomes = train(_AGENT.value, _DOMAIN.value)
   except _user_errors() as e:
     sys.exit(f'error: {e}')

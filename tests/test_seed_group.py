@@ -47,10 +47,11 @@ def _builder(agent):
 _DATA = tiny_cmdp.make_dataset(4_000, seed=0)
 
 
-def _group(builder, seeds):
+def _group(builder, seeds, num_threads=1):
   iterator = data.make_group_iterator(_DATA, builder.iterator_batch_size, seeds)
   return seed_group.SeedGroup(
-      [builder.make_learner(None, jax.random.PRNGKey(s)) for s in seeds], iterator)
+      [builder.make_learner(None, jax.random.PRNGKey(s)) for s in seeds], iterator,
+      num_threads=num_threads)
 
 
 def _assert_trees_close(a, b, what):
@@ -98,6 +99,20 @@ def test_a_seed_in_a_group_trains_as_it_does_alone(agent):
   # The seeds differ from each other (each has its own keys and batches).
   a, b = (jax.tree_util.tree_leaves(group.member(i).save())[0] for i in (0, 1))
   assert not np.allclose(a, b)
+
+
+def test_a_group_split_over_threads_trains_as_one_part():
+  """Three CPQ seeds in two threads' parts (2 + 1), across the phase switch."""
+  builder = _builder('cpq')
+  one, split = _group(builder, (0, 1, 2)), _group(builder, (0, 1, 2), num_threads=2)
+  for _ in range(4):
+    metrics_one, metrics_split = one.step(), split.step()
+  _assert_trees_close(metrics_split, metrics_one, 'metrics')
+  for i in range(3):
+    _assert_trees_close(split.member(i).save(), one.member(i).save(), f'seed {i}')
+  split.remove(0)  # Two left: one in each thread.
+  one.remove(0)
+  _assert_trees_close(split.step(), one.step(), 'metrics after a seed left')
 
 
 def test_cbpl_with_an_early_stop_refuses_a_group():
