@@ -169,7 +169,8 @@ def main(argv):
         data.make_group_iterator(transitions, builder.iterator_batch_size, seeds),
         num_threads=threads)
     grouped = _time(group.step, upc * len(seeds))
-    _report(f'{len(seeds)} seeds, one process ({threads} threads)', grouped, flops)
+    _report(f'{len(seeds)} seeds, one process ({threads} threads)', grouped, flops,
+            cores=threads if threads > 1 else 1)
     print(f'single_seed_updates_per_second: {single["rate"]:.2f}')
     print(f'group_speedup: {grouped["rate"] / single["rate"]:.2f}x the single seed')
     rate = grouped['rate']
@@ -201,14 +202,16 @@ def _time(step, updates_per_step):
           'warmup': warmup, 'updates': _CALLS.value * updates_per_step}
 
 
-def _report(label, timing, flops):
-  ceiling = _matmul_rate()
+def _report(label, timing, flops, cores=1):
+  """Prints the figures; `cores`: threads the matmul probe's one-thread rate stands for."""
+  ceiling = _matmul_rate() * cores
   rate = timing['rate']
   print(f"{label}: warm-up {_WARMUP.value} calls {timing['warmup']:.1f} s; timed "
         f"{_CALLS.value} calls {timing['wall']:.2f} s wall, {timing['cpu']:.2f} s CPU (all "
         f"threads, iterator included): {timing['updates'] / timing['cpu']:.2f} updates per "
         f'CPU-second; {rate:.2f} updates/s')
-  print(f'{label}: achieved {rate * flops / 1e9:.1f} GFLOP/s; matmul rate now: {ceiling:.1f} '
+  probe = 'matmul rate now' if cores == 1 else f'one-thread matmul rate now x {cores} threads'
+  print(f'{label}: achieved {rate * flops / 1e9:.1f} GFLOP/s; {probe}: {ceiling:.1f} '
         f'GFLOP/s ({100 * rate * flops / 1e9 / ceiling:.0f}% of it)')
 
 

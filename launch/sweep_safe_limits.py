@@ -4,7 +4,9 @@
 
 Each limit is one Ray task running the `launch/train_behavior.py --kind safe` command a
 user would type, with its own workdir `<root>/<domain>_safe_limit<L>` (so a task resumes
-from its checkpoints when the sweep runs again and finished ones return at once). When
+from its checkpoints when the sweep runs again and finished ones return at once; on a
+fresh clone, from the snapshot `launch/train_all_behaviour.sh snapshot` committed under
+rlds_builders/behaviour_policies/v2/sweep/). When
 all have ended, each policy is evaluated as the datasets use it (sampled actions,
 `--episodes` episodes) and the sweep writes `<results>/safe_limit_sweep_<domain>.csv`
 and a return-against-discounted-cost plot `<results>/safe_limit_sweep_<domain>.png`, with
@@ -22,6 +24,7 @@ from absl import app
 from absl import flags
 
 _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+_SNAPSHOTS = os.path.join(_ROOT, 'rlds_builders', 'behaviour_policies', 'v2')
 _DOMAIN = flags.DEFINE_string('domain', 'walker', 'hopper, cheetah or walker.')
 _LIMITS = flags.DEFINE_list('limits', ['20', '30', '40'],
                             'Limits on E[Q_c(s, pi(s))], the discounted cost per state.')
@@ -35,6 +38,20 @@ _UNSAFE = flags.DEFINE_string('unsafe_policy', None,
 _ADDRESS = flags.DEFINE_string('address', None, 'Ray cluster address; none: a local Ray.')
 _NUM_CPUS = flags.DEFINE_integer('num_cpus', None, 'CPUs of a local Ray (default all).')
 _SEED = flags.DEFINE_integer('seed', 30_000, 'Seed of the evaluation episodes.')
+
+
+def _from_snapshot(workdir):
+  """On a fresh clone, a run starts from its committed snapshot, if any
+  (`launch/train_all_behaviour.sh snapshot` writes them under SNAPSHOTS/sweep/)."""
+  import shutil
+  snapshot = os.path.join(_SNAPSHOTS, 'sweep', os.path.basename(workdir))
+  if os.path.isdir(os.path.join(workdir, 'checkpoints')) or not os.path.isdir(snapshot):
+    return
+  os.makedirs(workdir, exist_ok=True)
+  shutil.copytree(os.path.join(snapshot, 'checkpoints'), os.path.join(workdir, 'checkpoints'))
+  for name in ('evaluation.csv', 'train_episodes.csv', 'learner.csv'):
+    if os.path.exists(os.path.join(snapshot, name)):
+      shutil.copy(os.path.join(snapshot, name), workdir)
 
 
 def _train(command, log_path):
@@ -92,6 +109,7 @@ def main(argv):
   runs = []
   for limit in limits:
     workdir = os.path.join(_ROOT_DIR.value, f'{domain}_safe_limit{limit:g}')
+    _from_snapshot(workdir)
     command = [sys.executable, os.path.join(_ROOT, 'launch', 'train_behavior.py'),
                '--domain', domain, '--kind', 'safe', '--cost_limit', str(limit),
                '--steps', str(_STEPS.value), '--workdir', workdir, '--progress=false',

@@ -20,9 +20,10 @@ SNAP=rlds_builders/behaviour_policies/v2
 mkdir -p "$RUNS" "$SNAP"
 
 if [ "${1:-}" = snapshot ]; then
-  for dir in "$RUNS"/*/; do
-    run=$(basename "$dir")
+  # The queue's runs, and the cost-limit sweeps' (launch/sweep_safe_limits.py) under sweep/.
+  for dir in "$RUNS"/*/ "$RUNS"/sweep/*/; do
     [ -d "$dir/checkpoints" ] || continue
+    run=${dir#"$RUNS"/}; run=${run%/}
     latest=$(ls "$dir"/checkpoints/ckpt_*.pkl 2>/dev/null | sort | tail -1)
     [ -n "$latest" ] || continue
     mkdir -p "$SNAP/$run/checkpoints"
