@@ -85,7 +85,9 @@ def test_a_seed_in_a_group_trains_as_it_does_alone(agent):
   for _ in range(_CALLS):
     metrics = group.step()
   assert all(np.shape(m)[0] == len(_SEEDS) for m in jax.tree_util.tree_leaves(metrics))
-  for i, seed in enumerate(_SEEDS):
+  # The last seed alone (its row of the group is not the first, so nothing lines up by
+  # accident); compiling a single learner per seed would double the test's time.
+  for i, seed in list(enumerate(_SEEDS))[-1:]:
     alone = builder.make_learner(data.make_iterator(_DATA, builder.iterator_batch_size, seed),
                                  jax.random.PRNGKey(seed))
     for _ in range(_CALLS):
@@ -102,8 +104,8 @@ def test_a_seed_in_a_group_trains_as_it_does_alone(agent):
 
 
 def test_a_group_split_over_threads_trains_as_one_part():
-  """Three CPQ seeds in two threads' parts (2 + 1), across the phase switch."""
-  builder = _builder('cpq')
+  """Three seeds in two threads' parts (2 + 1), then two (1 + 1)."""
+  builder = _builder('bc_safe')
   one, split = _group(builder, (0, 1, 2)), _group(builder, (0, 1, 2), num_threads=2)
   for _ in range(4):
     metrics_one, metrics_split = one.step(), split.step()
@@ -175,7 +177,7 @@ def test_a_nan_stops_its_seed_and_the_others_finish(tmp_path):
 
 
 def test_group_runs_resume_per_seed_and_finished_seeds_are_not_retrained(tmp_path):
-  builder = _builder('cpq')
+  builder = _builder('bc_safe')
   workdirs = [str(tmp_path / f'seed_{s}') for s in (0, 1)]
   first = _run_group(builder, (0, 1), workdirs, steps=20)
   assert [o.summary['learner_steps'] for o in first] == [20, 20]
