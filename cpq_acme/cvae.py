@@ -164,19 +164,62 @@ def make_cvae(action_size: int, hidden: Sequence[int] = (400, 400),
               latent_size=latent_size)
 
 
+def latent_kl_per_dim(mean: jnp.ndarray, log_std: jnp.ndarray) -> jnp.ndarray:
+  """KL(N(mean, std^2) || N(0, 1)) of each latent dimension: shape [..., L]."""
+  return 0.5 * (jnp.square(mean) + jnp.exp(2.0 * log_std) - 1.0 - 2.0 * log_std)
+
+
 def latent_kl(mean: jnp.ndarray, log_std: jnp.ndarray) -> jnp.ndarray:
   """KL(N(mean, diag(std^2)) || N(0, I)) summed over the last (latent) axis: shape [...]."""
-  return 0.5 * jnp.sum(jnp.square(mean) + jnp.exp(2.0 * log_std) - 1.0 - 2.0 * log_std,
-                       axis=-1)
+  return jnp.sum(latent_kl_per_dim(mean, log_std), axis=-1)
+
+
+LIKELIHOODS = ('mse', 'gaussian')
+SCORES = ('kl', 'elbo')
+
+
+def ood_score(cvae: CVAE, params, obs: jnp.ndarray, action: jnp.ndarray, score: str = 'kl',
+              decoder_std: float = 1.0) -> jnp.ndarray:
+  """How unlike the data the pairs (obs, action [..., A]) are: shape [...].
+
+  'kl' (CPQ's detector): the latent KL of the posterior, KL(q(z | s, a) || p(z)).
+  'elbo': the negative ELBO at the posterior mean, sum (a - dec(s, mu))^2 / (2 std^2)
+  + KL: the KL alone misses actions the encoder maps into the prior's typical set (an
+  encoder is never trained on off-data actions, and extrapolates smoothly), while the
+  decoder can only reconstruct actions like the data's.
+  """
+  if score not in SCORES:
+    raise CVAEError(f'unknown OOD score {score!r}: one of {SCORES}')
+  mean, log_std = cvae.encode(params, obs, action)
+  kl = latent_kl(mean, log_std)
+  if score == 'kl':
+    return kl
+  error = jnp.sum(jnp.square(action - cvae.decode(params, obs, mean)), axis=-1)
+  return error / (2.0 * decoder_std**2) + kl
 
 
 def cvae_loss(params, cvae: CVAE, obs: jnp.ndarray, action: jnp.ndarray, key,
-              beta: float) -> Tuple[jnp.ndarray, dict]:
-  """CPQ's Eq. 6 as a loss: reconstruction MSE + beta * KL to the prior.
+              beta: float, likelihood: str = 'mse', decoder_std: float = 1.0,
+              free_bits: float = 0.0) -> Tuple[jnp.ndarray, dict]:
+  """CPQ's Eq. 6 as a loss: reconstruction + beta * KL to the prior.
 
-  The Gaussian decoder's log-likelihood is replaced by the squared error (its fixed-variance
-  form, as in BCQ); both terms are element means (BCQ's and OSRL's convention), so
-  beta weighs the KL per latent dimension against the squared error per action dimension.
+  Two readings of Eq. 6's log-likelihood:
+
+  * 'mse' (BCQ's and OSRL's code): the squared error and the KL as means over elements
+    (batch x action dims, batch x latent dims), so beta weighs the KL per latent
+    dimension against the squared error per action dimension. At beta 0.5 a latent
+    dimension pays for itself only where the action's conditional variance exceeds
+    about beta / latent_size per element; on walker's data it does not, and the
+    posterior collapses onto the prior (issue 11: 0 active dims, KL 0.003 nats).
+  * 'gaussian': the ELBO of a Gaussian decoder N(a; dec(s, z), decoder_std^2 I):
+    sum over action dims of (a - dec)^2 / (2 decoder_std^2), plus beta times the KL
+    summed over latent dims, both averaged over the batch. A dimension of the action is
+    then encoded wherever its conditional variance exceeds about decoder_std^2, which
+    sets the detector's resolution directly.
+
+  `free_bits` (Kingma et al. 2016) keeps each latent dimension's batch-mean KL from
+  being pushed below that many nats (the KL term uses max(free_bits, KL_j)), so the
+  optimiser cannot close dimensions that carry less than that.
 
   Args:
     params: the CVAE's parameters.
@@ -184,7 +227,10 @@ def cvae_loss(params, cvae: CVAE, obs: jnp.ndarray, action: jnp.ndarray, key,
     obs: [B, O] states.
     action: [B, A] dataset actions.
     key: PRNG key of the reparameterised posterior sample.
-    beta: the KL weight (OSRL's CPQ: 0.5).
+    beta: the KL weight (OSRL's CPQ: 0.5 with 'mse').
+    likelihood: 'mse' or 'gaussian' (above).
+    decoder_std: the decoder's standard deviation ('gaussian').
+    free_bits: nats per latent dimension below which its KL is not penalised.
 
   Returns:
     (loss, metrics) with metrics 'cvae_reconstruction' (the MSE), 'cvae_kl' (the mean
@@ -193,10 +239,19 @@ def cvae_loss(params, cvae: CVAE, obs: jnp.ndarray, action: jnp.ndarray, key,
     information; fewer than the action size warns of posterior collapse, which hides
     deviations along the collapsed directions from a KL-based OOD test).
   """
+  if likelihood not in LIKELIHOODS:
+    raise CVAEError(f'unknown CVAE likelihood {likelihood!r}: one of {LIKELIHOODS}')
   out = cvae.forward(params, obs, action, key)
-  reconstruction = jnp.mean(jnp.square(out.reconstruction - action))
-  kl = latent_kl(out.mean, out.log_std)
-  loss = reconstruction + beta * jnp.mean(kl) / cvae.latent_size
+  squared = jnp.square(out.reconstruction - action)
+  reconstruction = jnp.mean(squared)
+  kl_dims = latent_kl_per_dim(out.mean, out.log_std).reshape(-1, cvae.latent_size)  # [B, L]
+  kl = jnp.sum(kl_dims, axis=-1)
+  kl_term = jnp.maximum(jnp.mean(kl_dims, axis=0), free_bits)                       # [L]
+  if likelihood == 'mse':
+    loss = reconstruction + beta * jnp.mean(kl_term)
+  else:
+    nll = jnp.mean(jnp.sum(squared, axis=-1)) / (2.0 * decoder_std**2)
+    loss = nll + beta * jnp.sum(kl_term)
   std = jnp.mean(jnp.exp(out.log_std).reshape(-1, cvae.latent_size), axis=0)
   active = jnp.sum((std < ACTIVE_STD).astype(jnp.float32))
   return loss, {'cvae_reconstruction': reconstruction, 'cvae_kl': jnp.mean(kl),
@@ -204,15 +259,18 @@ def cvae_loss(params, cvae: CVAE, obs: jnp.ndarray, action: jnp.ndarray, key,
 
 
 def train_step(cvae: CVAE, params, opt_state, optimizer: optax.GradientTransformation,
-               obs: jnp.ndarray, action: jnp.ndarray, key, beta: float):
+               obs: jnp.ndarray, action: jnp.ndarray, key, beta: float, **loss_options):
   """One optimiser step of `cvae_loss` on a batch of dataset pairs (obs [B, O], action [B, A]).
+
+  `loss_options` are `cvae_loss`'s likelihood, decoder_std and free_bits.
 
   Returns:
     (new params, new opt_state, metrics): metrics are 'cvae_loss' and the figures of
     `cvae_loss` ('cvae_reconstruction', 'cvae_kl', 'cvae_active_dims'), at the old params.
   """
   params, opt_state, (loss, metrics) = learning_utils.gradient_step(
-      cvae_loss, params, opt_state, optimizer, cvae, obs, action, key, beta, has_aux=True)
+      lambda p: cvae_loss(p, cvae, obs, action, key, beta, **loss_options), params,
+      opt_state, optimizer, has_aux=True)
   return params, opt_state, {'cvae_loss': loss, **metrics}
 
 
