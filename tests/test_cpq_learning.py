@@ -110,3 +110,20 @@ def test_builder_shape_and_policy():
 def test_learner_refuses_a_missing_cost_threshold():
   with pytest.raises(cpq.CPQConfigError, match='cost_threshold is None'):
     _builder(cost_threshold=None).make_learner(iter([]), jax.random.PRNGKey(0))
+
+
+def test_gaussian_cvae_and_elbo_score_run_through_both_phases():
+  builder = _builder(cvae_likelihood='gaussian', cvae_decoder_std=0.1, ood_score='elbo',
+                     cvae_steps=100)
+  iterator = tiny_cmdp.make_iterator(tiny_cmdp.make_dataset(2_000, seed=0),
+                                     builder.iterator_batch_size, seed=0)
+  learner = builder.make_learner(iterator, jax.random.PRNGKey(0))
+  history = jax.device_get([learner.step() for _ in range(4)])
+  assert [float(m['phase']) for m in history] == [0.0, 0.0, 1.0, 1.0]
+  assert all(learning_utils.all_finite(m) for m in history)
+  assert float(history[-1]['ood_kl_threshold']) > 0.0  # d measured on the ELBO score.
+
+
+def test_unknown_ood_score_is_a_config_error():
+  with pytest.raises(cpq.CPQConfigError, match='ood_score'):
+    cpq.CPQConfig(ood_score='density')

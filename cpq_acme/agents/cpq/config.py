@@ -4,6 +4,7 @@ import dataclasses
 from typing import Optional, Tuple
 
 from cpq_acme import config_utils
+from cpq_acme import cvae as cvae_lib
 from cpq_acme import lagrange as lagrange_lib
 
 Q_THRESHOLDS = ('direct', 'osrl')
@@ -29,6 +30,15 @@ class CPQConfig:
       one core here against 5 ms at 256 (2.82 vs 2.31 GFLOP per update).
     latent_size: CVAE latent dimension; None means 2 * action_size (BCQ, OSRL).
     beta: the KL weight of Eq. 6 (0.5: OSRL, BCQ).
+    cvae_likelihood: how Eq. 6's log-likelihood is read: 'mse' (BCQ's and OSRL's element
+      means) or 'gaussian' (the ELBO of a Gaussian decoder of std `cvae_decoder_std`),
+      `cvae.cvae_loss`. With 'mse' at beta 0.5 walker's CVAE collapses onto its prior
+      (results/detector_study_walker.csv).
+    cvae_decoder_std: the decoder's std of 'gaussian' (and the scale of the 'elbo' score).
+    cvae_free_bits: nats per latent dimension not penalised by the KL (0: none).
+    ood_score: what d thresholds: 'kl' (the paper: the latent KL) or 'elbo' (the negative
+      ELBO at the posterior mean, `cvae.ood_score`: the KL alone flagged at most 37% of
+      uniform-random actions on walker's data, results/detector_study_walker.csv).
     cvae_steps: M, CVAE pre-training updates before the policy phase (Algorithm 1 gives no
       value; 50k, 10% of the 0.5M-update budget: about 13M samples, 3 passes over a 2M
       dataset, enough for a 2x400 CVAE's loss to flatten). They count as learner steps.
@@ -96,6 +106,10 @@ class CPQConfig:
   cvae_hidden: Tuple[int, ...] = (256, 256)
   latent_size: Optional[int] = None
   beta: float = 0.5
+  cvae_likelihood: str = 'mse'
+  cvae_decoder_std: float = 1.0
+  cvae_free_bits: float = 0.0
+  ood_score: str = 'kl'
   cvae_steps: int = 50_000
   cvae_learning_rate: float = 1e-3
   actor_learning_rate: float = 1e-4
@@ -123,7 +137,8 @@ class CPQConfig:
   def __post_init__(self):
     config_utils.check(
         self, CPQConfigError,
-        choices={'q_threshold': Q_THRESHOLDS, 'ood_threshold_mode': OOD_THRESHOLDS},
+        choices={'q_threshold': Q_THRESHOLDS, 'ood_threshold_mode': OOD_THRESHOLDS,
+                 'cvae_likelihood': cvae_lib.LIKELIHOODS, 'ood_score': cvae_lib.SCORES},
         at_least_one=('num_reward_critics', 'num_cost_critics', 'batch_size',
                       'num_sampled_actions', 'updates_per_call', 'episode_length'),
         non_negative=('cvae_steps', 'cost_threshold'),

@@ -8,8 +8,8 @@ no value is read back from the device. Both phases return the same metric names.
 
 One policy-phase update, in Algorithm 1's order:
   1. a' ~ pi(s') for the targets; n actions a_i ~ pi(s) (tanh-squashed) for the OOD term;
-  2. the encoder (not the decoder) on the n * B pairs (s, a_i) gives their latent KL, and
-     a_i is flagged OOD where KL >= d;
+  2. the CVAE scores the n * B pairs (s, a_i) (`ood_score`: the encoder's latent KL, the
+     paper's, or the negative ELBO), and a_i is flagged OOD where the score >= d;
   3. the cost critic: TD towards c + gamma d Q_c'(s', a') minus alpha * nu(s), one forward
      over the data action and the n samples, so the penalty's gradient reaches Q_c;
   4. the reward critics: TD towards r + gamma d 1[Q_c'(s', a') <= q] min_i Q_r'_i(s', a');
@@ -86,9 +86,11 @@ def make_cvae_step(networks: cpq_networks.CPQNetworks, config: cpq_config.CPQCon
     key, k_loss = jax.random.split(state.key)
     cvae_params, cvae_opt, cvae_metrics = cvae_lib.train_step(
         cvae, state.cvae_params, state.cvae_opt, opt, batch.observation, batch.action, k_loss,
-        config.beta)
+        config.beta, likelihood=config.cvae_likelihood, decoder_std=config.cvae_decoder_std,
+        free_bits=config.cvae_free_bits)
     if config.ood_threshold_mode == 'dataset_quantile':
-      kl = cvae_lib.latent_kl(*cvae.encode(cvae_params, batch.observation, batch.action))
+      kl = cvae_lib.ood_score(cvae, cvae_params, batch.observation, batch.action,
+                              config.ood_score, config.cvae_decoder_std)
       ood_threshold = losses.tracked_threshold(
           state.ood_threshold, losses.batch_quantile(kl, config.ood_quantile),
           config.ood_threshold_rate, state.steps == 0)
@@ -138,7 +140,8 @@ def make_policy_step(networks: cpq_networks.CPQNetworks, config: cpq_config.CPQC
     y_r = losses.reward_target(batch.reward, batch.discount, gamma, next_qr, next_qc, threshold)
 
     # 2. OOD flags from the encoder's latent KL.
-    kl = cvae_lib.latent_kl(*networks.cvae.encode(state.cvae_params, obs, ood_actions))
+    kl = cvae_lib.ood_score(networks.cvae, state.cvae_params, obs, ood_actions,
+                            config.ood_score, config.cvae_decoder_std)
     if config.ood_threshold_mode == 'batch_quantile':
       ood_threshold = losses.batch_quantile(kl, config.ood_batch_quantile)
     else:
