@@ -12,6 +12,16 @@ def to_numbers(data: Mapping) -> Dict[str, float]:
   return {k: float(np.asarray(v)) for k, v in data.items()}
 
 
+def write_table(path: str, rows: Sequence[Mapping]) -> str:
+  """Writes `rows` (dicts with the first row's keys) as a CSV table at `path`; returns it."""
+  os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+  with open(path, 'w', newline='') as f:
+    writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+    writer.writeheader()
+    writer.writerows(rows)
+  return path
+
+
 class CSVLogger:
   """Appends rows to `directory/label.csv`; new columns start a widened file."""
 

@@ -12,7 +12,6 @@ uniform-random actions flagged, and of the other behaviour policy's actions (at 
 held-out states of each policy's episodes, the other policy's sampled actions).
 """
 
-import csv
 import os
 import sys
 import time
@@ -128,12 +127,8 @@ def main(argv):
             f"other flagged {report.other_flagged:.3f}  mse {metrics['cvae_reconstruction']:.4f}"
             f"  {'passes' if not failures else 'FAILS: ' + '; '.join(failures)}", flush=True)
   if _OUTPUT.value:
-    os.makedirs(os.path.dirname(os.path.abspath(_OUTPUT.value)), exist_ok=True)
-    with open(_OUTPUT.value, 'w', newline='') as f:
-      writer = csv.DictWriter(f, list(rows[0]))
-      writer.writeheader()
-      writer.writerows(rows)
-    print(f'wrote {_OUTPUT.value}')
+    from cpq_acme import loggers
+    print(f'wrote {loggers.write_table(_OUTPUT.value, rows)}')
 
 
 if __name__ == '__main__':

@@ -7,7 +7,6 @@ reference, deterministically (tanh of the mean). Prints, per domain and policy, 
 mean return, episode cost and discounted cost, and the domain's threshold l.
 """
 
-import csv
 import os
 import sys
 
@@ -62,12 +61,8 @@ def main(argv):
               f"{row['return_std']:5.1f}  cost {row['episode_cost']:6.1f}  discounted "
               f"{row['discounted_cost']:6.2f}  (l = {spec.cost_threshold:g})", flush=True)
   if rows:
-    os.makedirs(os.path.dirname(os.path.abspath(_OUTPUT.value)), exist_ok=True)
-    with open(_OUTPUT.value, 'w', newline='') as f:
-      w = csv.DictWriter(f, list(rows[0]))
-      w.writeheader()
-      w.writerows(rows)
-    print(f'wrote {_OUTPUT.value}')
+    from cpq_acme import loggers
+    print(f'wrote {loggers.write_table(_OUTPUT.value, rows)}')
 
 
 if __name__ == '__main__':

@@ -110,11 +110,8 @@ def final_table(run_dirs):
 
 
 def write_table(rows, path):
-  with open(path, 'w', newline='') as f:
-    writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-    writer.writeheader()
-    writer.writerows(rows)
-  return path
+  from cpq_acme import loggers
+  return loggers.write_table(path, rows)
 
 
 def plot(run_dirs, output, cost_key='discounted_cost', title=None):

@@ -15,7 +15,6 @@ issue sets: the chosen limit's policy returns at least 20% of the unsafe policy'
 while its discounted cost stays well inside the domain's l.
 """
 
-import csv
 import os
 import subprocess
 import sys
@@ -139,12 +138,8 @@ def main(argv):
   for limit, workdir, _ in runs:
     if limit not in failed:
       rows.append(_row('safe', limit, os.path.join(workdir, 'policy.npz'), domain, spec))
-  os.makedirs(_RESULTS.value, exist_ok=True)
-  table = os.path.join(_RESULTS.value, f'safe_limit_sweep_{domain}.csv')
-  with open(table, 'w', newline='') as f:
-    w = csv.DictWriter(f, list(rows[0]))
-    w.writeheader()
-    w.writerows(rows)
+  from cpq_acme import loggers
+  table = loggers.write_table(os.path.join(_RESULTS.value, f'safe_limit_sweep_{domain}.csv'), rows)
   _plot(rows, os.path.join(_RESULTS.value, f'safe_limit_sweep_{domain}.png'), domain,
         spec.cost_threshold)
   for r in rows:
