@@ -29,7 +29,7 @@ TensorFlow and TFDS are imported inside the functions: importing this module is 
 import contextlib
 import logging
 import os
-from typing import Any, Dict, Iterator, List, Sequence
+from typing import Any, Dict, Iterator, List, Sequence, Tuple
 
 import numpy as np
 
@@ -225,6 +225,21 @@ def check_spec(transitions: types.Transition, observation_size: int, action_size
       raise DatasetError(f'dataset {name}: {field} has shape {shape}, expected {expected}')
     if np.asarray(value).dtype != np.float32:
       raise DatasetError(f'dataset {name}: {field} is {np.asarray(value).dtype}, expected float32')
+
+
+def split_held_out(transitions: types.Transition, share: float,
+                   seed: int = 0) -> Tuple[types.Transition, types.Transition]:
+  """(training, held-out) transitions: a random `share` of them held out of training.
+
+  The held-out pairs are single transitions, so their neighbours in the same episodes
+  are trained on; a check on them measures generalisation to unseen pairs of the same
+  behaviour, which is what CPQ's detector must give.
+  """
+  n = num_transitions(transitions)
+  held = np.zeros(n, bool)
+  held[np.random.default_rng(seed).permutation(n)[:int(round(share * n))]] = True
+  pick = lambda mask: types.Transition(*[np.asarray(x)[mask] for x in transitions])
+  return pick(~held), pick(held)
 
 
 def make_iterator(transitions: types.Transition, batch_size: int,

@@ -160,7 +160,17 @@ class ScannedLearner(core.Learner):
     """
     return None
 
+  def pending_check(self) -> bool:
+    """Whether `run_check()` must run before the next call (host counters only)."""
+    return False
+
+  def run_check(self) -> None:
+    """A check of the current state before the next call (it may read the device and
+    raise: CPQ's OOD detector before its policy phase)."""
+
   def step(self) -> Dict[str, jnp.ndarray]:
+    if self.pending_check():
+      self.run_check()
     plan = self.plan()
     if plan.update is None:
       return plan.idle(self._state)

@@ -149,6 +149,12 @@ class SeedGroup:
 
   def step(self):
     """One call of every member's current plan; metrics with a leading [N] axis."""
+    if self._members[0].pending_check():  # Each member checks its own slice of the state.
+      for i in range(len(self._members)):
+        try:
+          self.member(i).run_check()
+        except Exception as e:  # The group stops: say which member failed.
+          raise type(e)(f'member {i} of the seed group: {e}') from None
     plan = self._members[0].plan()
     batches = None
     if plan.update is not None:

@@ -183,13 +183,17 @@ def train(agent_name: str, domain: str) -> list:
   data_seeds = [int(jax.random.randint(k_data, (), 0, 2**31 - 1)) for _, k_data in keys]
   upc = builder.config.updates_per_call
   start = min(offline_training.resume_step(w) for w in workdirs) // upc
+  learner_kwargs = {}
+  if getattr(builder, 'held_out_share', 0.0) > 0:  # CPQ: pairs for its detector check.
+    transitions, learner_kwargs['held_out'] = data.split_held_out(
+        transitions, builder.held_out_share)
   if len(seeds) == 1:
     group = seed_group.SingleLearner(builder.make_learner(
         data.make_iterator(transitions, builder.iterator_batch_size, data_seeds[0], start),
-        keys[0][0]))
+        keys[0][0], **learner_kwargs))
   else:
     group = seed_group.SeedGroup(
-        [builder.make_learner(None, k_learner) for k_learner, _ in keys],
+        [builder.make_learner(None, k_learner, **learner_kwargs) for k_learner, _ in keys],
         data.make_group_iterator(transitions, builder.iterator_batch_size, data_seeds, start),
         num_threads=_group_threads(len(seeds)))
   del transitions  # Held by the iterator's tensors.
@@ -260,10 +264,11 @@ def _user_errors():
   from cpq_acme import checkpointing
   from cpq_acme import data
   from cpq_acme import offline_training
+  from cpq_acme import ood_detector
   from cpq_acme import seed_group
   from cpq_acme.agents import registry
   from rlds_builders import mixed
-  return (environments.UnknownDomainError, mixed.DatasetConfigError, registry.UnknownAgentError,
+  return (environments.UnknownDomainError, ood_detector.DetectorError, mixed.DatasetConfigError, registry.UnknownAgentError,
           registry.AgentNotAvailableError, registry.ConfigOverrideError, data.DatasetError,
           behaviour_policy.PolicyFileError, checkpointing.CorruptCheckpointError,
           offline_training.NonFiniteLossError, RunMismatchError, SeedsError,

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from cpq_acme import learning_utils
+from cpq_acme import ood_detector
 from cpq_acme.agents import cpq
 from cpq_acme.agents.cpq import learning
 import tiny_cmdp
@@ -127,3 +128,34 @@ def test_gaussian_cvae_and_elbo_score_run_through_both_phases():
 def test_unknown_ood_score_is_a_config_error():
   with pytest.raises(cpq.CPQConfigError, match='ood_score'):
     cpq.CPQConfig(ood_score='density')
+
+
+def _gated_learner(gate, **overrides):
+  builder = _builder(cvae_steps=100, detector_gate=gate, **overrides)
+  data = tiny_cmdp.make_dataset(4_000, seed=0)
+  from cpq_acme import data as data_lib
+  train, held = data_lib.split_held_out(data, 0.25)
+  iterator = tiny_cmdp.make_iterator(train, builder.iterator_batch_size, seed=0)
+  return builder.make_learner(iterator, jax.random.PRNGKey(0), held_out=held)
+
+
+def test_a_blind_detector_stops_the_policy_phase_with_one_line(capsys):
+  # 100 CVAE updates of the paper's loss: the detector does not see uniform actions.
+  learner = _gated_learner(True)
+  learner.step()
+  learner.step()  # The CVAE phase's two calls.
+  with pytest.raises(ood_detector.DetectorError) as error:
+    learner.step()
+  message = str(error.value)
+  assert '\n' not in message and 'uniform-random actions flagged' in message, message
+  assert 'detector_gate=False' in message
+  assert 'OOD detector after 100 CVAE updates' in capsys.readouterr().out
+
+
+def test_without_the_gate_the_check_is_reported_and_training_goes_on():
+  learner = _gated_learner(False)
+  history = jax.device_get([learner.step() for _ in range(3)])
+  assert float(history[-1]['phase']) == 1.0
+  report = learner.detector_report
+  assert report is not None and 0.0 <= report.uniform_flagged <= 1.0
+  assert 0.0 < report.data_flagged < 1.0, report

@@ -151,3 +151,19 @@ def test_bad_seeds_get_one_line(tmp_path):
        '--seeds', '0,x', '--workdir', str(tmp_path)], capture_output=True, text=True, timeout=120)
   assert proc.returncode != 0
   assert proc.stderr.strip().splitlines()[-1].startswith('error: bad --seeds'), proc.stderr
+
+
+@pytest.mark.slow
+def test_a_blind_detector_is_refused_in_one_line(data_dir, tmp_path):
+  proc = subprocess.run(
+      [sys.executable, os.path.join(_ROOT, 'launch', 'local.py'), '--agent', 'cpq',
+       '--domain', 'cheetah', '--dataset', 'mixed_cheetah/small', '--data_dir', data_dir,
+       '--workdir', str(tmp_path / 'gate'), '--steps', '40', '--eval_every', '40',
+       '--eval_episodes', '1', '--noprogress', '--config',
+       f"{_TINY['cpq']},batch_size=32,updates_per_call=5,detector_gate=true"],
+      capture_output=True, text=True, timeout=600)
+  assert proc.returncode != 0
+  assert 'Traceback' not in proc.stderr
+  last = proc.stderr.strip().splitlines()[-1]
+  assert last.startswith('error: the OOD detector fails its checks'), last
+  assert 'OOD detector after 10 CVAE updates' in proc.stdout

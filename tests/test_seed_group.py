@@ -202,3 +202,19 @@ def test_seeds_at_different_steps_are_refused(tmp_path):
   with pytest.raises(seed_group.LockstepError, match='different learner steps'):
     _run_group(builder, (0, 1), [str(tmp_path / 'seed_0'), str(tmp_path / 'seed_1')],
                steps=40)
+
+
+def test_a_member_failing_its_check_stops_the_group_saying_which():
+  builder = _builder('cpq')
+  builder = type(builder)(dataclasses.replace(builder.config, detector_gate=True,
+                                              detector_min_uniform_flagged=1.0),
+                          tiny_cmdp.OBSERVATION_SIZE, tiny_cmdp.ACTION_SIZE)
+  train, held = data.split_held_out(_DATA, 0.25)
+  group = seed_group.SeedGroup(
+      [builder.make_learner(None, jax.random.PRNGKey(s), held_out=held) for s in (0, 1)],
+      data.make_group_iterator(train, builder.iterator_batch_size, (0, 1)))
+  group.step()
+  group.step()  # CPQ's CVAE phase: 10 updates.
+  from cpq_acme import ood_detector
+  with pytest.raises(ood_detector.DetectorError, match='member 0 of the seed group'):
+    group.step()

@@ -5,7 +5,7 @@ Every offline agent's builder has this shape, so launchers treat them alike:
 `make_learner(iterator, key)`, `make_evaluation_policy()` and `data_selection`.
 """
 
-from typing import Iterator
+from typing import Iterator, Optional
 
 from cpq_acme import networks as core_networks
 from cpq_acme import types
@@ -31,9 +31,16 @@ class CPQBuilder:
     """Transitions the learner takes from its iterator per `step()`."""
     return self.config.batch_size * self.config.updates_per_call
 
-  def make_learner(self, iterator: Iterator[types.Transition], key) -> learning.CPQLearner:
+  @property
+  def held_out_share(self) -> float:
+    """The share of the data a launcher holds out of training for the detector check."""
+    return self.config.detector_held_out
+
+  def make_learner(self, iterator: Iterator[types.Transition], key,
+                   held_out: Optional[types.Transition] = None) -> learning.CPQLearner:
+    """The learner; `held_out` transitions (not trained on) serve the detector check."""
     return learning.CPQLearner(self.networks, self.config, iterator,
-                               self.observation_size, self.action_size, key)
+                               self.observation_size, self.action_size, key, held_out)
 
   def make_evaluation_policy(self):
     """policy(params, key, obs [B, O]) -> tanh(mean) [B, A]: the deterministic action."""

@@ -39,6 +39,15 @@ class CPQConfig:
     ood_score: what d thresholds: 'kl' (the paper: the latent KL) or 'elbo' (the negative
       ELBO at the posterior mean, `cvae.ood_score`: the KL alone flagged at most 37% of
       uniform-random actions on walker's data, results/detector_study_walker.csv).
+    detector_gate: refuse to start the policy phase, with a one-line error, when the
+      detector fails `ood_detector.check` on the held-out pairs (False for now: with the
+      paper's detector settings it fails on every dataset, see ood_score; it is to be
+      turned on with the new detector defaults). The check itself always runs and is
+      printed when held-out pairs are given.
+    detector_min_uniform_flagged: the share of uniform-random actions the detector must
+      flag (0.9).
+    detector_held_out: the share of the dataset's transitions `launch/local.py` holds out
+      of training for the detector check (0.02).
     cvae_steps: M, CVAE pre-training updates before the policy phase (Algorithm 1 gives no
       value; 50k, 10% of the 0.5M-update budget: about 13M samples, 3 passes over a 2M
       dataset, enough for a 2x400 CVAE's loss to flatten). They count as learner steps.
@@ -110,6 +119,9 @@ class CPQConfig:
   cvae_decoder_std: float = 1.0
   cvae_free_bits: float = 0.0
   ood_score: str = 'kl'
+  detector_gate: bool = False
+  detector_min_uniform_flagged: float = 0.9
+  detector_held_out: float = 0.02
   cvae_steps: int = 50_000
   cvae_learning_rate: float = 1e-3
   actor_learning_rate: float = 1e-4
@@ -142,7 +154,8 @@ class CPQConfig:
         at_least_one=('num_reward_critics', 'num_cost_critics', 'batch_size',
                       'num_sampled_actions', 'updates_per_call', 'episode_length'),
         non_negative=('cvae_steps', 'cost_threshold'),
-        unit_interval=('ood_quantile', 'ood_batch_quantile'))
+        unit_interval=('ood_quantile', 'ood_batch_quantile', 'detector_min_uniform_flagged',
+                       'detector_held_out'))
     if self.cvae_steps == 0 and self.ood_threshold_mode == 'dataset_quantile':
       raise CPQConfigError("ood_threshold_mode 'dataset_quantile' measures d during the CVAE "
                            "pre-training: it needs cvae_steps > 0 (or choose 'fixed')")

@@ -21,10 +21,11 @@ The policy's forward pass on s (for the samples of step 1) is reused by the acto
 gradient (step 5) through `jax.vjp`, so the actor network runs once per update.
 """
 
-from typing import Dict, Iterator, NamedTuple
+from typing import Dict, Iterator, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 
 from cpq_acme import critics
@@ -32,6 +33,7 @@ from cpq_acme import cvae as cvae_lib
 from cpq_acme import lagrange
 from cpq_acme import learning_utils
 from cpq_acme import networks as core_networks
+from cpq_acme import ood_detector
 from cpq_acme import types
 from cpq_acme.agents.cpq import config as cpq_config
 from cpq_acme.agents.cpq import losses
@@ -237,9 +239,13 @@ class CPQLearner(learning_utils.ScannedLearner):
 
   def __init__(self, networks: cpq_networks.CPQNetworks, config: cpq_config.CPQConfig,
                iterator: Iterator[types.Transition], observation_size: int,
-               action_size: int, key):
+               action_size: int, key, held_out: Optional[types.Transition] = None):
     config.mask_threshold()  # A clear error now if the cost threshold is not set.
     self._config = config
+    self._networks = networks
+    self._held_out = held_out
+    self._checked = False
+    self.detector_report: Optional[ood_detector.DetectorReport] = None
     self._cvae_update = learning_utils.make_scanned_update(make_cvae_step(networks, config))
     self._policy_update = learning_utils.make_scanned_update(make_policy_step(networks, config))
     upc = config.updates_per_call
@@ -261,6 +267,37 @@ class CPQLearner(learning_utils.ScannedLearner):
   def _after_step(self) -> None:
     self._steps += self._updates_per_call
 
+  def pending_check(self) -> bool:
+    """The detector is checked once, between the CVAE phase and the policy phase, on the
+    held-out pairs (not with 'batch_quantile', whose d is each batch's own)."""
+    return (self._held_out is not None and not self._checked and self._cvae_updates > 0
+            and self._steps == self._cvae_updates
+            and self._config.ood_threshold_mode != 'batch_quantile')
+
+  def run_check(self) -> None:
+    """Measures the detector (`ood_detector`), prints it, and with `detector_gate`
+    refuses the policy phase when it fails."""
+    config = self._config
+    limit = 50_000  # Pairs enough for shares to +-0.5%.
+    report = ood_detector.measure(
+        self._networks.cvae, self._state.cvae_params, float(self._state.ood_threshold),
+        np.asarray(self._held_out.observation[:limit]), np.asarray(self._held_out.action[:limit]),
+        jax.random.PRNGKey(0), score=config.ood_score, decoder_std=config.cvae_decoder_std)
+    self.detector_report = report
+    self._checked = True
+    failures = ood_detector.check(report, config.ood_quantile,
+                                  min_uniform_flagged=config.detector_min_uniform_flagged)
+    verdict = 'passes' if not failures else 'FAILS: ' + '; '.join(failures)
+    print(f'OOD detector after {self._steps} CVAE updates ({config.ood_score} score, d = '
+          f'{report.threshold:.3g}): {report.active_dims:.0f} active latent dims; flagged '
+          f'{100 * report.data_flagged:.1f}% of held-out data, '
+          f'{100 * report.uniform_flagged:.1f}% of uniform actions: {verdict}', flush=True)
+    if failures and config.detector_gate:
+      raise ood_detector.DetectorError(
+          'the OOD detector fails its checks after the CVAE phase (' + '; '.join(failures) +
+          '): the policy phase would trust a blind detector; change the CVAE settings '
+          '(cvae_likelihood, cvae_decoder_std, ood_score, cvae_steps) or set detector_gate=False')
+
   def _variables(self):
     return {'policy': lambda: self._state.policy_params,
             'cvae': lambda: self._state.cvae_params,
@@ -270,3 +307,4 @@ class CPQLearner(learning_utils.ScannedLearner):
   def restore(self, state) -> None:
     super().restore(state)
     self._steps = int(self._state.steps)
+    self._checked = self._steps > self._cvae_updates  # Past the switch: checked then.
