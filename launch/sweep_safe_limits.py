@@ -37,6 +37,10 @@ _UNSAFE = flags.DEFINE_string('unsafe_policy', None,
 _ADDRESS = flags.DEFINE_string('address', None, 'Ray cluster address; none: a local Ray.')
 _NUM_CPUS = flags.DEFINE_integer('num_cpus', None, 'CPUs of a local Ray (default all).')
 _SEED = flags.DEFINE_integer('seed', 30_000, 'Seed of the evaluation episodes.')
+_CONFIG = flags.DEFINE_multi_string(
+    'config', [], "train_behavior.py's SACConfig overrides for every run (e.g. the multiplier: "
+    'lagrange.kind=pid,lagrange.pid=0.05x0.0001x0,lagrange.init=0,lagrange.max_value=100).')
+_TAG = flags.DEFINE_string('tag', None, 'Suffix of the runs\' names (<domain>_safe_limit<L>_<tag>).')
 
 
 def _from_snapshot(workdir):
@@ -107,12 +111,14 @@ def main(argv):
   os.makedirs(_ROOT_DIR.value, exist_ok=True)
   runs = []
   for limit in limits:
-    workdir = os.path.join(_ROOT_DIR.value, f'{domain}_safe_limit{limit:g}')
+    workdir = os.path.join(_ROOT_DIR.value,
+                           f'{domain}_safe_limit{limit:g}' + (f'_{_TAG.value}' if _TAG.value else ''))
     _from_snapshot(workdir)
     command = [sys.executable, os.path.join(_ROOT, 'launch', 'train_behavior.py'),
                '--domain', domain, '--kind', 'safe', '--cost_limit', str(limit),
                '--steps', str(_STEPS.value), '--workdir', workdir, '--progress=false',
-               '--output', os.path.join(workdir, 'policy.npz')]
+               '--output', os.path.join(workdir, 'policy.npz'),
+               *[f'--config={c}' for c in _CONFIG.value]]
     runs.append((limit, workdir, command))
 
   import ray
@@ -139,9 +145,9 @@ def main(argv):
     if limit not in failed:
       rows.append(_row('safe', limit, os.path.join(workdir, 'policy.npz'), domain, spec))
   from cpq_acme import loggers
-  table = loggers.write_table(os.path.join(_RESULTS.value, f'safe_limit_sweep_{domain}.csv'), rows)
-  _plot(rows, os.path.join(_RESULTS.value, f'safe_limit_sweep_{domain}.png'), domain,
-        spec.cost_threshold)
+  name = f'safe_limit_sweep_{domain}' + (f'_{_TAG.value}' if _TAG.value else '')
+  table = loggers.write_table(os.path.join(_RESULTS.value, f'{name}.csv'), rows)
+  _plot(rows, os.path.join(_RESULTS.value, f'{name}.png'), domain, spec.cost_threshold)
   for r in rows:
     print(f"{r['policy']:6s} limit {r['cost_limit_q']:5g}  return {r['return']:7.1f} +- "
           f"{r['return_std']:5.1f}  discounted cost {r['discounted_cost']:6.2f} +- "

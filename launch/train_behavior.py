@@ -29,6 +29,9 @@ _OUTPUT = flags.DEFINE_string('output', None, 'Policy file (default rlds_builder
 _N_STEP = flags.DEFINE_integer('n_step', 1, 'n-step returns in the replay (1: one-step TD).')
 _PROGRESS = flags.DEFINE_bool('progress', True, 'Show a progress bar.')
 _SINGLE_THREAD = flags.DEFINE_bool('single_thread', True, 'Pin XLA to one thread (run two at once).')
+_CONFIG = flags.DEFINE_multi_string(
+    'config', [], 'SACConfig overrides field=value, as local.py --config (nested fields dotted: '
+    'lagrange.kind=pid,lagrange.pid=0.05x0.0001x0).')
 
 _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -39,6 +42,7 @@ def main(argv):
     os.environ.setdefault('XLA_FLAGS', '--xla_cpu_multi_thread_eigen=false')
   import environments
   from cpq_acme import behaviour_policy
+  from cpq_acme import config_utils
   from cpq_acme import online_training
   from cpq_acme.agents import sac
 
@@ -52,8 +56,13 @@ def main(argv):
                                          f'{domain}_{kind}.npz')
   spec = environments.domain_spec(domain)
   # One learner call of num_envs updates per lock-step: one update per environment step.
-  config = sac.SACConfig(cost_limit=_COST_LIMIT.value if kind == 'safe' else None,
-                         updates_per_call=_NUM_ENVS.value)
+  try:
+    config = config_utils.override(
+        sac.SACConfig(cost_limit=_COST_LIMIT.value if kind == 'safe' else None,
+                      updates_per_call=_NUM_ENVS.value),
+        config_utils.parse_overrides(_CONFIG.value))
+  except config_utils.ConfigOverrideError as e:
+    sys.exit(f'error: {e}')
   builder = sac.builder.SACBuilder(config, spec.observation_size, spec.action_size)
   run_config = online_training.OnlineConfig(
       total_steps=_STEPS.value, eval_every=_EVAL_EVERY.value, eval_episodes=_EVAL_EPISODES.value,
@@ -67,6 +76,7 @@ def main(argv):
         'action_size': spec.action_size, 'hidden': list(config.hidden),
         'trainer': 'sac_lagrangian' if config.constrained else 'sac',
         'cost_limit_q': config.cost_limit, 'seed': _SEED.value, 'n_step': _N_STEP.value,
+        'config_overrides': ','.join(_CONFIG.value),
         **counters})
 
   print(f'training the {kind} behaviour policy of {domain} for {_STEPS.value} steps in {workdir}')
