@@ -188,9 +188,15 @@ def ood_score(cvae: CVAE, params, obs: jnp.ndarray, action: jnp.ndarray, score: 
   encoder is never trained on off-data actions, and extrapolates smoothly), while the
   decoder can only reconstruct actions like the data's.
   """
+  return score_posterior(cvae, params, obs, action, *cvae.encode(params, obs, action), score,
+                         decoder_std)
+
+
+def score_posterior(cvae: CVAE, params, obs, action, mean, log_std, score: str = 'kl',
+                    decoder_std: float = 1.0) -> jnp.ndarray:
+  """`ood_score` from the pairs' posterior (mean, log_std), already encoded."""
   if score not in SCORES:
     raise CVAEError(f'unknown OOD score {score!r}: one of {SCORES}')
-  mean, log_std = cvae.encode(params, obs, action)
   kl = latent_kl(mean, log_std)
   if score == 'kl':
     return kl

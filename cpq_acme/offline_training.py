@@ -23,6 +23,7 @@ from cpq_acme import checkpointing
 from cpq_acme import evaluation
 from cpq_acme import learning_utils
 from cpq_acme import loggers
+from cpq_acme import remote_evaluation
 from cpq_acme import seed_group
 
 
@@ -46,32 +47,6 @@ class OfflineConfig:
   eval_every: int = 5_000
   log_every: int = 1_000
   checkpoint_minutes: float = 5.0
-
-
-class _LearnerEvaluations:
-  """An `evaluation.Evaluator` that reads the learner directly, run inline."""
-
-  def __init__(self, evaluator: evaluation.Evaluator):
-    self._evaluator = evaluator
-    self._done = []
-
-  def submit(self, index, step, params):
-    del params  # The evaluator pulls the same parameters from the learner.
-    summary = dict(self._evaluator.run(evaluation=index))
-    summary['learner_steps'] = step
-    self._done.append(summary)
-
-  def poll(self):
-    done, self._done = self._done, []
-    return done
-
-  drain = poll
-
-  def pending(self):
-    return []
-
-  def close(self):
-    pass
 
 
 def resume_step(workdir: str) -> int:
@@ -104,11 +79,11 @@ class _SeedRun:
     self.restored = self.ckpt.restore_latest()
     self.counters = {'learner_steps': 0, 'evaluations': 0}
     self.last_evaluation = None
-    self.resubmit = []
+    self.resubmit_requests = []
     if self.restored is not None:
       self.counters.update(self.restored[2]['counters'])
       self.last_evaluation = self.restored[2].get('last_evaluation')
-      self.resubmit = self.restored[2].get('pending_evaluations', [])
+      self.resubmit_requests = self.restored[2].get('pending_evaluations', [])
     self.learner_log = loggers.make_default_logger(workdir, 'learner', step_key='learner_steps')
     self.eval_log = loggers.make_default_logger(workdir, 'evaluation', step_key='learner_steps')
     self.ckpt_time = time.time()
@@ -149,6 +124,11 @@ class _SeedRun:
         f'{self.ckpt.latest_step()} is kept (lower the learning rates or check the data)')
     return False
 
+  def resubmit(self) -> None:
+    """Submits the evaluations a stopped run had asked for and not received."""
+    for request in self.resubmit_requests:
+      self.evaluations.submit(*request)
+
   def finish(self, learner, on_summary) -> None:
     """The final evaluation (if not yet asked for) and the checkpoint that holds it."""
     if self.last_evaluation is None and not self.evaluations.pending():
@@ -186,8 +166,9 @@ def run(learner, evaluator, config: OfflineConfig, workdir: str,
   Raises:
     NonFiniteLossError: a learner metric became NaN or infinite.
   """
-  evaluations = (_LearnerEvaluations(evaluator) if isinstance(evaluator, evaluation.Evaluator)
-                 else evaluator)
+  # An Evaluator reading the learner itself: run inline (the parameters sent are unused).
+  evaluations = (remote_evaluation.InlineEvaluations(lambda _: evaluator)
+                 if isinstance(evaluator, evaluation.Evaluator) else evaluator)
   (outcome,) = run_group(
       seed_group.SingleLearner(learner), [evaluations], config, [workdir], updates_per_call,
       progress=progress,
@@ -260,8 +241,7 @@ def run_group(group, evaluations: Sequence, config: OfflineConfig, workdirs: Seq
     for pos in reversed(range(len(runs))):  # Finished seeds: their tail only.
       run_ = runs[pos]
       if run_.steps >= config.num_steps:
-        for request in run_.resubmit:
-          run_.evaluations.submit(*request)
+        run_.resubmit()
         run_.finish(group.member(pos), reporter(pos))
         leave(pos)
     steps = {runs[i].steps for i in active}
@@ -274,8 +254,7 @@ def run_group(group, evaluations: Sequence, config: OfflineConfig, workdirs: Seq
     bar = tqdm.tqdm(total=config.num_steps, initial=start, disable=not progress or not active,
                     unit='upd', dynamic_ncols=True, mininterval=1.0)
     for pos, i in enumerate(active):
-      for request in runs[i].resubmit:  # Evaluations a stopped run asked for, not received.
-        runs[i].evaluations.submit(*request)
+      runs[i].resubmit()
       if runs[i].steps == 0 and runs[i].restored is None:
         runs[i].evaluate(group.member(pos), reporter(i))  # The untrained policy: step 0.
     step = start

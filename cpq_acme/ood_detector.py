@@ -50,8 +50,9 @@ def measure(cvae: cvae_lib.CVAE, params, threshold, observation: np.ndarray,
   given, is scored at the same states. `score` and `decoder_std`: `cvae.ood_score`'s.
   """
   def scores_and_std(o, a):
-    _, log_std = cvae.encode(params, o, a)
-    return cvae_lib.ood_score(cvae, params, o, a, score, decoder_std), jnp.exp(log_std)
+    mean, log_std = cvae.encode(params, o, a)
+    return (cvae_lib.score_posterior(cvae, params, o, a, mean, log_std, score, decoder_std),
+            jnp.exp(log_std))
 
   encode = jax.jit(scores_and_std)
   n = observation.shape[0]
