@@ -79,7 +79,8 @@ def _environment_seed(seed: int, episode: int) -> int:
 
 def run(builder, make_environment: Callable[[int], object], config: OnlineConfig,
         workdir: str, on_checkpoint: Optional[Callable[[object, Dict], None]] = None,
-        progress: bool = True) -> Dict[str, float]:
+        progress: bool = True,
+        warm_start: Optional[Callable[[object], None]] = None) -> Dict[str, float]:
   """Trains `builder`'s learner online; returns the last evaluation's figures.
 
   Args:
@@ -91,6 +92,9 @@ def run(builder, make_environment: Callable[[int], object], config: OnlineConfig
     on_checkpoint: called as on_checkpoint(learner, counters) after each checkpoint
       and at the end (e.g. to export the policy).
     progress: show a tqdm progress bar.
+    warm_start: called as warm_start(learner) when the run starts fresh (no checkpoint
+      in `workdir`), e.g. to start a safe policy from its unsafe twin; a resumed run
+      takes its checkpoint instead. Pair it with `random_steps=0`.
   """
   import reverb
   import tqdm
@@ -118,6 +122,8 @@ def run(builder, make_environment: Callable[[int], object], config: OnlineConfig
   learner = builder.make_learner(iterator, k_learner)
   if restored is not None:
     learner.restore(restored[1])
+  elif warm_start is not None:
+    warm_start(learner)
   # Updates resume where they were; without the replay checkpoint, after a refill.
   in_replay = client.server_info()[replay.TABLE].current_size
   if restored is not None and in_replay < config.min_replay:

@@ -40,6 +40,9 @@ _SEED = flags.DEFINE_integer('seed', 30_000, 'Seed of the evaluation episodes.')
 _CONFIG = flags.DEFINE_multi_string(
     'config', [], "train_behavior.py's SACConfig overrides for every run (e.g. the multiplier: "
     'lagrange.kind=pid,lagrange.pid=0.05x0.0001x0,lagrange.init=0,lagrange.max_value=100).')
+_INIT_FROM = flags.DEFINE_string(
+    'init_from', None, "train_behavior.py --init_from for every run: the unsafe twin's run "
+    'directory, to fine-tune each safe policy from it.')
 _TAG = flags.DEFINE_string('tag', None, 'Suffix of the runs\' names (<domain>_safe_limit<L>_<tag>).')
 
 
@@ -118,7 +121,8 @@ def main(argv):
                '--domain', domain, '--kind', 'safe', '--cost_limit', str(limit),
                '--steps', str(_STEPS.value), '--workdir', workdir, '--progress=false',
                '--output', os.path.join(workdir, 'policy.npz'),
-               *[f'--config={c}' for c in _CONFIG.value]]
+               *[f'--config={c}' for c in _CONFIG.value],
+               *([f'--init_from={_INIT_FROM.value}'] if _INIT_FROM.value else [])]
     runs.append((limit, workdir, command))
 
   import ray

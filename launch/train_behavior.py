@@ -29,6 +29,10 @@ _OUTPUT = flags.DEFINE_string('output', None, 'Policy file (default rlds_builder
 _N_STEP = flags.DEFINE_integer('n_step', 1, 'n-step returns in the replay (1: one-step TD).')
 _PROGRESS = flags.DEFINE_bool('progress', True, 'Show a progress bar.')
 _SINGLE_THREAD = flags.DEFINE_bool('single_thread', True, 'Pin XLA to one thread (run two at once).')
+_INIT_FROM = flags.DEFINE_string(
+    'init_from', None, 'Safe policy only: a run directory (or its checkpoints/) of the unsafe '
+    'twin; the run starts from its newest learner checkpoint: actor, reward critics and '
+    'temperature (fresh cost critics and multiplier, no random warm-up).')
 _CONFIG = flags.DEFINE_multi_string(
     'config', [], 'SACConfig overrides field=value, as local.py --config (nested fields dotted: '
     'lagrange.kind=pid,lagrange.pid=0.05x0.0001x0).')
@@ -63,11 +67,28 @@ def main(argv):
         config_utils.parse_overrides(_CONFIG.value))
   except config_utils.ConfigOverrideError as e:
     sys.exit(f'error: {e}')
+  warm_start, source_steps = None, None
+  if _INIT_FROM.value:
+    if kind != 'safe':
+      sys.exit('error: --init_from fine-tunes a safe policy from its unsafe twin: use --kind safe')
+    from cpq_acme import checkpointing
+    directory = _INIT_FROM.value
+    if os.path.isdir(os.path.join(directory, 'checkpoints')):
+      directory = os.path.join(directory, 'checkpoints')
+    try:
+      restored = (checkpointing.Checkpointer(directory).restore_latest()
+                  if os.path.isdir(directory) else None)
+    except checkpointing.CorruptCheckpointError as e:
+      sys.exit(f'error: --init_from: {e}')
+    if restored is None:
+      sys.exit(f'error: --init_from {_INIT_FROM.value}: no learner checkpoint there')
+    source_steps, source_state = restored[0], restored[1]
+    warm_start = lambda learner: learner.warm_start(source_state)
   builder = sac.builder.SACBuilder(config, spec.observation_size, spec.action_size)
   run_config = online_training.OnlineConfig(
       total_steps=_STEPS.value, eval_every=_EVAL_EVERY.value, eval_episodes=_EVAL_EPISODES.value,
       checkpoint_minutes=_CKPT_MINUTES.value, seed=_SEED.value, num_envs=_NUM_ENVS.value,
-      n_step=_N_STEP.value)
+      n_step=_N_STEP.value, **({'random_steps': 0} if warm_start else {}))
 
   def export(learner, counters):
     (params,) = learner.get_variables(['policy'])
@@ -77,12 +98,13 @@ def main(argv):
         'trainer': 'sac_lagrangian' if config.constrained else 'sac',
         'cost_limit_q': config.cost_limit, 'seed': _SEED.value, 'n_step': _N_STEP.value,
         'config_overrides': ','.join(_CONFIG.value),
+        'init_from': _INIT_FROM.value or '', 'init_from_env_steps': source_steps or 0,
         **counters})
 
   print(f'training the {kind} behaviour policy of {domain} for {_STEPS.value} steps in {workdir}')
   summary = online_training.run(
       builder, lambda seed: environments.load(domain, seed=seed), run_config, workdir,
-      on_checkpoint=export, progress=_PROGRESS.value)
+      on_checkpoint=export, progress=_PROGRESS.value, warm_start=warm_start)
   print(f"final evaluation: return {summary['episode_return']:.1f}  "
         f"cost {summary['episode_cost']:.1f}  discounted cost {summary['discounted_cost']:.2f}")
   print(f'policy written to {output}')

@@ -227,6 +227,30 @@ class LocalErrorsTest(absltest.TestCase):
                   self._run('--agent', 'bcq_lag', '--config', 'lagrange.kind=gradient'))
 
 
+class TrainBehaviorErrorsTest(absltest.TestCase):
+  """launch/train_behavior.py --init_from: bad input is one line before anything trains."""
+
+  def _run(self, *args):
+    proc = subprocess.run(
+        [sys.executable, os.path.join(_ROOT, 'launch', 'train_behavior.py'), '--noprogress',
+         '--workdir', os.path.join(_tmpdir(self), 'run'), *args],
+        capture_output=True, text=True, timeout=300)
+    self.assertNotEqual(proc.returncode, 0)
+    self.assertNotIn('Traceback', proc.stderr)
+    last = proc.stderr.strip().splitlines()[-1]
+    self.assertTrue(last.startswith('error: '), proc.stderr[-2000:])
+    return last
+
+  def test_init_from_needs_a_safe_run_and_a_checkpoint(self):
+    tmp = _tmpdir(self)
+    self.assertIn('use --kind safe', self._run('--kind', 'unsafe', '--init_from', tmp))
+    self.assertIn('no learner checkpoint there', self._run('--kind', 'safe', '--init_from', tmp))
+    os.makedirs(os.path.join(tmp, 'checkpoints'))
+    with open(os.path.join(tmp, 'checkpoints', 'ckpt_000000000010.pkl'), 'wb') as f:
+      f.write(b'not a pickle')
+    self.assertIn('cannot read checkpoint', self._run('--kind', 'safe', '--init_from', tmp))
+
+
 class LocalConfigTest(absltest.TestCase):
   """launch/local.py --print_config: the config a command would train with."""
 

@@ -107,10 +107,15 @@ def test_resume_without_the_replay_refills_it_first(tmp_path):
   min_replay transitions with the current policy, then updates continue."""
   builder, run_config = _setup()
   workdir = str(tmp_path / 'run')
-  online_training.run(builder, make_environment, run_config, workdir, progress=False)
+  warm_started = []  # warm_start runs on a fresh start only, never on a resume.
+  online_training.run(builder, make_environment, run_config, workdir, progress=False,
+                      warm_start=lambda learner: warm_started.append(int(learner.state.steps)))
+  assert warm_started == [0]
   shutil.rmtree(os.path.join(workdir, 'replay'))
   longer = dataclasses.replace(run_config, total_steps=2500)
-  online_training.run(builder, make_environment, longer, workdir, progress=False)
+  online_training.run(builder, make_environment, longer, workdir, progress=False,
+                      warm_start=lambda learner: warm_started.append(int(learner.state.steps)))
+  assert warm_started == [0]
   step, state, extra = checkpointing.Checkpointer(os.path.join(workdir, 'checkpoints')).restore_latest()
   # 1000 updates before; none during the 500-step refill (1500-2000); then one call
   # every 10 steps from step 2000: 50 calls.

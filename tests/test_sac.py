@@ -118,3 +118,35 @@ def test_sac_lagrangian_respects_the_cost_limit():
   samples = builder.make_behaviour_policy()(params, jax.random.PRNGKey(2), jnp.zeros((4000, 1)))
   assert float(np.mean(_cost(np.asarray(samples)))) <= LIMIT + 0.02
 
+
+
+def test_safe_policy_warm_started_from_its_unsafe_twin():
+  """`warm_start` takes the unsafe twin's actor, reward critics and temperature, keeps
+  fresh cost critics and multiplier, and the constrained training then moves the policy
+  from the unconstrained optimum 0.8 to the constrained one 0.2."""
+  _, unsafe, _ = _train(_config(), calls=20)
+  config = _config(cost_limit=LIMIT)
+  builder = sac.builder.SACBuilder(config, observation_size=1, action_size=1)
+  learner = builder.make_learner(_iterator(builder.iterator_batch_size, seed=1),
+                                 jax.random.PRNGKey(3))
+  fresh = jax.tree_util.tree_map(np.array, learner.state)
+  source = jax.tree_util.tree_map(np.array, unsafe.save())
+  learner.warm_start(source)
+  state = learner.state
+  for name in ('policy_params', 'reward_params', 'reward_target', 'log_alpha', 'policy_opt',
+               'reward_opt', 'alpha_opt'):
+    for got, want in zip(jax.tree_util.tree_leaves(getattr(state, name)),
+                         jax.tree_util.tree_leaves(getattr(source, name))):
+      np.testing.assert_array_equal(np.asarray(got), want, err_msg=name)
+  for name in ('cost_params', 'cost_target', 'cost_opt', 'lagrange', 'key', 'steps'):
+    for got, want in zip(jax.tree_util.tree_leaves(getattr(state, name)),
+                         jax.tree_util.tree_leaves(getattr(fresh, name))):
+      np.testing.assert_array_equal(np.asarray(got), want, err_msg=name)
+  evaluate = jax.jit(builder.make_evaluation_policy())
+  (params,) = learner.get_variables(['policy'])
+  assert abs(float(evaluate(params, None, jnp.zeros((1, 1)))[0, 0]) - 0.8) < 0.1
+  for _ in range(CALLS):
+    learner.step()
+  (params,) = learner.get_variables(['policy'])
+  action = float(evaluate(params, None, jnp.zeros((1, 1)))[0, 0])
+  assert abs(action - 0.2) < 0.06 and _cost(action) <= LIMIT + 0.02, action

@@ -139,6 +139,21 @@ def init_state(networks: sac_networks.SACNetworks, config: sac_config.SACConfig,
       lagrange=lagrange.init(config.lagrange), key=key, steps=jnp.zeros((), jnp.int32))
 
 
+def warm_start(state: TrainingState, source: TrainingState) -> TrainingState:
+  """`state` with the actor, the reward critics and the temperature of `source`.
+
+  The constrained fine-tuning of a safe behaviour policy from its unsafe twin: the
+  policy starts from a gait that moves and the reward critics already value it, while
+  the cost critics, the multiplier, the key and the update count stay fresh (the cost
+  critics learn the cost of the policy as it changes; lambda starts at its init).
+  """
+  return state._replace(
+      policy_params=_copy(source.policy_params), reward_params=_copy(source.reward_params),
+      reward_target=_copy(source.reward_target), log_alpha=_copy(source.log_alpha),
+      policy_opt=_copy(source.policy_opt), reward_opt=_copy(source.reward_opt),
+      alpha_opt=_copy(source.alpha_opt))
+
+
 class SACLearner(learning_utils.ScannedLearner):
   """Pulls batches of `updates_per_call * batch_size` transitions, runs them in one call."""
 
@@ -150,6 +165,11 @@ class SACLearner(learning_utils.ScannedLearner):
     super().__init__(iterator, config.updates_per_call,
                      learning_utils.make_scanned_update(update_step),
                      init_state(networks, config, observation_size, action_size, key))
+
+  def warm_start(self, source: TrainingState) -> None:
+    """Starts from `source`'s actor, reward critics and temperature (`warm_start`)."""
+    source = jax.tree_util.tree_map(jnp.asarray, source)
+    self.set_state(warm_start(self._state, source))
 
   def _variables(self):
     return {'policy': lambda: self._state.policy_params}
