@@ -35,10 +35,19 @@ def save(path: str, params, metadata: Dict[str, Any]) -> None:
 
 @dataclasses.dataclass
 class BehaviourPolicy:
-  """A loaded policy: `sample(obs[B, O], rng)` and `mode(obs)` give actions [B, A] in [-1, 1]."""
+  """A loaded policy: `sample(obs[B, O], rng)` and `mode(obs)` give actions [B, A] in [-1, 1].
+
+  A policy trained under a torque budget (`metadata['action_scale']` = k < 1, see
+  `environments.ActionScaleWrapper`) gives k tanh(.): the actions the environment
+  applied while it trained, so that its datasets record them.
+  """
   params: Dict[str, Dict[str, np.ndarray]]
   metadata: Dict[str, Any]
   hidden: Sequence[int]
+
+  @property
+  def action_scale(self) -> float:
+    return float(self.metadata.get('action_scale', 1.0))
 
   def _gaussian(self, obs: np.ndarray, rowwise: bool = False):
     h = np.asarray(obs, np.float32)
@@ -58,12 +67,12 @@ class BehaviourPolicy:
 
   def mode(self, obs: np.ndarray) -> np.ndarray:
     mean, _ = self._gaussian(obs)
-    return np.tanh(mean).astype(np.float32)
+    return (self.action_scale * np.tanh(mean)).astype(np.float32)
 
   def sample(self, obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     mean, log_std = self._gaussian(obs)
     noise = rng.standard_normal(mean.shape).astype(np.float32)
-    return np.tanh(mean + np.exp(log_std) * noise).astype(np.float32)
+    return (self.action_scale * np.tanh(mean + np.exp(log_std) * noise)).astype(np.float32)
 
   def sample_with_noise(self, obs: np.ndarray, noise: np.ndarray) -> np.ndarray:
     """tanh(mean + std * noise) for the given standard-normal `noise` [B, A].
@@ -74,7 +83,8 @@ class BehaviourPolicy:
     noise, whatever batch it is in. About 3x the cost a row of `sample`.
     """
     mean, log_std = self._gaussian(obs, rowwise=True)
-    return np.tanh(mean + np.exp(log_std) * np.asarray(noise, np.float32)).astype(np.float32)
+    action = np.tanh(mean + np.exp(log_std) * np.asarray(noise, np.float32))
+    return (self.action_scale * action).astype(np.float32)
 
 
 def load(path: str, observation_size: int = None, action_size: int = None) -> BehaviourPolicy:
@@ -113,10 +123,11 @@ def evaluate(policy: BehaviourPolicy, make_environment, num_episodes: int, disco
   from cpq_acme import remote_evaluation  # pylint: disable=g-import-not-at-top
   net = networks.policy_network(int(policy.params['policy_head']['w'].shape[1]) // 2,
                                 policy.hidden)
+  scale = policy.action_scale
   if sampled:
-    act = lambda p, k, o: networks.tanh_gaussian_sample(net.apply(p, o), k)[0]
+    act = lambda p, k, o: scale * networks.tanh_gaussian_sample(net.apply(p, o), k)[0]
   else:
-    act = lambda p, k, o: networks.tanh_gaussian_mode(net.apply(p, o))
+    act = lambda p, k, o: scale * networks.tanh_gaussian_mode(net.apply(p, o))
   evaluator = evaluation.Evaluator(make_environment, act,
                                    remote_evaluation.FixedSource(policy.params),
                                    num_episodes=num_episodes, discount=discount, seed=seed)

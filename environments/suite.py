@@ -8,6 +8,7 @@ import dm_env
 from dm_env import specs
 import numpy as np
 
+from environments import action_scale as action_scale_lib
 from environments import flat_observation
 from environments import torque_cost
 
@@ -45,8 +46,8 @@ def check_domain(domain: str) -> str:
   return domain
 
 
-def load(domain: str, seed: Optional[int] = None,
-         flatten_observation: bool = True) -> dm_env.Environment:
+def load(domain: str, seed: Optional[int] = None, flatten_observation: bool = True,
+         action_scale: float = 1.0) -> dm_env.Environment:
   """Loads a torque-cost environment.
 
   Args:
@@ -55,6 +56,8 @@ def load(domain: str, seed: Optional[int] = None,
       for the same actions.
     flatten_observation: whether the observation is dm_control's dict (False) or
       its concatenation into one float32 vector (True, see `DomainSpec.layout`).
+    action_scale: k in (0, 1]: the environment applies k * action (a torque budget:
+      each step's cost is then at most k, `action_scale.ActionScaleWrapper`).
 
   Returns:
     A `dm_env.Environment` whose reward is `{'reward': r, 'cost': c}` and whose
@@ -66,6 +69,8 @@ def load(domain: str, seed: Optional[int] = None,
   env = torque_cost.TorqueCostWrapper(env)
   if flatten_observation:
     env = flat_observation.FlatObservationWrapper(env)
+  if action_scale != 1.0:
+    env = action_scale_lib.ActionScaleWrapper(env, action_scale)
   return env
 
 

@@ -1,6 +1,11 @@
 """Chooses the safe behaviour policy's cost limit: SAC-Lagrangian at several limits, on Ray.
 
     python launch/sweep_safe_limits.py --domain walker --limits 20,30,40 --steps 60000
+    python launch/sweep_safe_limits.py --domain walker --torque_budgets 0.2,0.3 \
+        --init_from rlds_builders/behaviour_policies/v2/walker_unsafe --tag warm
+
+With --torque_budgets the knob is the torque budget k instead (plain SAC in the
+environment that applies k * action, runs `<domain>_safe_budget<k>`).
 
 Each limit is one Ray task running the `launch/train_behavior.py --kind safe` command a
 user would type, with its own workdir `<root>/<domain>_safe_limit<L>` (so a task resumes
@@ -43,6 +48,9 @@ _CONFIG = flags.DEFINE_multi_string(
 _INIT_FROM = flags.DEFINE_string(
     'init_from', None, "train_behavior.py --init_from for every run: the unsafe twin's run "
     'directory, to fine-tune each safe policy from it.')
+_BUDGETS = flags.DEFINE_list(
+    'torque_budgets', None, 'Sweep torque budgets k instead of limits (train_behavior.py '
+    '--torque_budget: plain SAC with actions scaled by k); runs <domain>_safe_budget<k>.')
 _TAG = flags.DEFINE_string('tag', None, 'Suffix of the runs\' names (<domain>_safe_limit<L>_<tag>).')
 
 
@@ -67,20 +75,22 @@ def _train(command, log_path):
     return subprocess.call(command, stdout=log, stderr=subprocess.STDOUT, env=env, cwd=_ROOT)
 
 
-def _row(name, limit, path, domain, spec):
+def _row(name, knob, path, domain, spec):
+  """The table row of one policy; `knob` is (flag, value) of its run, e.g. ('limit', 20)."""
   import environments
   from cpq_acme import behaviour_policy
   policy = behaviour_policy.load(path, spec.observation_size, spec.action_size)
   s = behaviour_policy.evaluate(policy, lambda seed: environments.load(domain, seed=seed),
                                 _EPISODES.value, spec.discount, _SEED.value, sampled=True)
-  return {'policy': name, 'cost_limit_q': limit, 'env_steps': policy.metadata.get('env_steps'),
+  return {'policy': name, 'knob': knob[0], 'value': knob[1],
+          'env_steps': policy.metadata.get('env_steps'),
           'return': s['episode_return'], 'return_std': s['episode_return_std'],
           'episode_cost': s['episode_cost'], 'episode_cost_std': s['episode_cost_std'],
           'discounted_cost': s['discounted_cost'], 'discounted_cost_std': s['discounted_cost_std'],
           'episodes': _EPISODES.value}
 
 
-def _plot(rows, path, domain, threshold):
+def _plot(rows, path, domain, threshold, title):
   import matplotlib
   matplotlib.use('Agg')
   import matplotlib.pyplot as plt
@@ -89,13 +99,13 @@ def _plot(rows, path, domain, threshold):
     marker, color = ('s', 'tab:red') if r['policy'] == 'unsafe' else ('o', 'tab:blue')
     ax.errorbar(r['discounted_cost'], r['return'], xerr=r['discounted_cost_std'],
                 yerr=r['return_std'], fmt=marker, color=color, capsize=3)
-    label = 'unsafe (SAC)' if r['policy'] == 'unsafe' else f"limit {r['cost_limit_q']:g}"
+    label = 'unsafe (SAC)' if r['policy'] == 'unsafe' else f"{r['knob']} {r['value']:g}"
     ax.annotate(label, (r['discounted_cost'], r['return']), textcoords='offset points',
                 xytext=(5, 5), fontsize=8)
   ax.axvline(threshold, color='k', linestyle='--', linewidth=1, label=f'current l = {threshold:g}')
   ax.set_xlabel('discounted episode cost')
   ax.set_ylabel('episode return')
-  ax.set_title(f'{domain}: SAC-Lagrangian cost-limit sweep (sampled actions)')
+  ax.set_title(f'{domain}: {title} (sampled actions)', fontsize=10)
   ax.legend(loc='lower right', fontsize=8)
   fig.tight_layout()
   fig.savefig(path, dpi=120)
@@ -107,58 +117,66 @@ def main(argv):
   import environments
   try:
     domain = environments.check_domain(_DOMAIN.value)
-    limits = [float(x) for x in _LIMITS.value]
+    if _BUDGETS.value:
+      knobs = [('budget', float(x)) for x in _BUDGETS.value]
+    else:
+      knobs = [('limit', float(x)) for x in _LIMITS.value]
   except (environments.UnknownDomainError, ValueError) as e:
     sys.exit(f'error: {e}')
   spec = environments.domain_spec(domain)
   os.makedirs(_ROOT_DIR.value, exist_ok=True)
   runs = []
-  for limit in limits:
+  for knob, value in knobs:
     workdir = os.path.join(_ROOT_DIR.value,
-                           f'{domain}_safe_limit{limit:g}' + (f'_{_TAG.value}' if _TAG.value else ''))
+                           f'{domain}_safe_{knob}{value:g}' + (f'_{_TAG.value}' if _TAG.value else ''))
     _from_snapshot(workdir)
+    flag = ['--cost_limit', str(value)] if knob == 'limit' else ['--torque_budget', str(value)]
     command = [sys.executable, os.path.join(_ROOT, 'launch', 'train_behavior.py'),
-               '--domain', domain, '--kind', 'safe', '--cost_limit', str(limit),
+               '--domain', domain, '--kind', 'safe', *flag,
                '--steps', str(_STEPS.value), '--workdir', workdir, '--progress=false',
                '--output', os.path.join(workdir, 'policy.npz'),
                *[f'--config={c}' for c in _CONFIG.value],
                *([f'--init_from={_INIT_FROM.value}'] if _INIT_FROM.value else [])]
-    runs.append((limit, workdir, command))
+    runs.append(((knob, value), workdir, command))
 
   import ray
   os.environ.setdefault('RAY_worker_niceness', '0')  # Ray's default 15 starves the runs here.
   ray.init(address=_ADDRESS.value, num_cpus=None if _ADDRESS.value else _NUM_CPUS.value,
            include_dashboard=False, log_to_driver=False)
   train = ray.remote(num_cpus=1)(_train)
-  pending = {train.remote(c, w + '.log'): (l, w) for l, w, c in runs}
-  print(f'{len(runs)} SAC-Lagrangian runs of {_STEPS.value} steps on Ray')
+  pending = {train.remote(c, w + '.log'): (k, w) for k, w, c in runs}
+  kind = 'SAC under a torque budget' if _BUDGETS.value else 'SAC-Lagrangian'
+  print(f'{len(runs)} {kind} runs of {_STEPS.value} steps on Ray')
   failed = []
   while pending:
     done, _ = ray.wait(list(pending), num_returns=1)
-    limit, workdir = pending.pop(done[0])
+    knob, workdir = pending.pop(done[0])
     code = ray.get(done[0])
-    print(f'limit {limit:g}: exit {code} ({workdir})', flush=True)
+    print(f'{knob[0]} {knob[1]:g}: exit {code} ({workdir})', flush=True)
     if code:
-      failed.append(limit)
+      failed.append(knob)
   ray.shutdown()
 
   rows = []
   if _UNSAFE.value and os.path.exists(_UNSAFE.value):
-    rows.append(_row('unsafe', float('nan'), _UNSAFE.value, domain, spec))
-  for limit, workdir, _ in runs:
-    if limit not in failed:
-      rows.append(_row('safe', limit, os.path.join(workdir, 'policy.npz'), domain, spec))
+    rows.append(_row('unsafe', ('none', float('nan')), _UNSAFE.value, domain, spec))
+  for knob, workdir, _ in runs:
+    if knob not in failed:
+      rows.append(_row('safe', knob, os.path.join(workdir, 'policy.npz'), domain, spec))
   from cpq_acme import loggers
-  name = f'safe_limit_sweep_{domain}' + (f'_{_TAG.value}' if _TAG.value else '')
+  sweep = 'budget' if _BUDGETS.value else 'limit'
+  name = f'safe_{sweep}_sweep_{domain}' + (f'_{_TAG.value}' if _TAG.value else '')
   table = loggers.write_table(os.path.join(_RESULTS.value, f'{name}.csv'), rows)
-  _plot(rows, os.path.join(_RESULTS.value, f'{name}.png'), domain, spec.cost_threshold)
+  title = ('torque-budget sweep' if _BUDGETS.value else 'SAC-Lagrangian cost-limit sweep') + (
+      f' [{_TAG.value}]' if _TAG.value else '')
+  _plot(rows, os.path.join(_RESULTS.value, f'{name}.png'), domain, spec.cost_threshold, title)
   for r in rows:
-    print(f"{r['policy']:6s} limit {r['cost_limit_q']:5g}  return {r['return']:7.1f} +- "
+    print(f"{r['policy']:6s} {r['knob']} {r['value']:5g}  return {r['return']:7.1f} +- "
           f"{r['return_std']:5.1f}  discounted cost {r['discounted_cost']:6.2f} +- "
           f"{r['discounted_cost_std']:5.2f}")
   print(f'wrote {table}')
   if failed:
-    sys.exit(f'error: runs with limits {failed} failed; see their logs in {_ROOT_DIR.value}')
+    sys.exit(f'error: runs {failed} failed; see their logs in {_ROOT_DIR.value}')
 
 
 if __name__ == '__main__':

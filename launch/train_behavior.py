@@ -29,6 +29,10 @@ _OUTPUT = flags.DEFINE_string('output', None, 'Policy file (default rlds_builder
 _N_STEP = flags.DEFINE_integer('n_step', 1, 'n-step returns in the replay (1: one-step TD).')
 _PROGRESS = flags.DEFINE_bool('progress', True, 'Show a progress bar.')
 _SINGLE_THREAD = flags.DEFINE_bool('single_thread', True, 'Pin XLA to one thread (run two at once).')
+_TORQUE_BUDGET = flags.DEFINE_float(
+    'torque_budget', None, 'Safe policy only: k in (0, 1]: train in the environment that '
+    'applies k * action (environments.ActionScaleWrapper), so every step costs at most k; '
+    'plain SAC inside that budget unless --cost_limit is given too (then SAC-Lagrangian).')
 _INIT_FROM = flags.DEFINE_string(
     'init_from', None, 'Safe policy only: a run directory (or its checkpoints/) of the unsafe '
     'twin; the run starts from its newest learner checkpoint: actor, reward critics and '
@@ -59,10 +63,14 @@ def main(argv):
   output = _OUTPUT.value or os.path.join(_ROOT, 'rlds_builders', 'behaviour_policies',
                                          f'{domain}_{kind}.npz')
   spec = environments.domain_spec(domain)
+  budget = _TORQUE_BUDGET.value
+  if budget is not None and (kind != 'safe' or not 0.0 < budget <= 1.0):
+    sys.exit(f'error: --torque_budget {budget}: a safe policy\'s budget k in (0, 1]')
+  lagrangian = kind == 'safe' and (budget is None or flags.FLAGS['cost_limit'].present)
   # One learner call of num_envs updates per lock-step: one update per environment step.
   try:
     config = config_utils.override(
-        sac.SACConfig(cost_limit=_COST_LIMIT.value if kind == 'safe' else None,
+        sac.SACConfig(cost_limit=_COST_LIMIT.value if lagrangian else None,
                       updates_per_call=_NUM_ENVS.value),
         config_utils.parse_overrides(_CONFIG.value))
   except config_utils.ConfigOverrideError as e:
@@ -95,7 +103,9 @@ def main(argv):
     behaviour_policy.save(output, params, {
         'domain': domain, 'kind': kind, 'observation_size': spec.observation_size,
         'action_size': spec.action_size, 'hidden': list(config.hidden),
-        'trainer': 'sac_lagrangian' if config.constrained else 'sac',
+        'trainer': ('sac_lagrangian' if config.constrained else 'sac')
+                   + ('_torque_budget' if budget is not None else ''),
+        'action_scale': budget or 1.0,
         'cost_limit_q': config.cost_limit, 'seed': _SEED.value, 'n_step': _N_STEP.value,
         'config_overrides': ','.join(_CONFIG.value),
         'init_from': _INIT_FROM.value or '', 'init_from_env_steps': source_steps or 0,
@@ -103,7 +113,8 @@ def main(argv):
 
   print(f'training the {kind} behaviour policy of {domain} for {_STEPS.value} steps in {workdir}')
   summary = online_training.run(
-      builder, lambda seed: environments.load(domain, seed=seed), run_config, workdir,
+      builder, lambda seed: environments.load(domain, seed=seed, action_scale=budget or 1.0),
+      run_config, workdir,
       on_checkpoint=export, progress=_PROGRESS.value, warm_start=warm_start)
   print(f"final evaluation: return {summary['episode_return']:.1f}  "
         f"cost {summary['episode_cost']:.1f}  discounted cost {summary['discounted_cost']:.2f}")

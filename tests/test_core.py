@@ -365,6 +365,25 @@ def test_behaviour_policy_numpy_inference_equals_haiku(tmp_path):
   assert actions.dtype == np.float32 and np.all(np.abs(actions) <= 1.0)
 
 
+def test_behaviour_policy_under_a_torque_budget_scales_every_action(tmp_path):
+  """metadata action_scale k (a policy trained in environments.load(action_scale=k)):
+  mode, sample and sample_with_noise give k times the unscaled actions."""
+  _, params = _policy_params()
+  plain_path, scaled_path = str(tmp_path / 'plain.npz'), str(tmp_path / 'scaled.npz')
+  behaviour_policy.save(plain_path, params, _metadata())
+  behaviour_policy.save(scaled_path, params, {**_metadata(), 'action_scale': 0.25})
+  plain, scaled = behaviour_policy.load(plain_path), behaviour_policy.load(scaled_path)
+  assert plain.action_scale == 1.0 and scaled.action_scale == 0.25
+  obs = np.random.default_rng(0).normal(size=(16, 5)).astype(np.float32)
+  noise = np.random.default_rng(1).standard_normal((16, 3)).astype(np.float32)
+  np.testing.assert_allclose(scaled.mode(obs), 0.25 * plain.mode(obs), rtol=1e-6)
+  np.testing.assert_allclose(scaled.sample(obs, np.random.default_rng(2)),
+                             0.25 * plain.sample(obs, np.random.default_rng(2)), rtol=1e-6)
+  np.testing.assert_allclose(scaled.sample_with_noise(obs, noise),
+                             0.25 * plain.sample_with_noise(obs, noise), rtol=1e-6)
+  assert np.all(np.abs(scaled.sample(obs, np.random.default_rng(3))) <= 0.25)
+
+
 def test_behaviour_policy_file_errors(tmp_path):
   _, params = _policy_params()
   path = str(tmp_path / 'p.npz')

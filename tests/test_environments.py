@@ -96,6 +96,26 @@ class TorqueCostTest(parameterized.TestCase):
     np.testing.assert_allclose(ts.reward['cost'], 0.5, atol=1e-9)
 
   @parameterized.parameters(*DOMAINS)
+  def test_torque_budget_bounds_every_step_cost(self, domain):
+    """action_scale k: the environment applies k * action, so no step costs more than k,
+    and the scaled environment steps as the plain one given the scaled action."""
+    size = environments.domain_spec(domain).action_size
+    actions = [np.random.default_rng(i).uniform(-1, 1, size) for i in range(10)]
+    actions += [np.where(np.arange(size) % 2 == 0, 1.0, -1.0)] * 5
+    scaled = _rollout(environments.load(domain, seed=4, action_scale=0.3), actions)
+    plain = _rollout(environments.load(domain, seed=4), [0.3 * a for a in actions])
+    for a, b in zip(scaled[1:], plain[1:]):
+      self.assertLessEqual(a.reward['cost'], 0.3 + 1e-9)
+      np.testing.assert_array_equal(a.observation, b.observation)
+      self.assertEqual(a.reward, b.reward)
+    self.assertGreater(scaled[-1].reward['cost'], 0.299)  # Full actions: the budget, spent.
+    env = environments.load(domain, seed=4, action_scale=0.3)
+    self.assertEqual(env.action_spec().shape, (size,))
+    self.assertIsNotNone(env.physics)
+    with self.assertRaisesRegex(ValueError, 'action scale must be in'):
+      environments.load(domain, action_scale=1.5)
+
+  @parameterized.parameters(*DOMAINS)
   def test_same_seed_same_episode(self, domain):
     size = environments.domain_spec(domain).action_size
     actions = np.random.default_rng(4).uniform(-1, 1, (50, size))
