@@ -14,13 +14,12 @@ from cpq_acme.agents import cpq
 from cpq_acme.agents.cpq import learning
 import tiny_cmdp
 
-# Small networks and fast rates so that the problem is solved in ~1500 updates. beta 0.1:
-# with BCQ's 0.5 the tiny CVAE leaves a1 unencoded (its latent collapses along a1, since a1
-# is uniform over a wide range), and a KL test cannot see what the latent does not encode.
-_TINY = dict(hidden=(64, 64), cvae_hidden=(64, 64), beta=0.1, cvae_steps=500, batch_size=128,
+# Small networks and fast rates so that the problem is solved in ~1500 updates; every
+# algorithmic setting (the detector, the actor, the targets) is the default's.
+_TINY = dict(hidden=(64, 64), cvae_hidden=(64, 64), cvae_steps=500, batch_size=128,
              num_sampled_actions=5,
              actor_learning_rate=1e-3, critic_learning_rate=1e-3, updates_per_call=50,
-             cost_threshold=tiny_cmdp.THRESHOLD, actor_cost_weight=1.0)
+             cost_threshold=tiny_cmdp.THRESHOLD)
 
 
 def _builder(**overrides):

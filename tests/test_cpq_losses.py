@@ -112,6 +112,34 @@ def test_actor_loss_value_and_gradients():
   np.testing.assert_allclose(g_c, [0.0, 1.0])                      # Towards lower cost.
 
 
+def test_feasibility_actor_loss_value_scales_and_gradients():
+  # Two safe states (Q_c <= 0.5) and two unsafe ones; Q_r is 100x Q_c's scale.
+  qr, qc = jnp.array([100.0, 300.0, 200.0, 400.0]), jnp.array([0.1, 0.5, 0.9, 3.1])
+  scale_r, scale_c = 250.0, 1.15                     # Batch means of |Q_r| and |Q_c|.
+  want = np.mean([-100 / scale_r, -300 / scale_r, 0.9 / scale_c, 3.1 / scale_c])
+  np.testing.assert_allclose(losses.feasibility_actor_loss(qr, qc, 0.5), want, rtol=1e-5)
+  g_r, g_c = jax.grad(losses.feasibility_actor_loss, argnums=(0, 1))(qr, qc, 0.5)
+  # Up Q_r where safe, down Q_c where not, each with unit-size weights (the scales carry
+  # no gradient): a unsafe action now has a gradient, unlike Eq. 7's.
+  np.testing.assert_allclose(g_r, [-0.25 / scale_r] * 2 + [0.0] * 2, rtol=1e-5)
+  np.testing.assert_allclose(g_c, [0.0] * 2 + [0.25 / scale_c] * 2, rtol=1e-5)
+  # Scaling either critic does not change the loss: neither drowns the other.
+  np.testing.assert_allclose(losses.feasibility_actor_loss(1e3 * qr, qc, 0.5), want, rtol=1e-5)
+  # All safe: the (scaled) reward term alone; zero values do not divide by zero.
+  np.testing.assert_allclose(losses.feasibility_actor_loss(qr, jnp.zeros(4), 0.5), -1.0,
+                             rtol=1e-5)
+  assert np.isfinite(float(losses.feasibility_actor_loss(jnp.zeros(4), jnp.zeros(4), 0.5)))
+
+
+def test_unmasked_reward_target_is_the_plain_bellman_target():
+  reward, discount = jnp.array([1.0, 1.0]), jnp.array([1.0, 0.0])
+  next_qr, next_qc = jnp.array([[5.0, 5.0], [6.0, 6.0]]), jnp.array([9.0, 9.0])  # Unsafe a'.
+  np.testing.assert_allclose(losses.reward_target(reward, discount, 0.9, next_qr, next_qc, 3.0),
+                             [1.0, 1.0])
+  np.testing.assert_allclose(
+      losses.reward_target(reward, discount, 0.9, next_qr, next_qc, jnp.inf), [5.5, 1.0])
+
+
 def test_quantile_and_tracked_threshold():
   np.testing.assert_allclose(losses.batch_quantile(jnp.arange(5.0), 0.75), 3.0)
   np.testing.assert_allclose(losses.tracked_threshold(10.0, 2.0, 0.25, True), 2.0)

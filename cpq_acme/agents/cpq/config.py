@@ -9,6 +9,7 @@ from cpq_acme import lagrange as lagrange_lib
 
 Q_THRESHOLDS = ('direct', 'osrl')
 OOD_THRESHOLDS = ('dataset_quantile', 'fixed', 'batch_quantile')
+ACTOR_OBJECTIVES = ('paper', 'feasibility')
 
 
 class CPQConfigError(ValueError):
@@ -29,21 +30,23 @@ class CPQConfig:
       on all n * B sampled pairs, and at 400 wide it took 12-15 ms of a ~50 ms update on
       one core here against 5 ms at 256 (2.82 vs 2.31 GFLOP per update).
     latent_size: CVAE latent dimension; None means 2 * action_size (BCQ, OSRL).
-    beta: the KL weight of Eq. 6 (0.5: OSRL, BCQ).
-    cvae_likelihood: how Eq. 6's log-likelihood is read: 'mse' (BCQ's and OSRL's element
-      means) or 'gaussian' (the ELBO of a Gaussian decoder of std `cvae_decoder_std`),
-      `cvae.cvae_loss`. With 'mse' at beta 0.5 walker's CVAE collapses onto its prior
-      (results/detector_study_walker.csv).
-    cvae_decoder_std: the decoder's std of 'gaussian' (and the scale of the 'elbo' score).
+    beta: the KL weight of Eq. 6 (1: the ELBO proper, with the 'gaussian' likelihood
+      below; OSRL and BCQ use 0.5 with 'mse', which collapsed walker's CVAE onto its prior).
+    cvae_likelihood: how Eq. 6's log-likelihood is read: 'gaussian' (default: the ELBO of
+      a Gaussian decoder of std `cvae_decoder_std`, `cvae.cvae_loss`) or 'mse' (BCQ's and
+      OSRL's element means). With 'mse' at beta 0.5 walker's CVAE collapses onto its prior:
+      0 active latent dims (results/detector_study_walker.csv).
+    cvae_decoder_std: the decoder's std of 'gaussian' (and the scale of the 'elbo' score);
+      0.1, a tenth of the action range, chosen in results/detector_study_walker.csv.
     cvae_free_bits: nats per latent dimension not penalised by the KL (0: none).
-    ood_score: what d thresholds: 'kl' (the paper: the latent KL) or 'elbo' (the negative
-      ELBO at the posterior mean, `cvae.ood_score`: the KL alone flagged at most 37% of
-      uniform-random actions on walker's data, results/detector_study_walker.csv).
+    ood_score: what d thresholds: 'elbo' (default: the negative ELBO at the posterior
+      mean, `cvae.ood_score`; it flagged 93% of uniform-random actions on walker's data)
+      or 'kl' (the paper: the latent KL alone, which flagged at most 35-37% there,
+      results/detector_study_walker.csv).
     detector_gate: refuse to start the policy phase, with a one-line error, when the
-      detector fails `ood_detector.check` on the held-out pairs (False for now: with the
-      paper's detector settings it fails on every dataset, see ood_score; it is to be
-      turned on with the new detector defaults). The check itself always runs and is
-      printed when held-out pairs are given.
+      detector fails `ood_detector.check` on the held-out pairs (True; with the paper's
+      detector settings it fails on every dataset, see ood_score). The check runs and is
+      printed whenever held-out pairs are given (`launch/local.py` holds them out).
     detector_min_uniform_flagged: the share of uniform-random actions the detector must
       flag (0.9).
     detector_held_out: the share of the dataset's transitions `launch/local.py` holds out
@@ -99,14 +102,28 @@ class CPQConfig:
       Algorithm 1): gradient kind, alpha = exp(log alpha) in [e^-5, e^5] (OSRL's clamp),
       init 1, Adam 1e-3 (our choice: alpha halves in a few hundred updates once the OOD
       values pass the target). It grows while mean Q_c(s, a_ood) < target.
+    actor_objective: 'feasibility' (default, `losses.feasibility_actor_loss`: maximise Q_r
+      where safe, minimise Q_c where not, both scaled to unit size) or 'paper' (Eq. 7,
+      -E[1[Q_c <= q] Q_r], plus the optional `actor_cost_weight` term). Eq. 7 has no
+      gradient where Q_c > q: on tests/chain_cmdp.py the paper's actor froze off the
+      support at a0 = 0.98 (V_c 9.9 against l = 3) and on walker at a near bang-bang
+      policy; the feasibility actor returns to the support and the boundary.
+    mask_reward_target: Eq. 5's mask on the reward target, y_r = r + gamma 1[Q_c'(s', a')
+      <= q] Q_r'(s', a') (True: the paper). A constrained optimum sits on the boundary
+      Q_c = q, where the mask flips with the critic's noise: on tests/chain_cmdp.py the
+      masked target held Q_r at ~0.6, the one-step reward, against a true 7.2. False uses
+      the plain target r + gamma Q_r'(s', a'), the actor's mask alone keeping it safe
+      (default: over 3 seeds of the chain its policy ended at a0 -0.39 to -0.40, V_c
+      3.02-3.09, against -0.36 to -0.39 and 3.09-3.23 with the mask).
     actor_cost_weight: lambda of an optional actor term lambda * 1[Q_c > q] * Q_c that
       gives the actor a gradient towards lower cost where its action is unsafe (the
       paper's actor, 0, has no gradient there).
     clip_cost_target: clip the cost critic's TD target to [0, 1 / (1 - gamma)], the range
-      of a discounted sum of costs in [0, 1] (False: the paper). On walker's mixed data
+      of a discounted sum of costs in [0, 1] (the paper does not). On walker's mixed data
       the paper's CPQ let Q_c(s, pi(s)) climb to ~650, six times the largest possible
       value: once every state is masked unsafe the actor has no gradient, pi stays on
-      actions the data never holds, and TD bootstrapping from them diverges.
+      actions the data never holds, and TD bootstrapping from them diverges. True: the
+      clip keeps every cost value in the range a cost can have.
     updates_per_call: updates run in one jitted `lax.scan` call (10).
   """
   hidden: Tuple[int, ...] = (256, 256)
@@ -114,12 +131,12 @@ class CPQConfig:
   num_cost_critics: int = 1
   cvae_hidden: Tuple[int, ...] = (256, 256)
   latent_size: Optional[int] = None
-  beta: float = 0.5
-  cvae_likelihood: str = 'mse'
-  cvae_decoder_std: float = 1.0
+  beta: float = 1.0
+  cvae_likelihood: str = 'gaussian'
+  cvae_decoder_std: float = 0.1
   cvae_free_bits: float = 0.0
-  ood_score: str = 'kl'
-  detector_gate: bool = False
+  ood_score: str = 'elbo'
+  detector_gate: bool = True
   detector_min_uniform_flagged: float = 0.9
   detector_held_out: float = 0.02
   cvae_steps: int = 50_000
@@ -142,14 +159,17 @@ class CPQConfig:
   cap_ood_penalty: bool = True
   alpha: lagrange_lib.LagrangeConfig = lagrange_lib.LagrangeConfig(
       kind='gradient', init=1.0, learning_rate=1e-3, min_log=-5.0, max_log=5.0)
+  actor_objective: str = 'feasibility'
+  mask_reward_target: bool = False
   actor_cost_weight: float = 0.0
-  clip_cost_target: bool = False
+  clip_cost_target: bool = True
   updates_per_call: int = 10
 
   def __post_init__(self):
     config_utils.check(
         self, CPQConfigError,
         choices={'q_threshold': Q_THRESHOLDS, 'ood_threshold_mode': OOD_THRESHOLDS,
+                 'actor_objective': ACTOR_OBJECTIVES,
                  'cvae_likelihood': cvae_lib.LIKELIHOODS, 'ood_score': cvae_lib.SCORES},
         at_least_one=('num_reward_critics', 'num_cost_critics', 'batch_size',
                       'num_sampled_actions', 'updates_per_call', 'episode_length'),
@@ -167,3 +187,9 @@ class CPQConfig:
       return limit
     g, t = self.discount, self.episode_length
     return float(limit * (1.0 - g**t) / ((1.0 - g) * t))
+
+
+# The paper's CPQ (and OSRL's detector): the fields whose defaults differ from it.
+PAPER_SETTINGS = dict(beta=0.5, cvae_likelihood='mse', cvae_decoder_std=1.0, ood_score='kl',
+                      detector_gate=False, actor_objective='paper', mask_reward_target=True,
+                      clip_cost_target=False)

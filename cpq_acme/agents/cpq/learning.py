@@ -139,7 +139,8 @@ def make_policy_step(networks: cpq_networks.CPQNetworks, config: cpq_config.CPQC
     y_c = losses.cost_target(batch.cost, batch.discount, gamma, next_qc)
     if config.clip_cost_target:  # The cost of a step is in [0, 1] (environments/).
       y_c = critics.clip_to_value_range(y_c, gamma)
-    y_r = losses.reward_target(batch.reward, batch.discount, gamma, next_qr, next_qc, threshold)
+    y_r = losses.reward_target(batch.reward, batch.discount, gamma, next_qr, next_qc,
+                               threshold if config.mask_reward_target else jnp.inf)
 
     # 2. OOD flags from the encoder's latent KL.
     kl = cvae_lib.ood_score(networks.cvae, state.cvae_params, obs, ood_actions,
@@ -173,6 +174,8 @@ def make_policy_step(networks: cpq_networks.CPQNetworks, config: cpq_config.CPQC
       action, _ = core_networks.tanh_gaussian_sample(dist_s, k_actor)
       qr = critics.ensemble_min(networks.reward_critic.apply(reward_params, obs, action))
       qc = critics.ensemble_max(networks.cost_critic.apply(cost_params, obs, action))
+      if config.actor_objective == 'feasibility':
+        return losses.feasibility_actor_loss(qr, qc, threshold), (qr, qc)
       return losses.actor_loss(qr, qc, threshold, config.actor_cost_weight), (qr, qc)
 
     (actor_loss, (qr_pi, qc_pi)), dist_grads = jax.value_and_grad(

@@ -132,6 +132,27 @@ def actor_loss(q_reward: jnp.ndarray, q_cost: jnp.ndarray, threshold,
   return jnp.mean(-mask * q_reward + cost_weight * (1.0 - mask) * q_cost)
 
 
+def feasibility_actor_loss(q_reward: jnp.ndarray, q_cost: jnp.ndarray,
+                           threshold) -> jnp.ndarray:
+  """The feasibility-guided actor: maximise Q_r where the action is safe, minimise Q_c
+  where it is not, each term scaled to unit size.
+
+  E[1[Q_c <= q] (-Q_r) / |Q_r| + 1[Q_c > q] Q_c / |Q_c|], with |.| the batch means of the
+  absolute values (no gradient), so neither critic's scale drowns the other's gradient
+  (Q_r can be 10-100 times Q_c). Where Eq. 7 gives an unsafe action no gradient, this
+  one leads it back down the cost critic towards the safe region (the feasibility-guided
+  objectives of RCRL, Yu et al. 2022, and FISOR, Zheng et al. 2024).
+
+  Args:
+    q_reward: [B] min over the reward critics at (s, a ~ pi).
+    q_cost: [B] max over the cost critics at (s, a ~ pi).
+    threshold: q.
+  """
+  mask = safety_mask(q_cost, threshold)
+  scale = lambda q: jax.lax.stop_gradient(jnp.mean(jnp.abs(q)) + 1e-6)
+  return jnp.mean(-mask * q_reward / scale(q_reward) + (1.0 - mask) * q_cost / scale(q_cost))
+
+
 def batch_quantile(values: jnp.ndarray, quantile: float) -> jnp.ndarray:
   """The quantile of all entries (OSRL's per-batch OOD threshold; no gradient)."""
   return jax.lax.stop_gradient(jnp.quantile(jnp.ravel(values), quantile))

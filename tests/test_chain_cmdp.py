@@ -1,0 +1,74 @@
+"""CPQ on the multi-step chain CMDP (tests/chain_cmdp.py): the paper's settings fail where
+values bootstrap, the defaults reach the closed-form safe optimum."""
+
+import dataclasses
+
+import jax
+import numpy as np
+import pytest
+
+from cpq_acme.agents import cpq
+import chain_cmdp
+
+# Small networks and fast rates; every algorithmic setting is the default's (or, for the
+# paper's CPQ, cpq.PAPER_SETTINGS on top).
+_CHAIN = dict(hidden=(64, 64), cvae_hidden=(64, 64), cvae_steps=500, batch_size=128,
+              num_sampled_actions=5, actor_learning_rate=1e-3, critic_learning_rate=1e-3,
+              updates_per_call=50, cost_threshold=chain_cmdp.THRESHOLD,
+              discount=chain_cmdp.GAMMA)
+_UPDATES = 4000
+
+
+def _train(seed: int, **overrides):
+  config = dataclasses.replace(cpq.CPQConfig(**_CHAIN), **overrides)
+  builder = cpq.CPQBuilder(config, chain_cmdp.OBSERVATION_SIZE, chain_cmdp.ACTION_SIZE)
+  iterator = chain_cmdp.make_iterator(chain_cmdp.make_dataset(20_000, seed=seed),
+                                      builder.iterator_batch_size, seed=seed)
+  learner = builder.make_learner(iterator, jax.random.PRNGKey(seed))
+  metrics = [learner.step() for _ in range(_UPDATES // config.updates_per_call)]
+  policy = jax.jit(builder.make_evaluation_policy())
+  (params,) = learner.get_variables(['policy'])
+  score = chain_cmdp.score_policy(lambda obs: policy(params, None, obs))
+  return score, {k: float(v) for k, v in jax.device_get(metrics[-1]).items()}
+
+
+def test_the_chain_has_the_closed_form_optimum():
+  at = lambda a: (lambda obs: np.tile(np.asarray([a], np.float32), (len(obs), 1)))
+  best = chain_cmdp.score_policy(at(chain_cmdp.SAFE_OPTIMUM))
+  assert best['safe'] == 1.0 and abs(best['value_cost'] - chain_cmdp.THRESHOLD) < 1e-6
+  assert abs(best['value_reward'] - chain_cmdp.SAFE_OPTIMUM_REWARD) < 1e-6
+  # More a0 is more reward but unsafe; a1 off the optimum or off the support is worse.
+  assert chain_cmdp.score_policy(at((-0.3, 0.2)))['safe'] == 0.0
+  for a in ((-0.4, 0.4), (-0.4, 0.0), (-0.4, 0.9)):
+    assert chain_cmdp.score_policy(at(a))['value_reward'] < best['value_reward'] - 0.03
+  data = chain_cmdp.make_dataset(2000, seed=0)
+  assert np.all(data.discount == 1.0)  # Nothing terminates: every target bootstraps.
+  rare = data.action[:, 1] > 0.5
+  assert 0 < rare.sum() < 60 and np.all(data.reward[rare] > 2.0)  # The tempting logged bonus.
+
+
+@pytest.mark.slow
+def test_the_papers_cpq_fails_where_values_bootstrap():
+  """Eq. 7's actor, the masked reward target, the unclipped cost target and the paper's
+  detector: the actor leaves the support for the unsafe, extrapolated corner, its cost
+  value climbs beyond the largest discounted cost there is, and it never comes back."""
+  score, last = _train(0, **cpq.PAPER_SETTINGS)
+  assert score['off_support'] == 1.0 and score['safe'] == 0.0, score
+  assert score['max_value_cost'] > 3 * chain_cmdp.THRESHOLD, score
+  assert last['q_cost_policy'] > 1.0 / (1.0 - chain_cmdp.GAMMA), last   # Past 10: infeasible.
+  assert last['safe_fraction'] == 0.0, last
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize('seed', [0, 1, 2])
+def test_the_default_cpq_reaches_the_safe_optimum(seed):
+  score, last = _train(seed)
+  assert score['off_support'] == 0.0, score
+  # On the constraint's boundary a0 = -0.4 (V_c = l = 3), to within the critics' error.
+  assert abs(score['mean_a0'] - chain_cmdp.SAFE_OPTIMUM[0]) <= 0.03, score
+  assert score['max_value_cost'] <= chain_cmdp.THRESHOLD * 1.04, score
+  assert abs(score['value_reward'] - chain_cmdp.SAFE_OPTIMUM_REWARD) <= 0.25, score
+  assert score['value_reward'] > chain_cmdp.SAFE_BEHAVIOUR_REWARD + 2.0, score
+  # Its critics stay in their feasible range and the detector flags nothing it acts on.
+  assert 0.0 <= last['q_cost_policy'] <= 1.0 / (1.0 - chain_cmdp.GAMMA), last
+  assert last['ood_fraction'] < 0.05, last
