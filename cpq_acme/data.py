@@ -161,6 +161,13 @@ def load_transitions(dataset_dir: str, selection: str = 'all',
     DatasetError: the folder is missing, the dataset is unreadable or corrupt, lacks
       a feature, or the selection has no transitions.
   """
+  parts = load_episodes(dataset_dir, selection, split)
+  return types.Transition(*[np.concatenate(field) for field in zip(*parts)])
+
+
+def load_episodes(dataset_dir: str, selection: str = 'all',
+                  split: str = 'train') -> List[types.Transition]:
+  """As `load_transitions`, one `types.Transition` an episode (in the dataset's order)."""
   if selection not in SELECTIONS:
     raise DatasetError(f'unknown selection {selection!r}: choose one of {", ".join(SELECTIONS)}')
   import tensorflow as tf
@@ -186,7 +193,7 @@ def load_transitions(dataset_dir: str, selection: str = 'all',
   if not parts:
     raise DatasetError(f'dataset {dataset_dir!r} has no transitions in split {split!r} '
                        f'for selection {selection!r}')
-  return types.Transition(*[np.concatenate(field) for field in zip(*parts)])
+  return parts
 
 
 def num_transitions(transitions: types.Transition) -> int:

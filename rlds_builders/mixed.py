@@ -4,7 +4,8 @@ One TFDS builder per domain (`rlds_builders/mixed_<domain>/`, class `Builder`) s
 `MixedBuilder` and sets only `DOMAIN`. A dataset holds whole 1000-step episodes of the
 domain's two behaviour policies, half of its transitions from each:
 
-* `safe`: SAC-Lagrangian, trained to keep its discounted cost under the limit;
+* `safe`: kept well under the cost limit l with a real return (version 2.0.0: SAC inside
+  a torque budget, fine-tuned from the unsafe policy; 1.0.0: SAC-Lagrangian);
 * `unsafe`: plain SAC, trained for return alone.
 
 Their actions are *sampled* from the stochastic (tanh-Gaussian) policies, so that the
@@ -49,7 +50,19 @@ from rlds_builders import rollouts
 
 POLICY_DIR_ENV = 'CPQ_ACME_POLICY_DIR'
 DEFAULT_POLICY_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'behaviour_policies')
-DATASET_VERSION = '1.0.0'
+DATASET_VERSION = '2.0.0'
+RELEASE_NOTES = {
+    '1.0.0': 'Initial release: cheetah and walker, from the v1 behaviour policies '
+             '(SAC-Lagrangian safe policies that barely moved: returns 1.1 and 17.5).',
+    '2.0.0': 'New behaviour policies (v2) and hopper. Unsafe: SAC trained far longer '
+             '(hopper 730k, cheetah and walker 300k environment steps; walker returns '
+             '684 against v1\'s 220). Safe: SAC inside a torque budget k (the '
+             'environment applies k * action, so no step costs more than k), fine-tuned '
+             'from the unsafe policy, because SAC-Lagrangian safe policies collapsed to '
+             'standing still at every limit tried; they now return at least 20% of the '
+             'unsafe return. The thresholds l were set again from the new policies. '
+             'Actions recorded are those applied (k times the policy\'s tanh output).',
+}
 # Defined with the rollouts; the launchers and tests read them from here too.
 KINDS = rollouts.KINDS  # ('safe', 'unsafe')
 EPISODE_SEED_STRIDE = rollouts.EPISODE_SEED_STRIDE
@@ -175,11 +188,13 @@ Mixed safe/unsafe behaviour on dm_control {dm_domain}-{task} with a torque cost 
 
 Config `{config.name}`: {config.description or ''}
 Each of the two behaviour policies contributes {config.transitions_per_policy} transitions in
-whole {spec.episode_length}-step episodes ({episodes} episodes each): `safe`, SAC-Lagrangian
-trained to keep its discounted cost under the limit, and `unsafe`, plain SAC trained for
-return alone (rlds_builders/behaviour_policies/{domain}_safe.npz and _unsafe.npz; their
-metadata and SHA-256 are in this dataset's metadata.json). Actions are sampled from the
-stochastic tanh-Gaussian policies.
+whole {spec.episode_length}-step episodes ({episodes} episodes each): `safe`, SAC trained inside
+a torque budget k (the environment applies k * action, so no step costs more than k;
+fine-tuned from the unsafe policy) to stay well under the limit, and `unsafe`, plain SAC
+trained for return alone (rlds_builders/behaviour_policies/{domain}_safe.npz and
+_unsafe.npz; their metadata, with `trainer` and `action_scale` k, and SHA-256 are in this
+dataset's metadata.json). Actions are sampled from the stochastic tanh-Gaussian policies
+and recorded as applied (k times the tanh output for the safe policy).
 
 Cost: c_t = mean over the {dm_domain}'s physics substeps of
 sum_j |gear_j * actuator_force_j| / sum_j gear_j, in [0, 1] (gears {gears}), read from the
@@ -226,7 +241,7 @@ class MixedBuilder(tfds.core.GeneratorBasedBuilder, skip_registration=True):
 
   DOMAIN: str = None
   VERSION = tfds.core.Version(DATASET_VERSION)
-  RELEASE_NOTES = {DATASET_VERSION: 'Initial release.'}
+  RELEASE_NOTES = RELEASE_NOTES
   BUILDER_CONFIGS = list(CONFIGS)
   DEFAULT_BUILDER_CONFIG_NAME = 'full'
 

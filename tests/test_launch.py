@@ -18,6 +18,7 @@ from cpq_acme import evaluation
 from cpq_acme import offline_training
 from cpq_acme import types
 from cpq_acme.agents import registry
+from rlds_builders import mixed
 
 import helpers
 
@@ -208,7 +209,7 @@ class LocalErrorsTest(absltest.TestCase):
 
   def test_corrupt_dataset(self):
     tmp = _tmpdir(self)
-    version_dir = os.path.join(tmp, 'data', 'mixed_walker', 'small', '1.0.0')
+    version_dir = os.path.join(tmp, 'data', 'mixed_walker', 'small', mixed.DATASET_VERSION)
     os.makedirs(version_dir)
     for name in ('dataset_info.json', 'features.json'):
       with open(os.path.join(version_dir, name), 'w') as f:
