@@ -408,4 +408,25 @@ def build(domain: str, config: str = 'full', data_dir: Optional[str] = None,
         f'{_one_line(str(e))} (delete that folder to rebuild it)') from None
   if not builder.is_prepared():
     builder.download_and_prepare(download_config=download_config)
+  else:
+    _check_built_from_current_policies(builder, domain, config, policy_dir)
   return os.fspath(builder.data_dir)
+
+
+def _check_built_from_current_policies(builder, domain: str, config: str,
+                                       policy_dir: Optional[str]) -> None:
+  """A prepared dataset must come from the policy files there are now (their SHA-256 in its
+  metadata.json): training on data of replaced policies would go unnoticed otherwise."""
+  recorded = (builder.info.metadata or {}).get('policies') or {}
+  stale = []
+  for kind in KINDS:
+    path = policy_path(domain, kind, policy_dir)
+    want = (recorded.get(kind) or {}).get('sha256')
+    if want and os.path.exists(path) and _file_digest(path) != want:
+      stale.append(kind)
+  if stale:
+    raise DatasetConfigError(
+        f'the prepared dataset mixed_{domain}/{config} in {os.fspath(builder.data_dir)} was '
+        f'built from other {" and ".join(stale)} policy files than '
+        f'{os.path.dirname(policy_path(domain, KINDS[0], policy_dir))} holds now: delete that '
+        'folder to rebuild it from them')

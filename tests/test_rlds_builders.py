@@ -174,6 +174,15 @@ def test_build_returns_the_prepared_directory_without_rebuilding(small_dir, tmp_
   assert mixed.dataset_dir('cheetah', 'small', data_dir) == small_dir
   # Prepared already: no policy files are needed.
   assert mixed.build('cheetah', 'small', data_dir, policy_dir=str(tmp_path)) == small_dir
+  # But other policy files than the ones it was built from are refused, in one line.
+  for kind in mixed.KINDS:
+    shutil.copy(mixed.policy_path('cheetah', kind), tmp_path)
+  assert mixed.build('cheetah', 'small', data_dir, policy_dir=str(tmp_path)) == small_dir
+  helpers.write_random_policies(str(tmp_path), 'cheetah', seed=5)
+  with pytest.raises(mixed.DatasetConfigError, match='built from other safe and unsafe policy '
+                     'files') as error:
+    mixed.build('cheetah', 'small', data_dir, policy_dir=str(tmp_path))
+  assert '\n' not in str(error.value) and 'delete that folder' in str(error.value)
 
 
 def test_dataset_card_documents_cost_threshold_and_layout(small_dir):
