@@ -61,7 +61,12 @@ class CPQConfig:
     batch_size: transitions per update (256: the authors' code; OSRL uses 512).
     discount: gamma (0.99: the paper, and the CMDP's).
     tau: target Polyak rate (0.005: the paper's code and OSRL).
-    num_sampled_actions: n policy actions per state for the OOD term (10: OSRL).
+    num_sampled_actions: n policy actions per state for the OOD term (5; OSRL uses 10).
+      They make half of an update's arithmetic (the cost critic on n + 1 actions, the
+      CVAE's encoder and decoder on n); with the ELBO score, n = 10 ran 35-39 updates/s
+      here and n = 5 57 (`launch/benchmark.py --agent cpq`, 2.74 and 1.82 GFLOP an
+      update). n only sets how many samples estimate nu(s), the mean Q_c of a state's
+      flagged actions; the tiny and chain CMDP tests train with n = 5.
     cost_threshold: l, the limit on the discounted cost; None means the launcher sets it
       from `environments.domain_spec(domain).cost_threshold`. A learner refuses None.
     q_threshold: how l becomes the threshold of the safety mask 1[Q_c <= q]:
@@ -146,7 +151,7 @@ class CPQConfig:
   batch_size: int = 256
   discount: float = 0.99
   tau: float = 0.005
-  num_sampled_actions: int = 10
+  num_sampled_actions: int = 5
   cost_threshold: Optional[float] = None
   q_threshold: str = 'direct'
   episode_length: int = 1000
