@@ -114,15 +114,9 @@ def write_table(rows, path):
   return loggers.write_table(path, rows)
 
 
-def plot(run_dirs, output, cost_key='discounted_cost', title=None):
-  import matplotlib
-  matplotlib.use('Agg')
-  import matplotlib.pyplot as plt
-
-  groups = _group(run_dirs)
+def _draw(groups, ax_r, ax_c, cost_key='discounted_cost'):
+  """Draws grouped runs: mean lines with +-1 std bands, BC-Safe dashed magenta, l dashed black."""
   thresholds = {s.get('cost_threshold') for runs in groups.values() for s, _ in runs} - {None}
-  datasets = {s.get('dataset') for runs in groups.values() for s, _ in runs} - {None}
-  fig, (ax_r, ax_c) = plt.subplots(1, 2, figsize=(11, 4))
   for agent in sorted(groups):
     runs = groups[agent]
     for ax, key in ((ax_r, 'episode_return'), (ax_c, cost_key)):
@@ -140,8 +134,39 @@ def plot(run_dirs, output, cost_key='discounted_cost', title=None):
   for ax in (ax_r, ax_c):
     ax.set_xlabel('learner steps')
     ax.grid(alpha=0.3)
+
+
+def plot(run_dirs, output, cost_key='discounted_cost', title=None):
+  import matplotlib
+  matplotlib.use('Agg')
+  import matplotlib.pyplot as plt
+
+  groups = _group(run_dirs)
+  datasets = {s.get('dataset') for runs in groups.values() for s, _ in runs} - {None}
+  fig, (ax_r, ax_c) = plt.subplots(1, 2, figsize=(11, 4))
+  _draw(groups, ax_r, ax_c, cost_key)
   ax_c.legend(fontsize=8)
   fig.suptitle(title or ', '.join(sorted(datasets)) or 'return and cost')
+  fig.tight_layout()
+  fig.savefig(output, dpi=120)
+  plt.close(fig)
+  return output
+
+
+def plot_domains(runs_by_domain, output, cost_key='discounted_cost'):
+  """One figure, the domains side by side: return on top, cost below, one column each."""
+  import matplotlib
+  matplotlib.use('Agg')
+  import matplotlib.pyplot as plt
+
+  domains = sorted(runs_by_domain)
+  if not domains:
+    raise PlotError('no runs to draw')
+  fig, axes = plt.subplots(2, len(domains), figsize=(5 * len(domains), 7), squeeze=False)
+  for i, domain in enumerate(domains):
+    _draw(_group(runs_by_domain[domain]), axes[0, i], axes[1, i], cost_key)
+    axes[0, i].set_title(domain)
+  axes[1, -1].legend(fontsize=8)
   fig.tight_layout()
   fig.savefig(output, dpi=120)
   plt.close(fig)

@@ -1,7 +1,7 @@
 """Reads a mixed dataset the way any RLDS user would, and builds one with the `tfds build` CLI.
 
-The reading tests take the session's mixed_cheetah/small (built once per pytest run from
-the committed behaviour policies, see conftest.py) and use nothing but
+The reading tests take the session's mixed_<domain>/small of every domain (built once per
+pytest run from the committed behaviour policies, see conftest.py) and use nothing but
 `tfds.builder_from_directory`, tf.data and `rlds.transformations`. The command-line
 tests run `tfds build rlds_builders/mixed_cheetah`: the full build (slow) must give the
 same data as the Python API, and a build without policy files must fail in one line.
@@ -24,8 +24,8 @@ TFDS_CLI = os.path.join(os.path.dirname(sys.executable), 'tfds')
 EPISODES, STEPS = 50, 1001
 
 
-def _tfds_build(data_dir, policy_dir=None):
-  """`tfds build rlds_builders/mixed_cheetah --config small`, with the policies of
+def _tfds_build(data_dir, policy_dir=None, domain='cheetah'):
+  """`tfds build rlds_builders/mixed_<domain> --config small`, with the policies of
   `policy_dir` (default: those the Python API reads, $CPQ_ACME_POLICY_DIR or the committed)."""
   # PYTHONPATH: an editable install made before rlds_builders/ existed does not map it.
   env = dict(os.environ,
@@ -33,13 +33,19 @@ def _tfds_build(data_dir, policy_dir=None):
   if policy_dir is not None:
     env['CPQ_ACME_POLICY_DIR'] = policy_dir
   return subprocess.run(
-      [TFDS_CLI, 'build', 'rlds_builders/mixed_cheetah', '--config', 'small',
+      [TFDS_CLI, 'build', f'rlds_builders/mixed_{domain}', '--config', 'small',
        '--data_dir', data_dir], cwd=REPO, env=env, capture_output=True, text=True, timeout=900)
 
 
+@pytest.fixture(scope='module', params=['hopper', 'cheetah', 'walker'])
+def domain(request):
+  return request.param
+
+
 @pytest.fixture(scope='module')
-def dataset_dir(small_cheetah_dataset_dir):
-  return small_cheetah_dataset_dir
+def dataset_dir(small_data_dir, domain):
+  from rlds_builders import mixed
+  return mixed.dataset_dir(domain, 'small', small_data_dir(domain))
 
 
 @pytest.fixture(scope='module')
@@ -58,7 +64,9 @@ def test_counts_and_half_the_transitions_from_each_policy(dataset_dir, episodes)
     assert int(totals['transitions']) == EPISODES // 2 * (STEPS - 1)
 
 
-def test_every_episode_has_one_first_and_one_last_step(episodes):
+def test_every_episode_has_one_first_and_one_last_step(episodes, domain):
+  import environments
+  spec = environments.domain_spec(domain)
   for episode in episodes:
     steps = episode['steps']
     assert int(rlds.transformations.episode_length(steps)) == STEPS
@@ -66,7 +74,8 @@ def test_every_episode_has_one_first_and_one_last_step(episodes):
     np.testing.assert_array_equal(batch['is_first'].numpy(), np.arange(STEPS) == 0)
     np.testing.assert_array_equal(batch['is_last'].numpy(), np.arange(STEPS) == STEPS - 1)
     assert not batch['is_terminal'].numpy().any()
-    assert batch['observation'].shape == (STEPS, 17) and batch['action'].shape == (STEPS, 6)
+    assert batch['observation'].shape == (STEPS, spec.observation_size)
+    assert batch['action'].shape == (STEPS, spec.action_size)
 
 
 def test_costs_lie_in_unit_interval_and_sum_to_the_episode_cost(episodes):
@@ -94,11 +103,11 @@ def test_episode_metadata_fields(episodes):
 
 
 @pytest.mark.slow
-def test_tfds_build_gives_the_same_data_as_the_python_api(dataset_dir, tmp_path):
+def test_tfds_build_gives_the_same_data_as_the_python_api(dataset_dir, domain, tmp_path):
   data_dir = str(tmp_path / 'tfds')
-  result = _tfds_build(data_dir)
+  result = _tfds_build(data_dir, domain=domain)
   assert result.returncode == 0, result.stderr[-3000:]
-  built = os.path.join(data_dir, 'mixed_cheetah', 'small', os.path.basename(dataset_dir))
+  built = os.path.join(data_dir, f'mixed_{domain}', 'small', os.path.basename(dataset_dir))
   assert tfds.builder_from_directory(built).info.splits['train'].num_examples == EPISODES
   helpers.assert_same_episodes(helpers.read_episodes(built), helpers.read_episodes(dataset_dir))
 
