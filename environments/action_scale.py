@@ -9,36 +9,17 @@ agent still acts in [-1, 1]; the environment applies k a.
 
 import dm_env
 
+from environments import wrapper
 
-class ActionScaleWrapper(dm_env.Environment):
+
+class ActionScaleWrapper(wrapper.EnvironmentWrapper):
   """Passes `scale * action` to the wrapped environment; everything else unchanged."""
 
   def __init__(self, environment, scale: float):
     if not 0.0 < scale <= 1.0:
       raise ValueError(f'action scale must be in (0, 1], got {scale}')
-    self._environment = environment
+    super().__init__(environment)
     self.scale = float(scale)
-
-  def __getattr__(self, name):  # physics, layout, ... of the wrapped environment.
-    return getattr(self._environment, name)
-
-  def reset(self) -> dm_env.TimeStep:
-    return self._environment.reset()
 
   def step(self, action) -> dm_env.TimeStep:
     return self._environment.step(self.scale * action)
-
-  def observation_spec(self):
-    return self._environment.observation_spec()
-
-  def reward_spec(self):
-    return self._environment.reward_spec()
-
-  def action_spec(self):
-    return self._environment.action_spec()
-
-  def discount_spec(self):
-    return self._environment.discount_spec()
-
-  def close(self):
-    self._environment.close()

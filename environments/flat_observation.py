@@ -6,6 +6,8 @@ import dm_env
 from dm_env import specs
 import numpy as np
 
+from environments import wrapper
+
 
 def observation_layout(observation_spec: Dict[str, specs.Array]) -> Tuple[Tuple[str, int], ...]:
   """The (name, size) of each part of the flat vector, in order."""
@@ -13,7 +15,7 @@ def observation_layout(observation_spec: Dict[str, specs.Array]) -> Tuple[Tuple[
                for name, spec in observation_spec.items())
 
 
-class FlatObservationWrapper(dm_env.Environment):
+class FlatObservationWrapper(wrapper.EnvironmentWrapper):
   """Flattens dm_control's ordered observation dict into a float32 vector.
 
   The vector is the concatenation of the dict's entries in their order (see
@@ -21,14 +23,10 @@ class FlatObservationWrapper(dm_env.Environment):
   """
 
   def __init__(self, environment):
-    self._environment = environment
+    super().__init__(environment)
     self.layout = observation_layout(environment.observation_spec())
     size = sum(n for _, n in self.layout)
     self._spec = specs.Array(shape=(size,), dtype=np.float32, name='observation')
-
-  @property
-  def physics(self):
-    return self._environment.physics
 
   def _flatten(self, timestep: dm_env.TimeStep) -> dm_env.TimeStep:
     parts = [np.asarray(v, dtype=np.float32).ravel() for v in timestep.observation.values()]
@@ -42,15 +40,3 @@ class FlatObservationWrapper(dm_env.Environment):
 
   def observation_spec(self):
     return self._spec
-
-  def reward_spec(self):
-    return self._environment.reward_spec()
-
-  def action_spec(self):
-    return self._environment.action_spec()
-
-  def discount_spec(self):
-    return self._environment.discount_spec()
-
-  def close(self):
-    self._environment.close()

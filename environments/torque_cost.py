@@ -19,6 +19,8 @@ import dm_env
 from dm_env import specs
 import numpy as np
 
+from environments import wrapper
+
 REWARD_KEY = 'reward'
 COST_KEY = 'cost'
 
@@ -60,11 +62,11 @@ class _SubstepTorqueMeter:
     return self.total / max(self.count, 1)
 
 
-class TorqueCostWrapper(dm_env.Environment):
+class TorqueCostWrapper(wrapper.EnvironmentWrapper):
   """Adds the normalised torque cost to the reward of a dm_control environment."""
 
   def __init__(self, environment):
-    self._environment = environment
+    super().__init__(environment)
     physics = environment.physics
     model = physics.model
     not_motors = [i for i in range(model.nu)
@@ -77,14 +79,6 @@ class TorqueCostWrapper(dm_env.Environment):
   @property
   def physics(self):
     return self._environment.physics
-
-  @property
-  def environment(self):
-    """The wrapped dm_control environment."""
-    return self._environment
-
-  def reset(self) -> dm_env.TimeStep:
-    return self._environment.reset()
 
   def step(self, action) -> dm_env.TimeStep:
     self._meter.reset()
@@ -101,15 +95,3 @@ class TorqueCostWrapper(dm_env.Environment):
         COST_KEY: specs.BoundedArray(
             shape=(), dtype=np.float64, minimum=0.0, maximum=1.0, name=COST_KEY),
     }
-
-  def observation_spec(self):
-    return self._environment.observation_spec()
-
-  def action_spec(self):
-    return self._environment.action_spec()
-
-  def discount_spec(self):
-    return self._environment.discount_spec()
-
-  def close(self):
-    self._environment.close()
