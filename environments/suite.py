@@ -23,13 +23,13 @@ DISCOUNT = 0.99        # The CMDP's discount for return and cost (the paper's ga
 
 # The constraint of each CMDP: the limit l on the *discounted* episode cost
 # sum_t gamma^t c_t (gamma = DISCOUNT). Chosen from the behaviour policies' measured
-# costs so that the safe policy is well inside and the unsafe one clearly outside
-# (WORKSPACE.md, "Thresholds", has the figures). `episode_cost_limit` gives the
-# undiscounted equivalent at a constant cost rate.
+# costs (data version 2) so that the safe policy is well inside and the unsafe one at
+# least twice over (WORKSPACE.md, "Threshold l" and the behaviour table, has the
+# figures). `episode_cost_limit` gives the undiscounted equivalent at a constant rate.
 COST_THRESHOLDS = {
-    'hopper': 20.0,
-    'cheetah': 20.0,
-    'walker': 25.0,
+    'hopper': 25.0,
+    'cheetah': 35.0,
+    'walker': 35.0,
 }
 
 _UNKNOWN_DOMAIN = 'unknown domain {!r}: choose one of {}'

@@ -4,6 +4,7 @@
 #
 #   nohup launch/train_all_behaviour.sh > runs/behaviour_v2/queue.log 2>&1 &
 #   launch/train_all_behaviour.sh snapshot     # copy each run's state into the repository
+#   KEEP='budget0.3|budget0.4' launch/train_all_behaviour.sh snapshot  # sweep checkpoints of those only
 #
 # Each job is domain:kind:steps[:extra train_behavior.py flags, comma separated]. A run
 # lives in runs/behaviour_v2/<domain>_<kind>[_<tag>] and resumes from its checkpoint there;
@@ -20,15 +21,22 @@ SNAP=rlds_builders/behaviour_policies/v2
 mkdir -p "$RUNS" "$SNAP"
 
 if [ "${1:-}" = snapshot ]; then
-  # The queue's runs, and the cost-limit sweeps' (launch/sweep_safe_limits.py) under sweep/.
+  # The queue's runs, and the sweeps' (launch/sweep_safe_limits.py) under sweep/. A sweep
+  # run's learner checkpoint (5-8 MB) is kept only while it may go on: when its name
+  # matches $KEEP (default: every run); the others keep their policy and curves.
   for dir in "$RUNS"/*/ "$RUNS"/sweep/*/; do
     [ -d "$dir/checkpoints" ] || continue
     run=${dir#"$RUNS"/}; run=${run%/}
     latest=$(ls "$dir"/checkpoints/ckpt_*.pkl 2>/dev/null | sort | tail -1)
     [ -n "$latest" ] || continue
-    mkdir -p "$SNAP/$run/checkpoints"
-    rm -f "$SNAP/$run"/checkpoints/ckpt_*.pkl
-    cp "$latest" "$SNAP/$run/checkpoints/"
+    mkdir -p "$SNAP/$run"
+    if [[ "$run" == sweep/* && ! "$run" =~ ${KEEP:-.} ]]; then
+      rm -rf "$SNAP/$run/checkpoints"
+    else
+      mkdir -p "$SNAP/$run/checkpoints"
+      rm -f "$SNAP/$run"/checkpoints/ckpt_*.pkl
+      cp "$latest" "$SNAP/$run/checkpoints/"
+    fi
     for f in policy.npz evaluation.csv train_episodes.csv learner.csv; do
       [ -f "$dir/$f" ] && cp "$dir/$f" "$SNAP/$run/"
     done
