@@ -229,7 +229,8 @@ class LocalErrorsTest(absltest.TestCase):
 
 
 class TrainBehaviorErrorsTest(absltest.TestCase):
-  """launch/train_behavior.py --init_from: bad input is one line before anything trains."""
+  """launch/train_behavior.py --init_from and --torque_budget: bad input is one line before
+  anything trains."""
 
   def _run(self, *args):
     proc = subprocess.run(
@@ -250,6 +251,12 @@ class TrainBehaviorErrorsTest(absltest.TestCase):
     with open(os.path.join(tmp, 'checkpoints', 'ckpt_000000000010.pkl'), 'wb') as f:
       f.write(b'not a pickle')
     self.assertIn('cannot read checkpoint', self._run('--kind', 'safe', '--init_from', tmp))
+
+  def test_torque_budget_is_a_safe_policys_and_in_the_unit_interval(self):
+    self.assertIn("a safe policy's budget k in (0, 1]",
+                  self._run('--kind', 'unsafe', '--torque_budget', '0.3'))
+    self.assertIn("a safe policy's budget k in (0, 1]",
+                  self._run('--kind', 'safe', '--torque_budget', '1.5'))
 
 
 class LocalConfigTest(absltest.TestCase):
