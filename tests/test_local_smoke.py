@@ -19,8 +19,10 @@ import pytest
 from cpq_acme.agents import registry
 
 _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+# Ten CVAE updates cannot make a detector that passes its checks: the smoke runs turn the
+# gate off (test_a_blind_detector_is_refused_in_one_line turns it on).
 _TINY = {
-    'cpq': 'hidden=32x32,cvae_hidden=32x32,cvae_steps=10',
+    'cpq': 'hidden=32x32,cvae_hidden=32x32,cvae_steps=10,detector_gate=false',
     'bc_safe': 'hidden=32x32',
     'bc_all': 'hidden=32x32',
     'bcq_lag': 'actor_hidden=32x32,critic_hidden=32x32,cvae_hidden=32x32',

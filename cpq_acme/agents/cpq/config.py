@@ -91,12 +91,17 @@ class CPQConfig:
       pre-training batches, 25k dataset pairs, count).
     ood_threshold: d of 'fixed'.
     ood_batch_quantile: the quantile of 'batch_quantile' (0.75: OSRL).
-    ood_cost_target: the value the OOD actions' mean Q_c is pushed up to, as a multiple of
-      the mask threshold q (3, our choice; OSRL uses 1.5). Above 1, OOD actions fall
-      outside the safety mask; but the actor can pay for an OOD action by lowering its
-      real cost, so the margin must exceed what that can buy back: on tests/tiny_cmdp.py
-      at 1.5 the actor lowered a0 off the support to afford an OOD a1 (1 of 3 seeds);
-      at 3 it stayed inside the support in 3 of 3.
+    ood_cost_target: the value the OOD actions' mean Q_c is pushed up to, as a multiple k of
+      the mask threshold q (3, our choice; OSRL uses 1.5), and with `clip_cost_target` at
+      most halfway from q to 1 / (1 - gamma), the largest discounted cost there is. Above 1,
+      OOD actions fall outside the safety mask; but the actor can pay for an OOD action by
+      lowering its real cost, so the margin must exceed what that can buy back: on
+      tests/tiny_cmdp.py at 1.5 the policy ended partly off the support (2% of states) and
+      below the reward the test asks; at 3 it stayed inside. The cap: with data version 2's
+      l = 35, 3 q = 105 lay beyond the feasible 100, alpha grew without end (1 -> 57 in 3000
+      policy updates on walker's small data), the push spread to every action (Q_c(s, pi(s))
+      98, safe fraction 0) and the run ended above l; with a reachable target (1.5 q) alpha
+      settled at ~18, Q_c(s, pi(s)) at 35, and the run ended inside l.
     cap_ood_penalty: whether the penalty stops pushing an OOD action's Q_c once it exceeds
       the target (True, our choice; the paper's -alpha * nu has no cap). Nothing in the
       data holds Q_c down on OOD actions, and Adam rescales the penalty's gradient, so
@@ -113,6 +118,11 @@ class CPQConfig:
       gradient where Q_c > q: on tests/chain_cmdp.py the paper's actor froze off the
       support at a0 = 0.98 (V_c 9.9 against l = 3) and on walker at a near bang-bang
       policy; the feasibility actor returns to the support and the boundary.
+    actor_warm_start: behaviour-clone the actor (tanh-Gaussian log-likelihood of the data's
+      actions) during the CVAE pre-training, so that the policy phase starts on the data's
+      support (True; the paper starts from a random actor). From a random actor on walker's
+      small v2 data, 40-100% of the policy's samples were flagged OOD through the first 3000
+      policy updates and its return stayed ~22.
     mask_reward_target: Eq. 5's mask on the reward target, y_r = r + gamma 1[Q_c'(s', a')
       <= q] Q_r'(s', a') (True: the paper). A constrained optimum sits on the boundary
       Q_c = q, where the mask flips with the critic's noise: on tests/chain_cmdp.py the
@@ -165,6 +175,7 @@ class CPQConfig:
   alpha: lagrange_lib.LagrangeConfig = lagrange_lib.LagrangeConfig(
       kind='gradient', init=1.0, learning_rate=1e-3, min_log=-5.0, max_log=5.0)
   actor_objective: str = 'feasibility'
+  actor_warm_start: bool = True
   mask_reward_target: bool = False
   actor_cost_weight: float = 0.0
   clip_cost_target: bool = True
@@ -196,5 +207,5 @@ class CPQConfig:
 
 # The paper's CPQ (and OSRL's detector): the fields whose defaults differ from it.
 PAPER_SETTINGS = dict(beta=0.5, cvae_likelihood='mse', cvae_decoder_std=1.0, ood_score='kl',
-                      detector_gate=False, actor_objective='paper', mask_reward_target=True,
-                      clip_cost_target=False)
+                      detector_gate=False, actor_objective='paper', actor_warm_start=False,
+                      mask_reward_target=True, clip_cost_target=False)

@@ -80,8 +80,10 @@ def _zero_metrics() -> Dict[str, jnp.ndarray]:
 
 
 def make_cvae_step(networks: cpq_networks.CPQNetworks, config: cpq_config.CPQConfig):
-  """The pure CVAE pre-training update (Eq. 6); it also tracks d in 'dataset_quantile' mode."""
+  """The pure CVAE pre-training update (Eq. 6); it also tracks d in 'dataset_quantile' mode
+  and, with `actor_warm_start`, behaviour-clones the actor on the same batch."""
   opt = _optimizers(config).cvae
+  policy_opt_fn = _optimizers(config).policy
   cvae = networks.cvae
 
   def update_step(state: TrainingState, batch: types.Transition):
@@ -98,9 +100,20 @@ def make_cvae_step(networks: cpq_networks.CPQNetworks, config: cpq_config.CPQCon
           config.ood_threshold_rate, state.steps == 0)
     else:
       ood_threshold = state.ood_threshold
+    policy_params, policy_opt, actor_loss = state.policy_params, state.policy_opt, 0.0
+    if config.actor_warm_start:  # Behaviour cloning: the policy phase starts on the support.
+      def bc_loss(params):
+        dist = networks.policy.apply(params, batch.observation)
+        bound = 1.0 - _BC_ACTION_CLIP
+        return -jnp.mean(core_networks.tanh_gaussian_log_prob(
+            dist, jnp.clip(batch.action, -bound, bound)))
+      policy_params, policy_opt, actor_loss = learning_utils.gradient_step(
+          bc_loss, state.policy_params, state.policy_opt, policy_opt_fn)
     metrics = {**_zero_metrics(), **cvae_metrics, 'ood_kl_threshold': ood_threshold,
-               'alpha': lagrange.value(state.alpha, config.alpha)}
+               'alpha': lagrange.value(state.alpha, config.alpha),
+               'actor_loss': jnp.asarray(actor_loss, jnp.float32)}
     return state._replace(cvae_params=cvae_params, cvae_opt=cvae_opt,
+                          policy_params=policy_params, policy_opt=policy_opt,
                           ood_threshold=ood_threshold, cvae_metrics=cvae_metrics, key=key,
                           steps=state.steps + 1), metrics
 
@@ -112,6 +125,8 @@ def make_policy_step(networks: cpq_networks.CPQNetworks, config: cpq_config.CPQC
   opts = _optimizers(config)
   threshold = config.mask_threshold()
   ood_target = config.ood_cost_target * threshold
+  if config.clip_cost_target:  # Reachable: below the range the TD targets are clipped to.
+    ood_target = min(ood_target, 0.5 * (threshold + 1.0 / (1.0 - config.discount)))
   gamma = config.discount
   n = config.num_sampled_actions
 
@@ -215,6 +230,7 @@ def make_policy_step(networks: cpq_networks.CPQNetworks, config: cpq_config.CPQC
 
 
 _copy = learning_utils.copy_tree  # Targets start as copies (own buffers) of the online params.
+_BC_ACTION_CLIP = 1e-3  # Data actions clipped to +-(1 - 1e-3) for the tanh-Gaussian's log-likelihood.
 
 
 def init_state(networks: cpq_networks.CPQNetworks, config: cpq_config.CPQConfig,
