@@ -114,7 +114,8 @@ def test_actions_are_sampled_not_the_mode(small):
   policy = mixed.load_policy('cheetah', 'safe')
   s = small[0]['steps']
   gap = np.abs(s['action'][:-1] - policy.mode(s['observation'][:-1]))
-  assert gap.mean() > 0.05
+  # In the policy's own units: a safe policy's actions are scaled by its torque budget k.
+  assert gap.mean() / policy.action_scale > 0.05
 
 
 def test_walker_builds(policy_dir, tmp_path):
