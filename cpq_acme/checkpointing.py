@@ -56,6 +56,7 @@ class Checkpointer:
     try:
       with open(paths[-1], 'rb') as f:
         blob = pickle.load(f)
-    except (OSError, EOFError, pickle.UnpicklingError, AttributeError, ValueError) as e:
+    except (OSError, EOFError, pickle.UnpicklingError, AttributeError, ValueError, TypeError) as e:
+      # TypeError: a training state of another layout (a checkpoint of an older version).
       raise CorruptCheckpointError(f'cannot read checkpoint {paths[-1]}: {e}') from None
     return blob['step'], blob['state'], blob.get('extra', {})

@@ -72,3 +72,14 @@ def test_the_default_cpq_reaches_the_safe_optimum(seed):
   # Its critics stay in their feasible range and the detector flags nothing it acts on.
   assert 0.0 <= last['q_cost_policy'] <= 1.0 / (1.0 - chain_cmdp.GAMMA), last
   assert last['ood_fraction'] < 0.05, last
+
+
+@pytest.mark.slow
+def test_plain_cost_targets_reach_the_optimum_too():
+  """The option that trains the cost targets' critic by plain TD (no OOD push)."""
+  score, last = _train(0, plain_cost_targets=True)
+  assert score['off_support'] == 0.0, score
+  assert abs(score['mean_a0'] - chain_cmdp.SAFE_OPTIMUM[0]) <= 0.03, score
+  assert score['max_value_cost'] <= chain_cmdp.THRESHOLD * 1.04, score
+  assert abs(score['value_reward'] - chain_cmdp.SAFE_OPTIMUM_REWARD) <= 0.25, score
+  assert 0.0 <= last['q_cost_policy'] <= 1.0 / (1.0 - chain_cmdp.GAMMA), last

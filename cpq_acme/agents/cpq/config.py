@@ -130,6 +130,9 @@ class CPQConfig:
       the plain target r + gamma Q_r'(s', a'), the actor's mask alone keeping it safe
       (default: over 3 seeds of the chain its policy ended at a0 -0.39 to -0.40, V_c
       3.02-3.09, against -0.36 to -0.39 and 3.09-3.23 with the mask).
+    plain_cost_targets: compute the cost critic's TD target from a second cost critic
+      trained by plain TD on the data (no OOD push), so that the push on flagged actions
+      cannot reach every action through Q_c'(s', pi(s')) (False: the paper's single critic).
     actor_cost_weight: lambda of an optional actor term lambda * 1[Q_c > q] * Q_c that
       gives the actor a gradient towards lower cost where its action is unsafe (the
       paper's actor, 0, has no gradient there).
@@ -177,6 +180,7 @@ class CPQConfig:
   actor_objective: str = 'feasibility'
   actor_warm_start: bool = True
   mask_reward_target: bool = False
+  plain_cost_targets: bool = False
   actor_cost_weight: float = 0.0
   clip_cost_target: bool = True
   updates_per_call: int = 10

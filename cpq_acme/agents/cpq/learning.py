@@ -51,10 +51,13 @@ class TrainingState(NamedTuple):
   reward_target: types.Params
   cost_params: types.Params
   cost_target: types.Params
+  plain_cost_params: types.Params    # Q_c by plain TD: the targets' critic with
+  plain_cost_target: types.Params    # `plain_cost_targets` (unused otherwise).
   cvae_params: types.Params
   policy_opt: optax.OptState
   reward_opt: optax.OptState
   cost_opt: optax.OptState
+  plain_cost_opt: optax.OptState
   cvae_opt: optax.OptState
   alpha: lagrange.LagrangeState      # The OOD penalty's multiplier.
   ood_threshold: jnp.ndarray         # d, the OOD threshold on the latent KL.
@@ -151,9 +154,22 @@ def make_policy_step(networks: cpq_networks.CPQNetworks, config: cpq_config.CPQC
     next_qc = critics.ensemble_max(
         networks.cost_critic.apply(state.cost_target, next_obs, next_action))
     next_qr = networks.reward_critic.apply(state.reward_target, next_obs, next_action)
-    y_c = losses.cost_target(batch.cost, batch.discount, gamma, next_qc)
+    if config.plain_cost_targets:  # The push cannot leak through the targets.
+      next_qc_plain = critics.ensemble_max(
+          networks.cost_critic.apply(state.plain_cost_target, next_obs, next_action))
+      y_c = losses.cost_target(batch.cost, batch.discount, gamma, next_qc_plain)
+    else:
+      y_c = losses.cost_target(batch.cost, batch.discount, gamma, next_qc)
     if config.clip_cost_target:  # The cost of a step is in [0, 1] (environments/).
       y_c = critics.clip_to_value_range(y_c, gamma)
+    if config.plain_cost_targets:
+      plain_params, plain_opt, _ = critics.regression_step(
+          networks.cost_critic, state.plain_cost_params, state.plain_cost_opt, opts.critic,
+          obs, batch.action, y_c)
+      plain_target = core_networks.soft_update(state.plain_cost_target, plain_params, config.tau)
+    else:
+      plain_params, plain_opt = state.plain_cost_params, state.plain_cost_opt
+      plain_target = state.plain_cost_target
     y_r = losses.reward_target(batch.reward, batch.discount, gamma, next_qr, next_qc,
                                threshold if config.mask_reward_target else jnp.inf)
 
@@ -210,6 +226,8 @@ def make_policy_step(networks: cpq_networks.CPQNetworks, config: cpq_config.CPQC
         reward_target=core_networks.soft_update(state.reward_target, reward_params, config.tau),
         cost_params=cost_params,
         cost_target=core_networks.soft_update(state.cost_target, cost_params, config.tau),
+        plain_cost_params=plain_params, plain_cost_target=plain_target,
+        plain_cost_opt=plain_opt,
         policy_opt=policy_opt, reward_opt=reward_opt, cost_opt=cost_opt, alpha=alpha_state,
         ood_threshold=jnp.asarray(ood_threshold, jnp.float32), key=key,
         steps=state.steps + 1)
@@ -244,7 +262,9 @@ def init_state(networks: cpq_networks.CPQNetworks, config: cpq_config.CPQConfig,
   return TrainingState(
       policy_params=policy_params, reward_params=reward_params,
       reward_target=_copy(reward_params), cost_params=cost_params,
-      cost_target=_copy(cost_params), cvae_params=cvae_params,
+      cost_target=_copy(cost_params), plain_cost_params=_copy(cost_params),
+      plain_cost_target=_copy(cost_params), plain_cost_opt=opts.critic.init(cost_params),
+      cvae_params=cvae_params,
       policy_opt=opts.policy.init(policy_params), reward_opt=opts.critic.init(reward_params),
       cost_opt=opts.critic.init(cost_params), cvae_opt=opts.cvae.init(cvae_params),
       alpha=lagrange.init(config.alpha),
