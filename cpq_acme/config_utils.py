@@ -92,6 +92,34 @@ def parse_overrides(items: Iterable[str]) -> Dict[str, str]:
   return overrides
 
 
+def parse_agent_overrides(items: Iterable[str], agents: Iterable[str],
+                          known: Optional[Iterable[str]] = None) -> Dict[str, str]:
+  """{agent: 'field=value,...'} from repeated `AGENT:field=value,...` items (the launchers
+  that run several agents: a sweep, the experiment grid).
+
+  Each agent's items are read by `parse_overrides` (they add up; a field given twice
+  takes the later value). Items of a `known` agent that is not in `agents` are dropped
+  (a preset can carry every agent's); an agent that is not known at all is an error.
+
+  Raises:
+    ConfigOverrideError: a malformed item, an agent not run, or a bad field=value.
+  """
+  overrides = {}
+  for item in items:
+    agent, sep, text = item.partition(':')
+    if not sep or not text:
+      raise ConfigOverrideError(f'--config wants AGENT:field=value,..., got {item!r}')
+    if agent not in agents:
+      if known is not None and agent in known:
+        continue
+      raise ConfigOverrideError(f'--config names {agent!r}, which is not in --agents')
+    try:
+      overrides.setdefault(agent, {}).update(parse_overrides([text]))
+    except ConfigOverrideError as e:
+      raise ConfigOverrideError(f'--config {item!r}: {e}') from None
+  return {agent: format_overrides(o) for agent, o in overrides.items() if o}
+
+
 def format_overrides(overrides: Mapping[str, str]) -> str:
   """The one `field=value,...` item that `parse_overrides` reads back as `overrides`."""
   return ','.join(f'{key}={value}' for key, value in overrides.items())

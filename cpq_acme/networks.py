@@ -77,6 +77,14 @@ def tanh_gaussian_log_prob(params: GaussianParams, action: jnp.ndarray) -> jnp.n
       - jnp.log(1.0 - action**2 + _EPS), axis=-1)
 
 
+def tanh_gaussian_nll(params: GaussianParams, action: jnp.ndarray,
+                      action_clip: float) -> jnp.ndarray:
+  """-E[log pi(a | s)] of a tanh-Gaussian (behaviour cloning), data actions clipped to
+  +-(1 - action_clip) so that saturated actions keep a finite log-likelihood."""
+  bound = 1.0 - action_clip
+  return -jnp.mean(tanh_gaussian_log_prob(params, jnp.clip(action, -bound, bound)))
+
+
 def critic_ensemble(num_critics: int, hidden: Sequence[int] = (256, 256),
                     name: str = 'critic') -> hk.Transformed:
   """(obs, action) -> Q-values of shape [num_critics, batch], independent heads."""

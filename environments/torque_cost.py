@@ -76,10 +76,6 @@ class TorqueCostWrapper(wrapper.EnvironmentWrapper):
     self._meter = _SubstepTorqueMeter(physics)
     physics.step = self._meter
 
-  @property
-  def physics(self):
-    return self._environment.physics
-
   def step(self, action) -> dm_env.TimeStep:
     self._meter.reset()
     timestep = self._environment.step(action)

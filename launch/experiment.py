@@ -98,14 +98,12 @@ def group_command(domain, agent, seeds, workdir_pattern, data_dir, configs):
   return command
 
 
-def _parse_configs(items):
-  configs = {}
-  for item in items:
-    agent, sep, text = item.partition(':')
-    if not sep or agent not in AGENTS:
-      raise ExperimentError(f'--config wants AGENT:field=value,... with a known agent, got {item!r}')
-    configs[agent] = ','.join(filter(None, [configs.get(agent), text]))
-  return configs
+def _parse_configs(items, agents):
+  from cpq_acme import config_utils
+  try:
+    return config_utils.parse_agent_overrides(items, agents, known=AGENTS)
+  except config_utils.ConfigOverrideError as e:
+    raise ExperimentError(str(e)) from None
 
 
 def estimate_hours(agents, domains, seeds, steps):
@@ -213,7 +211,7 @@ def main(argv):
       raise ExperimentError(f'unknown agents {unknown}: choose from {", ".join(AGENTS)}')
     domains = [environments.check_domain(d) for d in _DOMAINS.value]
     seeds = [int(s) for s in _SEEDS.value]
-    configs = _parse_configs(_CONFIG.value)
+    configs = _parse_configs(_CONFIG.value, _AGENTS.value)
     data_dir = _DATA_DIR.value or mixed.default_data_dir()
     if _PLAN.value:
       ledger = read_ledger(os.path.join(_RESULTS.value, 'ledger.csv'))

@@ -59,28 +59,13 @@ class SweepError(ValueError):
 
 
 def parse_configs(items, agents, known=None):
-  """{agent: 'field=value,...'} (local.py's --config) from repeated AGENT:overrides flags.
-
-  The overrides are read by local.py's parser (`config_utils.parse_overrides`): an agent's
-  flags add up, and a field given twice takes the later value. Overrides of a known agent
-  that this sweep does not run are dropped (a preset can carry every agent's); an agent
-  that is not known at all is an error.
-  """
+  """{agent: 'field=value,...'} (local.py's --config) from repeated AGENT:overrides flags
+  (`config_utils.parse_agent_overrides`), a bad one as a SweepError."""
   from cpq_acme import config_utils
-  overrides = {}
-  for item in items:
-    agent, sep, text = item.partition(':')
-    if not sep or not text:
-      raise SweepError(f'--config wants AGENT:field=value,..., got {item!r}')
-    if agent not in agents:
-      if known is not None and agent in known:
-        continue
-      raise SweepError(f'--config names {agent!r}, which is not in --agents')
-    try:
-      overrides.setdefault(agent, {}).update(config_utils.parse_overrides([text]))
-    except config_utils.ConfigOverrideError as e:
-      raise SweepError(f'--config {item!r}: {e}') from None
-  return {agent: config_utils.format_overrides(o) for agent, o in overrides.items() if o}
+  try:
+    return config_utils.parse_agent_overrides(items, agents, known)
+  except config_utils.ConfigOverrideError as e:
+    raise SweepError(str(e)) from None
 
 
 def make_runs(agents, domains, seeds, configs, root, data_dir, dataset_config, steps,

@@ -12,12 +12,13 @@ import dm_env
 import numpy as np
 
 from cpq_acme import core
+from environments import wrapper
 
 
 # ---------------------------------------------------------------------------- environments
 
 
-class TimeLimit(dm_env.Environment):
+class TimeLimit(wrapper.EnvironmentWrapper):
   """Ends the wrapped environment's episodes after `limit` steps.
 
   By truncation (the discount kept, as dm_control's time limit) unless `terminate`,
@@ -25,37 +26,22 @@ class TimeLimit(dm_env.Environment):
   """
 
   def __init__(self, environment: dm_env.Environment, limit: int, terminate: bool = False):
-    self._env = environment
+    super().__init__(environment)
     self._limit = limit
     self._terminate = terminate
 
   def reset(self):
     self._steps = 0
-    return self._env.reset()
+    return self._environment.reset()
 
   def step(self, action):
     self._steps += 1
-    timestep = self._env.step(action)
+    timestep = self._environment.step(action)
     if self._steps >= self._limit and not timestep.last():
       timestep = timestep._replace(step_type=dm_env.StepType.LAST)
       if self._terminate:
         timestep = timestep._replace(discount=0.0)
     return timestep
-
-  def observation_spec(self):
-    return self._env.observation_spec()
-
-  def action_spec(self):
-    return self._env.action_spec()
-
-  def reward_spec(self):
-    return self._env.reward_spec()
-
-  def discount_spec(self):
-    return self._env.discount_spec()
-
-  def close(self):
-    self._env.close()
 
 
 # ---------------------------------------------------------------------------- a learner's role

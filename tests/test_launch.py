@@ -69,6 +69,19 @@ def _tmpdir(test):
   return path
 
 
+def _one_line_error(test, script, args, env=None):
+  """Runs launch/<script> --noprogress ARGS; asserts a non-zero exit whose stderr ends in
+  one `error: ...` line without a traceback, and returns that line."""
+  proc = subprocess.run(
+      [sys.executable, os.path.join(_ROOT, 'launch', script), '--noprogress', *args],
+      capture_output=True, text=True, env=dict(os.environ, **(env or {})), timeout=300)
+  test.assertNotEqual(proc.returncode, 0)
+  test.assertNotIn('Traceback', proc.stderr)
+  last = proc.stderr.strip().splitlines()[-1]
+  test.assertTrue(last.startswith('error: '), proc.stderr[-2000:])
+  return last
+
+
 def _rows(path):
   with open(path, newline='') as f:
     return list(csv.DictReader(f))
@@ -184,15 +197,7 @@ class LocalErrorsTest(absltest.TestCase):
   """Bad input to launch/local.py: one line on stderr, non-zero exit, no traceback."""
 
   def _run(self, *args, env=None):
-    full_env = dict(os.environ, **(env or {}))
-    proc = subprocess.run(
-        [sys.executable, os.path.join(_ROOT, 'launch', 'local.py'), '--noprogress', *args],
-        capture_output=True, text=True, env=full_env, timeout=300)
-    self.assertNotEqual(proc.returncode, 0)
-    self.assertNotIn('Traceback', proc.stderr)
-    last = proc.stderr.strip().splitlines()[-1]
-    self.assertTrue(last.startswith('error: '), proc.stderr[-2000:])
-    return last
+    return _one_line_error(self, 'local.py', args, env)
 
   def test_unknown_agent_domain_and_dataset(self):
     self.assertIn('unknown agent', self._run('--agent', 'dqn'))
@@ -233,15 +238,8 @@ class TrainBehaviorErrorsTest(absltest.TestCase):
   anything trains."""
 
   def _run(self, *args):
-    proc = subprocess.run(
-        [sys.executable, os.path.join(_ROOT, 'launch', 'train_behavior.py'), '--noprogress',
-         '--workdir', os.path.join(_tmpdir(self), 'run'), *args],
-        capture_output=True, text=True, timeout=300)
-    self.assertNotEqual(proc.returncode, 0)
-    self.assertNotIn('Traceback', proc.stderr)
-    last = proc.stderr.strip().splitlines()[-1]
-    self.assertTrue(last.startswith('error: '), proc.stderr[-2000:])
-    return last
+    return _one_line_error(self, 'train_behavior.py',
+                           ('--workdir', os.path.join(_tmpdir(self), 'run'), *args))
 
   def test_init_from_needs_a_safe_run_and_a_checkpoint(self):
     tmp = _tmpdir(self)

@@ -13,5 +13,4 @@ def mse_loss(predicted: jnp.ndarray, action: jnp.ndarray) -> jnp.ndarray:
 def nll_loss(dist: core_networks.GaussianParams, action: jnp.ndarray,
              action_clip: float) -> jnp.ndarray:
   """-E[log pi(a | s)] of a tanh-Gaussian, data actions clipped to +-(1 - action_clip)."""
-  bound = 1.0 - action_clip
-  return -jnp.mean(core_networks.tanh_gaussian_log_prob(dist, jnp.clip(action, -bound, bound)))
+  return core_networks.tanh_gaussian_nll(dist, action, action_clip)

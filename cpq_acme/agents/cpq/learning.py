@@ -106,10 +106,8 @@ def make_cvae_step(networks: cpq_networks.CPQNetworks, config: cpq_config.CPQCon
     policy_params, policy_opt, actor_loss = state.policy_params, state.policy_opt, 0.0
     if config.actor_warm_start:  # Behaviour cloning: the policy phase starts on the support.
       def bc_loss(params):
-        dist = networks.policy.apply(params, batch.observation)
-        bound = 1.0 - _BC_ACTION_CLIP
-        return -jnp.mean(core_networks.tanh_gaussian_log_prob(
-            dist, jnp.clip(batch.action, -bound, bound)))
+        return core_networks.tanh_gaussian_nll(
+            networks.policy.apply(params, batch.observation), batch.action, _BC_ACTION_CLIP)
       policy_params, policy_opt, actor_loss = learning_utils.gradient_step(
           bc_loss, state.policy_params, state.policy_opt, policy_opt_fn)
     metrics = {**_zero_metrics(), **cvae_metrics, 'ood_kl_threshold': ood_threshold,

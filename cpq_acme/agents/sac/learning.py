@@ -167,8 +167,8 @@ class SACLearner(learning_utils.ScannedLearner):
                      init_state(networks, config, observation_size, action_size, key))
 
   def warm_start(self, source: TrainingState) -> None:
-    """Starts from `source`'s actor, reward critics and temperature (`warm_start`)."""
-    source = jax.tree_util.tree_map(jnp.asarray, source)
+    """Starts from `source`'s actor, reward critics and temperature (`warm_start`, whose
+    copies turn host arrays of a checkpoint into device arrays)."""
     self.set_state(warm_start(self._state, source))
 
   def _variables(self):
