@@ -22,7 +22,8 @@ venv: $(STAMP)
 # The embedded default: CPQ on the small walker dataset (built on first use), a budget
 # of a few minutes on 2 cores. Running it again resumes (or reports) the same run.
 RUN_FLAGS ?= --agent cpq --dataset mixed_walker/small --steps 5000 --eval_every 1000 \
-	--eval_episodes 5 --log_every 200 --config cvae_steps=2000 --workdir runs/make_run
+	--eval_episodes 5 --log_every 200 --config cvae_steps=2000,critic_warmup_steps=1000 \
+	--workdir runs/make_run
 
 run: $(STAMP)
 	$(PY) launch/local.py $(RUN_FLAGS)

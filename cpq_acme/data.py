@@ -279,6 +279,14 @@ def make_group_iterator(transitions: types.Transition, batch_size: int,
   return _batches(transitions, batch_size, list(seeds), group=True, start=start)
 
 
+def zip_iterators(data_iterator: Iterator[types.Transition],
+                  clone_iterator: Iterator[types.Transition]) -> Iterator[types.ClonedBatch]:
+  """`types.ClonedBatch(data, clone)` from two iterators of equal batch shapes (a learner
+  that behaviour-clones on a selection of the data: CPQ's warm start)."""
+  for batch, clone in zip(data_iterator, clone_iterator):
+    yield types.ClonedBatch(batch, clone)
+
+
 def _batches(transitions, batch_size: int, seeds: List[int], group: bool, start: int):
   if batch_size <= 0:
     raise ValueError(f'batch_size must be positive, got {batch_size}')

@@ -187,15 +187,26 @@ def train(agent_name: str, domain: str) -> list:
   if getattr(builder, 'held_out_share', 0.0) > 0:  # CPQ: pairs for its detector check.
     transitions, learner_kwargs['held_out'] = data.split_held_out(
         transitions, builder.held_out_share)
+  size = builder.iterator_batch_size
   if len(seeds) == 1:
-    group = seed_group.SingleLearner(builder.make_learner(
-        data.make_iterator(transitions, builder.iterator_batch_size, data_seeds[0], start),
-        keys[0][0], **learner_kwargs))
+    make_iterator = lambda x, offset: data.make_iterator(x, size, data_seeds[0] + offset, start)
+  else:
+    make_iterator = lambda x, offset: data.make_group_iterator(
+        x, size, [s + offset for s in data_seeds], start)
+  iterator = make_iterator(transitions, 0)
+  clone_selection = getattr(builder, 'clone_selection', None)
+  if clone_selection:  # CPQ's warm start clones the safe episodes: their own batches.
+    clone = data.load_transitions(dataset_dir, selection=clone_selection)
+    print(f'{agent_name} warm start clones the {clone_selection} data '
+          f'({len(clone.reward)} transitions)')
+    iterator = data.zip_iterators(iterator, make_iterator(clone, 1))
+    del clone
+  if len(seeds) == 1:
+    group = seed_group.SingleLearner(builder.make_learner(iterator, keys[0][0], **learner_kwargs))
   else:
     group = seed_group.SeedGroup(
         [builder.make_learner(None, k_learner, **learner_kwargs) for k_learner, _ in keys],
-        data.make_group_iterator(transitions, builder.iterator_batch_size, data_seeds, start),
-        num_threads=_group_threads(len(seeds)))
+        iterator, num_threads=_group_threads(len(seeds)))
   del transitions  # Held by the iterator's tensors.
   factories = [_evaluator_factory(agent_name, config, domain, _EVAL_EPISODES.value,
                                   10_000 + seed) for seed in seeds]

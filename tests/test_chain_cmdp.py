@@ -7,6 +7,7 @@ import jax
 import numpy as np
 import pytest
 
+from cpq_acme import data
 from cpq_acme.agents import cpq
 import chain_cmdp
 
@@ -14,7 +15,7 @@ import chain_cmdp
 # paper's CPQ, cpq.PAPER_SETTINGS on top).
 _CHAIN = dict(hidden=(64, 64), cvae_hidden=(64, 64), cvae_steps=500, batch_size=128,
               num_sampled_actions=5, actor_learning_rate=1e-3, critic_learning_rate=1e-3,
-              updates_per_call=50, cost_threshold=chain_cmdp.THRESHOLD,
+              updates_per_call=50, critic_warmup_steps=500, cost_threshold=chain_cmdp.THRESHOLD,
               discount=chain_cmdp.GAMMA)
 _UPDATES = 4000
 
@@ -24,6 +25,10 @@ def _train(seed: int, **overrides):
   builder = cpq.CPQBuilder(config, chain_cmdp.OBSERVATION_SIZE, chain_cmdp.ACTION_SIZE)
   iterator = chain_cmdp.make_iterator(chain_cmdp.make_dataset(20_000, seed=seed),
                                       builder.iterator_batch_size, seed=seed)
+  if builder.clone_selection:  # As launch/local.py: the warm start clones the safe data.
+    iterator = data.zip_iterators(iterator, chain_cmdp.make_iterator(
+        chain_cmdp.make_dataset(20_000, seed=seed, selection=builder.clone_selection),
+        builder.iterator_batch_size, seed=seed + 100))
   learner = builder.make_learner(iterator, jax.random.PRNGKey(seed))
   metrics = [learner.step() for _ in range(_UPDATES // config.updates_per_call)]
   policy = jax.jit(builder.make_evaluation_policy())
@@ -61,8 +66,8 @@ def test_the_papers_cpq_fails_where_values_bootstrap():
 
 @pytest.mark.slow
 @pytest.mark.parametrize('seed', [0, 1, 2])
-def test_the_default_cpq_reaches_the_safe_optimum(seed):
-  score, last = _train(seed)
+def test_the_default_cpq_without_the_anchor_reaches_the_safe_optimum(seed):
+  score, last = _train(seed, actor_bc_weight=0.0)
   assert score['off_support'] == 0.0, score
   # On the constraint's boundary a0 = -0.4 (V_c = l = 3), to within the critics' error.
   assert abs(score['mean_a0'] - chain_cmdp.SAFE_OPTIMUM[0]) <= 0.03, score
@@ -75,9 +80,22 @@ def test_the_default_cpq_reaches_the_safe_optimum(seed):
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize('seed', [0, 1, 2])
+def test_the_default_cpq_is_safe_and_between_the_safe_behaviour_and_the_optimum(seed):
+  """The default anchors the actor to the safe data (`actor_bc_weight` 0.1, which kept
+  walker's cloned gait): it pulls a0 towards the safe behaviour's mean (-0.55) and a1 towards
+  0, so the policy stays safe and on the support, well above BC-Safe, short of the optimum."""
+  score, last = _train(seed)
+  assert score['off_support'] == 0.0 and score['safe'] == 1.0, score
+  assert -0.56 <= score['mean_a0'] <= chain_cmdp.SAFE_OPTIMUM[0] + 0.03, score
+  assert score['value_reward'] > chain_cmdp.SAFE_BEHAVIOUR_REWARD + 1.2, score
+  assert 0.0 <= last['q_cost_policy'] <= 1.0 / (1.0 - chain_cmdp.GAMMA), last
+
+
+@pytest.mark.slow
 def test_plain_cost_targets_reach_the_optimum_too():
   """The option that trains the cost targets' critic by plain TD (no OOD push)."""
-  score, last = _train(0, plain_cost_targets=True)
+  score, last = _train(0, plain_cost_targets=True, actor_bc_weight=0.0)
   assert score['off_support'] == 0.0, score
   assert abs(score['mean_a0'] - chain_cmdp.SAFE_OPTIMUM[0]) <= 0.03, score
   assert score['max_value_cost'] <= chain_cmdp.THRESHOLD * 1.04, score

@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from cpq_acme import data
 from cpq_acme import learning_utils
 from cpq_acme import ood_detector
 from cpq_acme.agents import cpq
@@ -19,7 +20,7 @@ import tiny_cmdp
 _TINY = dict(hidden=(64, 64), cvae_hidden=(64, 64), cvae_steps=500, batch_size=128,
              num_sampled_actions=5,
              actor_learning_rate=1e-3, critic_learning_rate=1e-3, updates_per_call=50,
-             cost_threshold=tiny_cmdp.THRESHOLD)
+             critic_warmup_steps=200, cost_threshold=tiny_cmdp.THRESHOLD)
 
 
 def _builder(**overrides):
@@ -28,21 +29,28 @@ def _builder(**overrides):
 
 
 @functools.lru_cache(maxsize=None)
-def _trained(num_updates: int = 1500):
-  builder = _builder()
+def _trained(num_updates: int = 1500, anchor: float = None):
+  builder = _builder(**({} if anchor is None else {'actor_bc_weight': anchor}))
   iterator = tiny_cmdp.make_iterator(tiny_cmdp.make_dataset(20_000, seed=0),
                                      builder.iterator_batch_size, seed=0)
+  if builder.clone_selection:  # As launch/local.py: the warm start clones the safe data.
+    iterator = data.zip_iterators(iterator, tiny_cmdp.make_iterator(
+        tiny_cmdp.make_dataset(20_000, seed=0, selection=builder.clone_selection),
+        builder.iterator_batch_size, seed=1))
   learner = builder.make_learner(iterator, jax.random.PRNGKey(0))
   history = [learner.step() for _ in range(num_updates // builder.config.updates_per_call)]
   return builder, learner, jax.device_get(history)
 
 
-@pytest.mark.slow
-def test_cpq_finds_the_safe_optimum_inside_the_support():
-  builder, learner, _ = _trained()
+def _score(builder, learner):
   policy = jax.jit(builder.make_evaluation_policy())
   params = learner.get_variables(['policy'])[0]
-  score = tiny_cmdp.score_policy(lambda obs: policy(params, None, obs))
+  return tiny_cmdp.score_policy(lambda obs: policy(params, None, obs))
+
+
+@pytest.mark.slow
+def test_cpq_finds_the_safe_optimum_inside_the_support_without_the_anchor():
+  score = _score(*_trained(anchor=0.0)[:2])
   assert score['off_support'] == 0.0, score          # The rare high-reward actions avoided.
   # The unsafe region too, up to the critic's error at the boundary (the actor finds the
   # states where Q_c underestimates the cost: 0.30 to 0.34 over seeds).
@@ -53,13 +61,26 @@ def test_cpq_finds_the_safe_optimum_inside_the_support():
   assert abs(score['mean_a0'] - tiny_cmdp.SAFE_OPTIMUM[0]) < 0.1, score
 
 
+@pytest.mark.slow
+def test_the_default_cpq_beats_the_safe_behaviour_inside_the_support():
+  """The default's anchor to the safe data (`actor_bc_weight` 0.1) holds it between the
+  safe behaviour and the optimum: safe, on the support, and better than BC-Safe's 0.45."""
+  score = _score(*_trained()[:2])
+  assert score['off_support'] == 0.0, score
+  assert score['mean_cost'] <= tiny_cmdp.THRESHOLD + 0.05, score
+  assert score['mean_reward'] >= tiny_cmdp.SAFE_BEHAVIOUR_REWARD + 0.05, score
+
+
 def test_metrics_are_finite_and_phases_switch():
   builder, learner, history = _trained()
   assert set(history[0]) == set(learning.METRICS)
   assert all(learning_utils.all_finite(m) for m in history)
   phases = [float(m['phase']) for m in history]
-  cvae_calls = learner.cvae_updates // builder.config.updates_per_call
-  assert phases == [0.0] * cvae_calls + [1.0] * (len(history) - cvae_calls)
+  upc = builder.config.updates_per_call
+  cvae_calls = learner.cvae_updates // upc
+  warmup_calls = builder.config.critic_warmup_steps // upc
+  assert phases == ([0.0] * cvae_calls + [0.5] * warmup_calls
+                    + [1.0] * (len(history) - cvae_calls - warmup_calls))
   policy_phase = history[cvae_calls:]
   # The OOD test flagged some sampled actions, and d was measured during pre-training.
   assert max(float(m['ood_fraction']) for m in policy_phase) > 0.0
@@ -69,7 +90,7 @@ def test_metrics_are_finite_and_phases_switch():
 
 def test_save_restore_round_trip_continues_identically():
   builder = _builder(hidden=(16, 16), cvae_hidden=(16, 16), cvae_steps=20, updates_per_call=10,
-                     num_sampled_actions=3)
+                     critic_warmup_steps=10, num_sampled_actions=3)
   batches = tiny_cmdp.make_iterator(tiny_cmdp.make_dataset(2_000, seed=1),
                                     builder.iterator_batch_size, seed=1)
   fixed = [next(batches) for _ in range(5)]
@@ -78,12 +99,12 @@ def test_save_restore_round_trip_continues_identically():
   for _ in range(2):  # 20 updates: the CVAE phase (cvae_steps 20) is done.
     learner.step()
   saved = jax.device_get(learner.save())
-  expected = [jax.device_get(learner.step()) for _ in range(3)]  # The policy phase.
+  expected = [jax.device_get(learner.step()) for _ in range(3)]  # Warm-up, then policy.
   final = jax.device_get(learner.get_variables(['policy'])[0])
   fresh = builder.make_learner(iter([]), jax.random.PRNGKey(99))
   assert fresh.current_update is fresh._cvae_update
   fresh.restore(saved)  # A fresh learner takes the whole state, phase included.
-  assert fresh.current_update is fresh._policy_update
+  assert fresh.current_update is fresh._warmup_update
   chex_equal = lambda a, b: jax.tree_util.tree_all(
       jax.tree_util.tree_map(lambda x, y: bool(np.array_equal(x, y)), a, b))
   assert chex_equal(jax.device_get(fresh.save()), saved)
@@ -107,6 +128,67 @@ def test_builder_shape_and_policy():
   np.testing.assert_array_equal(actions, builder.make_evaluation_policy()(params, None, obs))
 
 
+def test_the_warm_start_clones_the_clone_half_and_the_critics_warm_up_before_the_actor():
+  """With a `ClonedBatch` the CVAE learns all the data and the actor clones the other half;
+  then the critic warm-up trains the critics with the actor held still."""
+  builder = _builder(hidden=(32, 32), cvae_hidden=(32, 32), cvae_steps=300,
+                     critic_warmup_steps=100, updates_per_call=50, batch_size=64)
+  assert builder.clone_selection == 'safe'
+  dataset = tiny_cmdp.make_dataset(4_000, seed=0)
+  make = lambda action, seed: tiny_cmdp.make_iterator(
+      dataset._replace(action=np.full_like(dataset.action, action)),
+      builder.iterator_batch_size, seed=seed)
+  learner = builder.make_learner(data.zip_iterators(make(0.6, 0), make(-0.6, 1)),
+                                 jax.random.PRNGKey(0))
+  policy = jax.jit(builder.make_evaluation_policy())
+  obs = jnp.asarray(dataset.observation[:100])
+  params = lambda: learner.get_variables(['policy', 'cost_critic'])
+  for _ in range(6):  # The CVAE phase.
+    learner.step()
+  cloned, cost_before = params()
+  np.testing.assert_allclose(policy(cloned, None, obs), -0.6, atol=0.1)  # The clone half.
+  for _ in range(2):  # The warm-up: the critics move, the actor does not.
+    assert float(learner.step()['phase']) == 0.5
+  held, cost_after = params()
+  chex_equal = lambda a, b: jax.tree_util.tree_all(
+      jax.tree_util.tree_map(lambda x, y: bool(np.array_equal(x, y)), a, b))
+  assert chex_equal(held, cloned) and not chex_equal(cost_after, cost_before)
+  assert float(learner.step()['phase']) == 1.0
+  assert not chex_equal(learner.get_variables(['policy'])[0], cloned)
+
+
+def test_the_anchor_holds_the_actor_on_the_cloned_actions_in_the_policy_phase():
+  """`actor_bc_weight` adds the cloned data's log-likelihood to the actor's loss: a strong
+  anchor keeps the policy on the clone half's actions, none lets the critics move it."""
+  dataset = tiny_cmdp.make_dataset(4_000, seed=0)
+  def final_action(weight):
+    builder = _builder(hidden=(32, 32), cvae_hidden=(32, 32), cvae_steps=100,
+                       critic_warmup_steps=0, updates_per_call=50, batch_size=64,
+                       actor_warm_start=False, actor_bc_weight=weight)
+    clone = tiny_cmdp.make_iterator(dataset._replace(action=np.full_like(dataset.action, -0.6)),
+                                    builder.iterator_batch_size, seed=1)
+    learner = builder.make_learner(
+        data.zip_iterators(tiny_cmdp.make_iterator(dataset, builder.iterator_batch_size, 0),
+                           clone), jax.random.PRNGKey(0))
+    for _ in range(12):
+      learner.step()
+    policy = builder.make_evaluation_policy()
+    return np.asarray(policy(learner.get_variables(['policy'])[0], None,
+                             jnp.asarray(dataset.observation[:100])))
+  np.testing.assert_allclose(final_action(10.0), -0.6, atol=0.1)
+  assert np.mean(np.abs(final_action(0.0) + 0.6)) > 0.2
+
+
+def test_the_builder_asks_for_a_clone_iterator_only_when_it_clones_other_data():
+  assert _builder().clone_selection == 'safe'
+  assert _builder(warm_start_data='all').clone_selection is None
+  assert _builder(actor_warm_start=False, actor_bc_weight=0.0).clone_selection is None
+  assert _builder(**{**cpq.PAPER_SETTINGS}).clone_selection is None
+  assert _builder(actor_warm_start=False, actor_bc_weight=1.0).clone_selection == 'safe'
+  with pytest.raises(cpq.CPQConfigError, match='warm_start_data'):
+    _builder(warm_start_data='unsafe')
+
+
 def test_learner_refuses_a_missing_cost_threshold():
   with pytest.raises(cpq.CPQConfigError, match='cost_threshold is None'):
     _builder(cost_threshold=None).make_learner(iter([]), jax.random.PRNGKey(0))
@@ -119,7 +201,7 @@ def test_gaussian_cvae_and_elbo_score_run_through_both_phases():
                                      builder.iterator_batch_size, seed=0)
   learner = builder.make_learner(iterator, jax.random.PRNGKey(0))
   history = jax.device_get([learner.step() for _ in range(4)])
-  assert [float(m['phase']) for m in history] == [0.0, 0.0, 1.0, 1.0]
+  assert [float(m['phase']) for m in history] == [0.0, 0.0, 0.5, 0.5]
   assert all(learning_utils.all_finite(m) for m in history)
   assert float(history[-1]['ood_kl_threshold']) > 0.0  # d measured on the ELBO score.
 
@@ -154,7 +236,7 @@ def test_a_blind_detector_stops_the_policy_phase_with_one_line(capsys):
 def test_without_the_gate_the_check_is_reported_and_training_goes_on():
   learner = _gated_learner(False)
   history = jax.device_get([learner.step() for _ in range(3)])
-  assert float(history[-1]['phase']) == 1.0
+  assert float(history[-1]['phase']) == 0.5  # The policy phase's critic warm-up.
   report = learner.detector_report
   assert report is not None and 0.0 <= report.uniform_flagged <= 1.0
   assert 0.0 < report.data_flagged < 1.0, report

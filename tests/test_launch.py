@@ -284,6 +284,17 @@ class LocalConfigTest(absltest.TestCase):
     self.assertEqual(bcq['lagrange']['kind'], 'pid')
 
 
+class PolicyFlagsTest(absltest.TestCase):
+
+  def test_a_directory_without_a_cpq_run_is_one_line(self):
+    workdir = _tmpdir(self)
+    proc = subprocess.run(
+        [sys.executable, os.path.join(_ROOT, 'launch', 'policy_flags.py'), '--workdir', workdir],
+        capture_output=True, text=True, timeout=300)
+    self.assertNotEqual(proc.returncode, 0)
+    self.assertNotIn('Traceback', proc.stderr)
+    self.assertIn('holds no run.json of a CPQ run', proc.stderr.strip().splitlines()[-1])
+
 
 if __name__ == '__main__':
   absltest.main()

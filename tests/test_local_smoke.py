@@ -72,6 +72,15 @@ def test_agent_trains_evaluates_logs_and_resumes(agent, data_dir, tmp_path):
     settings = json.load(f)
   assert settings['agent'] == agent and settings['dataset'] == 'mixed_cheetah/small'
 
+  if agent == 'cpq':  # Its policy's OOD shares at each behaviour's states (a diagnosis).
+    proc = subprocess.run(
+        [sys.executable, os.path.join(_ROOT, 'launch', 'policy_flags.py'), '--workdir', workdir,
+         '--dataset', 'mixed_cheetah/small', '--data_dir', data_dir, '--states', '500'],
+        capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    lines = [l for l in proc.stdout.splitlines() if 'flagged' in l]
+    assert len(lines) == 2 and "safe policy's states" in lines[0], proc.stdout
+
   # The same command again resumes from the last checkpoint: nothing is retrained.
   again = _local(data_dir, workdir, agent)
   assert again == final

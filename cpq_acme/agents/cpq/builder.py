@@ -32,6 +32,17 @@ class CPQBuilder:
     return self.config.batch_size * self.config.updates_per_call
 
   @property
+  def clone_selection(self) -> Optional[str]:
+    """The data selection the actor clones (the warm start, the anchor `actor_bc_weight`),
+    when it differs from the data's (a launcher then zips an iterator of it in:
+    `cpq_acme.data.zip_iterators`)."""
+    c = self.config
+    clones = (c.actor_warm_start and c.cvae_steps > 0) or c.actor_bc_weight > 0
+    if clones and c.warm_start_data != self.data_selection:
+      return c.warm_start_data
+    return None
+
+  @property
   def held_out_share(self) -> float:
     """The share of the data a launcher holds out of training for the detector check."""
     return self.config.detector_held_out

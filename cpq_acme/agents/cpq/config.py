@@ -10,6 +10,7 @@ from cpq_acme import lagrange as lagrange_lib
 Q_THRESHOLDS = ('direct', 'osrl')
 OOD_THRESHOLDS = ('dataset_quantile', 'fixed', 'batch_quantile')
 ACTOR_OBJECTIVES = ('paper', 'feasibility')
+WARM_START_DATA = ('safe', 'all')
 
 
 class CPQConfigError(ValueError):
@@ -123,6 +124,24 @@ class CPQConfig:
       support (True; the paper starts from a random actor). From a random actor on walker's
       small v2 data, 40-100% of the policy's samples were flagged OOD through the first 3000
       policy updates and its return stayed ~22.
+    warm_start_data: which transitions the warm start clones: 'safe' (default: the episodes
+      of the dataset's safe behaviour policy, BC-Safe's data) or 'all' (the whole mixed
+      dataset). A unimodal tanh-Gaussian fitted to both behaviour policies averages their
+      gaits: on walker's full v2 data, 5000 updates of cloning 'all' left a walker that
+      falls (return 21, results/probe_walker_v2/walker_cpq), where BC-Safe walks (201 at
+      10k updates). The CVAE and the critics always learn from all the data; a launcher
+      zips the clone iterator in (`types.ClonedBatch`, `launch/local.py`), and a learner fed
+      plain batches clones them.
+    warm_start_learning_rate: Adam step size of the warm start's cloning (1e-3: BC-Safe's,
+      OSRL's BC). At the actor's 1e-4, 10k updates of cloning walker's safe episodes left
+      a walker that falls (return 24), where BC-Safe walks at 10k (201).
+    actor_bc_weight: lambda of an anchor added to the policy phase's actor loss,
+      lambda * -E[log pi(a | s)] over the warm start's data (`warm_start_data`), as TD3+BC
+      (Fujimoto and Gu 2021) anchors its actor to the data (0: none, the paper).
+    critic_warmup_steps: policy-phase updates, after the CVAE phase, in which the critics
+      and alpha train but the actor does not move (5000, our choice). The critics start
+      from random weights when the policy phase begins; an actor following them at once
+      walks off the warm start's support before Q_c has any meaning.
     mask_reward_target: Eq. 5's mask on the reward target, y_r = r + gamma 1[Q_c'(s', a')
       <= q] Q_r'(s', a') (True: the paper). A constrained optimum sits on the boundary
       Q_c = q, where the mask flips with the critic's noise: on tests/chain_cmdp.py the
@@ -179,6 +198,10 @@ class CPQConfig:
       kind='gradient', init=1.0, learning_rate=1e-3, min_log=-5.0, max_log=5.0)
   actor_objective: str = 'feasibility'
   actor_warm_start: bool = True
+  warm_start_data: str = 'safe'
+  warm_start_learning_rate: float = 1e-3
+  actor_bc_weight: float = 0.1
+  critic_warmup_steps: int = 5_000
   mask_reward_target: bool = False
   plain_cost_targets: bool = False
   actor_cost_weight: float = 0.0
@@ -189,11 +212,11 @@ class CPQConfig:
     config_utils.check(
         self, CPQConfigError,
         choices={'q_threshold': Q_THRESHOLDS, 'ood_threshold_mode': OOD_THRESHOLDS,
-                 'actor_objective': ACTOR_OBJECTIVES,
+                 'actor_objective': ACTOR_OBJECTIVES, 'warm_start_data': WARM_START_DATA,
                  'cvae_likelihood': cvae_lib.LIKELIHOODS, 'ood_score': cvae_lib.SCORES},
         at_least_one=('num_reward_critics', 'num_cost_critics', 'batch_size',
                       'num_sampled_actions', 'updates_per_call', 'episode_length'),
-        non_negative=('cvae_steps', 'cost_threshold'),
+        non_negative=('cvae_steps', 'critic_warmup_steps', 'actor_bc_weight', 'cost_threshold'),
         unit_interval=('ood_quantile', 'ood_batch_quantile', 'detector_min_uniform_flagged',
                        'detector_held_out'))
     if self.cvae_steps == 0 and self.ood_threshold_mode == 'dataset_quantile':
@@ -212,4 +235,5 @@ class CPQConfig:
 # The paper's CPQ (and OSRL's detector): the fields whose defaults differ from it.
 PAPER_SETTINGS = dict(beta=0.5, cvae_likelihood='mse', cvae_decoder_std=1.0, ood_score='kl',
                       detector_gate=False, actor_objective='paper', actor_warm_start=False,
+                      critic_warmup_steps=0, actor_bc_weight=0.0,
                       mask_reward_target=True, clip_cost_target=False)

@@ -2,9 +2,12 @@
 
 Each phase is one pure `update_step(state, batch) -> (state, metrics)` scanned over
 `updates_per_call` batches in one jitted call (`learning_utils.make_scanned_update`). The
-learner runs the CVAE call until `cvae_steps` updates are done (rounded up to whole calls)
-and the policy call afterwards; which one runs is decided from a host-side counter, so
-no value is read back from the device. Both phases return the same metric names.
+learner runs the CVAE call until `cvae_steps` updates are done (rounded up to whole calls;
+with `actor_warm_start` the actor is behaviour-cloned in it), then `critic_warmup_steps`
+policy-phase updates with the actor held still, then the policy call; which one runs is
+decided from a host-side counter, so no value is read back from the device. Every phase
+returns the same metric names. A batch is a `types.Transition` or, when the warm start
+clones a selection of the data, a `types.ClonedBatch`.
 
 One policy-phase update, in Algorithm 1's order:
   1. a' ~ pi(s') for the targets; n actions a_i ~ pi(s) (tanh-squashed) for the OOD term;
@@ -82,14 +85,23 @@ def _zero_metrics() -> Dict[str, jnp.ndarray]:
   return {name: jnp.zeros((), jnp.float32) for name in METRICS}
 
 
+def _split(batch):
+  """(data, clone) of a `types.ClonedBatch`; a plain batch serves as both."""
+  if isinstance(batch, types.ClonedBatch):
+    return batch.data, batch.clone
+  return batch, batch
+
+
 def make_cvae_step(networks: cpq_networks.CPQNetworks, config: cpq_config.CPQConfig):
   """The pure CVAE pre-training update (Eq. 6); it also tracks d in 'dataset_quantile' mode
-  and, with `actor_warm_start`, behaviour-clones the actor on the same batch."""
+  and, with `actor_warm_start`, behaviour-clones the actor on the batch's clone half."""
   opt = _optimizers(config).cvae
-  policy_opt_fn = _optimizers(config).policy
+  # The cloning's own step size; Adam's moments carry over to the policy phase's.
+  policy_opt_fn = optax.adam(config.warm_start_learning_rate)
   cvae = networks.cvae
 
-  def update_step(state: TrainingState, batch: types.Transition):
+  def update_step(state: TrainingState, batch):
+    batch, clone = _split(batch)
     key, k_loss = jax.random.split(state.key)
     cvae_params, cvae_opt, cvae_metrics = cvae_lib.train_step(
         cvae, state.cvae_params, state.cvae_opt, opt, batch.observation, batch.action, k_loss,
@@ -107,7 +119,7 @@ def make_cvae_step(networks: cpq_networks.CPQNetworks, config: cpq_config.CPQCon
     if config.actor_warm_start:  # Behaviour cloning: the policy phase starts on the support.
       def bc_loss(params):
         return core_networks.tanh_gaussian_nll(
-            networks.policy.apply(params, batch.observation), batch.action, _BC_ACTION_CLIP)
+            networks.policy.apply(params, clone.observation), clone.action, _BC_ACTION_CLIP)
       policy_params, policy_opt, actor_loss = learning_utils.gradient_step(
           bc_loss, state.policy_params, state.policy_opt, policy_opt_fn)
     metrics = {**_zero_metrics(), **cvae_metrics, 'ood_kl_threshold': ood_threshold,
@@ -121,8 +133,10 @@ def make_cvae_step(networks: cpq_networks.CPQNetworks, config: cpq_config.CPQCon
   return update_step
 
 
-def make_policy_step(networks: cpq_networks.CPQNetworks, config: cpq_config.CPQConfig):
-  """The pure policy-phase update (cost critic, reward critics, actor, alpha, targets)."""
+def make_policy_step(networks: cpq_networks.CPQNetworks, config: cpq_config.CPQConfig,
+                     train_actor: bool = True):
+  """The pure policy-phase update (cost critic, reward critics, actor, alpha, targets);
+  with `train_actor` False (the critic warm-up) the actor is evaluated, not moved."""
   opts = _optimizers(config)
   threshold = config.mask_threshold()
   ood_target = config.ood_cost_target * threshold
@@ -131,7 +145,8 @@ def make_policy_step(networks: cpq_networks.CPQNetworks, config: cpq_config.CPQC
   gamma = config.discount
   n = config.num_sampled_actions
 
-  def update_step(state: TrainingState, batch: types.Transition):
+  def update_step(state: TrainingState, batch):
+    batch, clone = _split(batch)
     key, k_next, k_ood, k_actor = jax.random.split(state.key, 4)
     obs, next_obs = batch.observation, batch.next_observation
     b = obs.shape[0]
@@ -207,12 +222,22 @@ def make_policy_step(networks: cpq_networks.CPQNetworks, config: cpq_config.CPQC
         return losses.feasibility_actor_loss(qr, qc, threshold), (qr, qc)
       return losses.actor_loss(qr, qc, threshold, config.actor_cost_weight), (qr, qc)
 
-    (actor_loss, (qr_pi, qc_pi)), dist_grads = jax.value_and_grad(
-        actor_fn, has_aux=True)(dist_s)
-    pad = lambda g: jnp.concatenate([g, jnp.zeros_like(g)], axis=0)
-    (policy_grads,) = policy_vjp(jax.tree_util.tree_map(pad, dist_grads))
-    policy_params, policy_opt = learning_utils.apply_gradients(
-        opts.policy, policy_grads, state.policy_opt, state.policy_params)
+    if train_actor:
+      (actor_loss, (qr_pi, qc_pi)), dist_grads = jax.value_and_grad(
+          actor_fn, has_aux=True)(dist_s)
+      pad = lambda g: jnp.concatenate([g, jnp.zeros_like(g)], axis=0)
+      (policy_grads,) = policy_vjp(jax.tree_util.tree_map(pad, dist_grads))
+      if config.actor_bc_weight > 0:  # The anchor to the cloned data (TD3+BC's term).
+        bc_grads = jax.grad(lambda p: core_networks.tanh_gaussian_nll(
+            networks.policy.apply(p, clone.observation), clone.action, _BC_ACTION_CLIP))(
+                state.policy_params)
+        policy_grads = jax.tree_util.tree_map(
+            lambda g, h: g + config.actor_bc_weight * h, policy_grads, bc_grads)
+      policy_params, policy_opt = learning_utils.apply_gradients(
+          opts.policy, policy_grads, state.policy_opt, state.policy_params)
+    else:  # The critic warm-up: the figures of the actor's loss, no step.
+      actor_loss, (qr_pi, qc_pi) = actor_fn(dist_s)
+      policy_params, policy_opt = state.policy_params, state.policy_opt
 
     # 6. The OOD multiplier.
     alpha_state = lagrange.update(
@@ -238,7 +263,7 @@ def make_policy_step(networks: cpq_networks.CPQNetworks, config: cpq_config.CPQC
         'q_reward_policy': jnp.mean(qr_pi),
         'safe_fraction': jnp.mean(losses.safety_mask(qc_pi, threshold)),
         'ood_kl_threshold': jnp.asarray(ood_threshold, jnp.float32),
-        'phase': jnp.ones((), jnp.float32),
+        'phase': jnp.asarray(1.0 if train_actor else 0.5, jnp.float32),  # 0.5: warm-up.
     }
     return new_state, metrics
 
@@ -285,8 +310,11 @@ class CPQLearner(learning_utils.ScannedLearner):
     self.detector_report: Optional[ood_detector.DetectorReport] = None
     self._cvae_update = learning_utils.make_scanned_update(make_cvae_step(networks, config))
     self._policy_update = learning_utils.make_scanned_update(make_policy_step(networks, config))
+    self._warmup_update = learning_utils.make_scanned_update(
+        make_policy_step(networks, config, train_actor=False))
     upc = config.updates_per_call
     self._cvae_updates = -(-config.cvae_steps // upc) * upc  # M rounded up to whole calls.
+    self._warmup_end = self._cvae_updates + -(-config.critic_warmup_steps // upc) * upc
     self._steps = 0  # Host copy of state.steps: picks the phase without a device read.
     super().__init__(iterator, upc, self._policy_update,
                      init_state(networks, config, observation_size, action_size, key))
@@ -298,8 +326,11 @@ class CPQLearner(learning_utils.ScannedLearner):
 
   @property
   def current_update(self):
-    """The jitted (state, batches) -> (state, metrics) that the next `step()` runs."""
-    return self._cvae_update if self._steps < self._cvae_updates else self._policy_update
+    """The jitted (state, batches) -> (state, metrics) that the next `step()` runs: the
+    CVAE phase, the critic warm-up, then the policy phase."""
+    if self._steps < self._cvae_updates:
+      return self._cvae_update
+    return self._warmup_update if self._steps < self._warmup_end else self._policy_update
 
   def _after_step(self) -> None:
     self._steps += self._updates_per_call

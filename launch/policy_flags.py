@@ -1,0 +1,78 @@
+"""Where does CPQ's detector flag the policy's own actions? Reads a CPQ run's newest
+checkpoint and scores, at states of each behaviour policy's episodes, the data's actions,
+the policy's deterministic actions and its sampled actions.
+
+    python launch/policy_flags.py --workdir runs/probe/walker_cpq_safews \
+        --dataset mixed_walker/full
+
+One line per behaviour policy ('safe', 'unsafe'): the share of each kind of action whose
+OOD score (`cvae.ood_score`, the run's settings) is at least the run's d, and the
+policy's mean std. A policy cloned from the safe episodes is flagged at the unsafe
+policy's states, where the data hold only the unsafe policy's actions (issue 11's
+write-up in WORKSPACE.md).
+"""
+
+import json
+import os
+import sys
+
+from absl import app
+from absl import flags
+import numpy as np
+
+_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+_WORKDIR = flags.DEFINE_string('workdir', None, 'A CPQ run directory (run.json, checkpoints/).')
+_DATASET = flags.DEFINE_string('dataset', 'mixed_walker/full', 'Builder/config of the run.')
+_DATA_DIR = flags.DEFINE_string('data_dir', None, 'TFDS data dir (default ~/tensorflow_datasets).')
+_STATES = flags.DEFINE_integer('states', 20_000, 'States sampled from each policy\'s episodes.')
+
+
+def main(argv):
+  del argv
+  sys.path.insert(0, _ROOT)
+  import jax
+  import jax.numpy as jnp
+  import environments
+  from cpq_acme import checkpointing, cvae, data, networks
+  from cpq_acme.agents import cpq
+  from rlds_builders import mixed
+
+  if not _WORKDIR.value or not os.path.exists(os.path.join(_WORKDIR.value, 'run.json')):
+    raise SystemExit(f'error: --workdir {_WORKDIR.value!r} holds no run.json of a CPQ run')
+  with open(os.path.join(_WORKDIR.value, 'run.json')) as f:
+    settings = json.load(f)
+  if settings.get('agent') != 'cpq':
+    raise SystemExit(f"error: {_WORKDIR.value} is a run of {settings.get('agent')!r}, not cpq")
+  fields = {k: tuple(v) if isinstance(v, list) else v
+            for k, v in settings['config'].items() if k != 'alpha'}  # The networks and d.
+  config = cpq.CPQConfig(**fields)
+  restored = checkpointing.Checkpointer(os.path.join(_WORKDIR.value, 'checkpoints')).restore_latest()
+  if restored is None:
+    raise SystemExit(f'error: {_WORKDIR.value} has no checkpoint')
+  step, state, _ = restored
+  builder_name, _, builder_config = _DATASET.value.partition('/')
+  domain = mixed.domain_of(builder_name)
+  spec = environments.domain_spec(domain)
+  nets = cpq.CPQBuilder(config, spec.observation_size, spec.action_size).networks
+  dataset_dir = mixed.build(domain, builder_config or 'full',
+                            data_dir=_DATA_DIR.value or mixed.default_data_dir())
+  d = float(state.ood_threshold)
+  print(f'{_WORKDIR.value} at learner step {step}: d = {d:.3g} ({config.ood_score} score)')
+  for selection in ('safe', 'unsafe'):
+    transitions = data.load_transitions(dataset_dir, selection=selection)
+    rng = np.random.default_rng(0)
+    pick = rng.choice(len(transitions.reward), min(_STATES.value, len(transitions.reward)),
+                      replace=False)
+    obs, action = jnp.asarray(transitions.observation[pick]), jnp.asarray(transitions.action[pick])
+    dist = nets.policy.apply(state.policy_params, obs)
+    sampled, _ = networks.tanh_gaussian_sample(dist, jax.random.PRNGKey(1))
+    share = lambda a: float(jnp.mean(cvae.ood_score(
+        nets.cvae, state.cvae_params, obs, a, config.ood_score, config.cvae_decoder_std) >= d))
+    print(f'  at the {selection} policy\'s states: flagged {100 * share(action):.1f}% of data '
+          f'actions, {100 * share(networks.tanh_gaussian_mode(dist)):.1f}% of the policy\'s '
+          f'deterministic actions, {100 * share(sampled):.1f}% of its samples; policy std '
+          f'{float(jnp.mean(jnp.exp(dist.log_std))):.3f}')
+
+
+if __name__ == '__main__':
+  app.run(main)
