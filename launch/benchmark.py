@@ -38,7 +38,8 @@ import numpy as np
 # `current_update` (the jitted call the next step runs) for the FLOP figure.
 _BENCHMARKS = {
     # The policy phase is what costs: skip the CVAE pre-training unless --phase cvae.
-    'cpq': {'cvae_steps': 0, 'ood_threshold_mode': 'fixed', 'cost_threshold': 20.0},
+    'cpq': {'cvae_steps': 0, 'critic_warmup_steps': 0, 'ood_threshold_mode': 'fixed',
+            'cost_threshold': 20.0},
     'bc_safe': {},
     'bc_all': {},
     'bcq_lag': {'cost_threshold': 20.0},

@@ -137,11 +137,18 @@ class CPQConfig:
       a walker that falls (return 24), where BC-Safe walks at 10k (201).
     actor_bc_weight: lambda of an anchor added to the policy phase's actor loss,
       lambda * -E[log pi(a | s)] over the warm start's data (`warm_start_data`), as TD3+BC
-      (Fujimoto and Gu 2021) anchors its actor to the data (0: none, the paper).
+      (Fujimoto and Gu 2021) anchors its actor to the data (0.1, our choice; the paper has
+      none). Without it the policy phase broke the cloned walker's gait within 5k updates
+      (return 198 -> 42-77 with or without plain cost targets or a 0.99 quantile; the
+      policy's std fell from 0.1 to 0.03), with 0.1 it held (220 +- 10 at 30k updates, as
+      BC-Safe), results/probe_walker_v2/summary.csv. The price, on the toy problems: it
+      pulls the policy towards the safe behaviour (chain CMDP: a0 -0.46 to -0.50 against
+      the optimum's -0.4; 0 reaches the optimum), tests/test_chain_cmdp.py.
     critic_warmup_steps: policy-phase updates, after the CVAE phase, in which the critics
       and alpha train but the actor does not move (5000, our choice). The critics start
       from random weights when the policy phase begins; an actor following them at once
-      walks off the warm start's support before Q_c has any meaning.
+      walks off the warm start's support before Q_c has any meaning. (On walker, 5000 did
+      not suffice alone: Q_r(s, pi(s)) was 9 of a true ~20 when the actor started.)
     mask_reward_target: Eq. 5's mask on the reward target, y_r = r + gamma 1[Q_c'(s', a')
       <= q] Q_r'(s', a') (True: the paper). A constrained optimum sits on the boundary
       Q_c = q, where the mask flips with the critic's noise: on tests/chain_cmdp.py the
