@@ -226,7 +226,7 @@ def main(argv):
       report(domains, data_dir)
       return
     run_grid(_AGENTS.value, domains, seeds, configs)
-    report(domains, data_dir)
+    report(DOMAINS, data_dir)  # Every domain's committed groups, not only this call's.
   except (ExperimentError, environments.UnknownDomainError, mixed.DatasetConfigError) as e:
     sys.exit(f'error: {e}')
   except ValueError as e:
