@@ -2,8 +2,7 @@
 checkpoint and scores, at states of each behaviour policy's episodes, the data's actions,
 the policy's deterministic actions and its sampled actions.
 
-    python launch/policy_flags.py --workdir runs/probe/walker_cpq_safews \
-        --dataset mixed_walker/full
+    python launch/policy_flags.py --workdir runs/probe/walker_cpq_safews
 
 One line per behaviour policy ('safe', 'unsafe'): the share of each kind of action whose
 OOD score (`cvae.ood_score`, the run's settings) is at least the run's d, and the
@@ -22,7 +21,7 @@ import numpy as np
 
 _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 _WORKDIR = flags.DEFINE_string('workdir', None, 'A CPQ run directory (run.json, checkpoints/).')
-_DATASET = flags.DEFINE_string('dataset', 'mixed_walker/full', 'Builder/config of the run.')
+_DATASET = flags.DEFINE_string('dataset', None, "Builder/config (default: the run's, from run.json).")
 _DATA_DIR = flags.DEFINE_string('data_dir', None, 'TFDS data dir (default ~/tensorflow_datasets).')
 _STATES = flags.DEFINE_integer('states', 20_000, 'States sampled from each policy\'s episodes.')
 
@@ -50,7 +49,7 @@ def main(argv):
   if restored is None:
     raise SystemExit(f'error: {_WORKDIR.value} has no checkpoint')
   step, state, _ = restored
-  builder_name, _, builder_config = _DATASET.value.partition('/')
+  builder_name, _, builder_config = (_DATASET.value or settings['dataset']).partition('/')
   domain = mixed.domain_of(builder_name)
   spec = environments.domain_spec(domain)
   nets = cpq.CPQBuilder(config, spec.observation_size, spec.action_size).networks

@@ -75,7 +75,7 @@ def test_agent_trains_evaluates_logs_and_resumes(agent, data_dir, tmp_path):
   if agent == 'cpq':  # Its policy's OOD shares at each behaviour's states (a diagnosis).
     proc = subprocess.run(
         [sys.executable, os.path.join(_ROOT, 'launch', 'policy_flags.py'), '--workdir', workdir,
-         '--dataset', 'mixed_cheetah/small', '--data_dir', data_dir, '--states', '500'],
+         '--data_dir', data_dir, '--states', '500'],  # The dataset: the run's own.
         capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     lines = [l for l in proc.stdout.splitlines() if 'flagged' in l]

@@ -92,6 +92,13 @@ def _split(batch):
   return batch, batch
 
 
+def _clone_nll(networks: cpq_networks.CPQNetworks, policy_params, clone: types.Transition):
+  """-E[log pi(a | s)] of the clone batch's actions: the warm start's loss and the
+  anchor's term (`actor_bc_weight`)."""
+  return core_networks.tanh_gaussian_nll(
+      networks.policy.apply(policy_params, clone.observation), clone.action, _BC_ACTION_CLIP)
+
+
 def make_cvae_step(networks: cpq_networks.CPQNetworks, config: cpq_config.CPQConfig):
   """The pure CVAE pre-training update (Eq. 6); it also tracks d in 'dataset_quantile' mode
   and, with `actor_warm_start`, behaviour-clones the actor on the batch's clone half."""
@@ -117,11 +124,9 @@ def make_cvae_step(networks: cpq_networks.CPQNetworks, config: cpq_config.CPQCon
       ood_threshold = state.ood_threshold
     policy_params, policy_opt, actor_loss = state.policy_params, state.policy_opt, 0.0
     if config.actor_warm_start:  # Behaviour cloning: the policy phase starts on the support.
-      def bc_loss(params):
-        return core_networks.tanh_gaussian_nll(
-            networks.policy.apply(params, clone.observation), clone.action, _BC_ACTION_CLIP)
       policy_params, policy_opt, actor_loss = learning_utils.gradient_step(
-          bc_loss, state.policy_params, state.policy_opt, policy_opt_fn)
+          lambda p: _clone_nll(networks, p, clone), state.policy_params, state.policy_opt,
+          policy_opt_fn)
     metrics = {**_zero_metrics(), **cvae_metrics, 'ood_kl_threshold': ood_threshold,
                'alpha': lagrange.value(state.alpha, config.alpha),
                'actor_loss': jnp.asarray(actor_loss, jnp.float32)}
@@ -228,9 +233,7 @@ def make_policy_step(networks: cpq_networks.CPQNetworks, config: cpq_config.CPQC
       pad = lambda g: jnp.concatenate([g, jnp.zeros_like(g)], axis=0)
       (policy_grads,) = policy_vjp(jax.tree_util.tree_map(pad, dist_grads))
       if config.actor_bc_weight > 0:  # The anchor to the cloned data (TD3+BC's term).
-        bc_grads = jax.grad(lambda p: core_networks.tanh_gaussian_nll(
-            networks.policy.apply(p, clone.observation), clone.action, _BC_ACTION_CLIP))(
-                state.policy_params)
+        bc_grads = jax.grad(lambda p: _clone_nll(networks, p, clone))(state.policy_params)
         policy_grads = jax.tree_util.tree_map(
             lambda g, h: g + config.actor_bc_weight * h, policy_grads, bc_grads)
       policy_params, policy_opt = learning_utils.apply_gradients(
