@@ -11,10 +11,10 @@ import pytest
 _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def _experiment(tmp_path, data_dir, *args):
+def _experiment(tmp_path, data_dir, *args, domain='cheetah'):
   return subprocess.run(
       [sys.executable, os.path.join(_ROOT, 'launch', 'experiment.py'), '--agents', 'bc_safe',
-       '--domains', 'cheetah', '--seeds', '0,1', '--steps', '40', '--eval_every', '20',
+       '--domains', domain, '--seeds', '0,1', '--steps', '40', '--eval_every', '20',
        '--eval_episodes', '1', '--dataset_config', 'small', '--data_dir', data_dir,
        '--runs', str(tmp_path / 'runs'), '--results', str(tmp_path / 'results'),
        '--table_prefix', str(tmp_path / 'table'), *args],
@@ -50,6 +50,23 @@ def test_a_group_runs_once_and_the_report_reads_the_committed_logs(small_cheetah
       float(table['discounted_cost']) / float(table['cost_threshold']))
   assert '| cheetah | bc_safe | 2 | 40 |' in (tmp_path / 'table.md').read_text()
   for name in ('figure1_cheetah.png', 'figure1_all.png'):
+    assert (tmp_path / 'results' / name).stat().st_size > 10_000
+
+
+@pytest.mark.slow
+def test_a_partial_run_reports_every_domains_groups(small_data_dir, tmp_path):
+  """A call for one domain redraws the table and figures from every committed group."""
+  data_dir = small_data_dir('cheetah')
+  small_data_dir('walker')  # The same directory holds both.
+  for domain in ('cheetah', 'walker'):
+    proc = _experiment(tmp_path, data_dir, '--steps', '20', '--seeds', '0', domain=domain)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+  with open(tmp_path / 'table.csv', newline='') as f:
+    rows = list(csv.DictReader(f))
+  assert sorted(r['domain'] for r in rows) == ['cheetah', 'walker']
+  table = (tmp_path / 'table.md').read_text()
+  assert '| cheetah | bc_safe |' in table and '| walker | bc_safe |' in table
+  for name in ('figure1_cheetah.png', 'figure1_walker.png'):
     assert (tmp_path / 'results' / name).stat().st_size > 10_000
 
 
