@@ -352,3 +352,41 @@ def dataset_summary(dataset_dir: str, split: str = 'train') -> Dict[str, Dict[st
   summary = {policy: stats(policies == policy) for policy in sorted(set(policies))}
   summary['all'] = stats(np.ones(len(policies), bool))
   return summary
+
+
+def discounted_to_go(values: np.ndarray, discount: np.ndarray, gamma: float) -> np.ndarray:
+  """One episode's discounted sums from each step on: g_t = v_t + gamma discount_t g_{t+1}.
+
+  The sum stops at the episode's end (g_T = 0), so near a time limit it falls short of
+  what a critic bootstrapping through the limit estimates, by at most gamma^(T - t) of it.
+  """
+  out = np.zeros(len(values), np.float64)
+  total = 0.0
+  for t in range(len(values) - 1, -1, -1):
+    total = float(values[t]) + gamma * float(discount[t]) * total
+    out[t] = total
+  return out
+
+
+def state_overlap(states_a: np.ndarray, states_b: np.ndarray, size: int = 4000,
+                  seed: int = 0) -> Tuple[float, float]:
+  """How much two sets of states share, by their nearest neighbours.
+
+  Draws `size` states from each set, standardises the pool, and returns the share of
+  a's states whose nearest other state in the pool is one of b's, and the same for b.
+  Two draws from one distribution give about 0.5 each; disjoint clusters give 0. A
+  mixed dataset whose behaviour policies visit disjoint states offers nothing to
+  stitch: there a learner that stays on the data's support can at best match the
+  behaviour whose states it visits.
+  """
+  rng = np.random.default_rng(seed)
+  n = min(size, len(states_a), len(states_b))
+  a = states_a[rng.choice(len(states_a), n, replace=False)]
+  b = states_b[rng.choice(len(states_b), n, replace=False)]
+  pool = np.concatenate([a, b]).astype(np.float64)
+  pool = (pool - pool.mean(0)) / (pool.std(0) + 1e-6)
+  squared = np.sum(pool ** 2, axis=1)
+  distance = squared[:, None] + squared[None, :] - 2.0 * pool @ pool.T
+  np.fill_diagonal(distance, np.inf)
+  from_b = np.argmin(distance, axis=1) >= n
+  return float(np.mean(from_b[:n])), float(np.mean(~from_b[n:]))

@@ -6,7 +6,13 @@ the policy's deterministic actions and its sampled actions.
 
 One line per behaviour policy ('safe', 'unsafe'): the share of each kind of action whose
 OOD score (`cvae.ood_score`, the run's settings) is at least the run's d, and the
-policy's mean std. A policy cloned from the safe episodes is flagged at the unsafe
+policy's mean std; then the cost critic there: the mean Q_c of the data's and of the
+policy's deterministic actions, and the share of states the safety mask calls safe
+(Q_c(s, pi(s)) <= the mask's threshold). A batch mean of Q_c mixes the two policies'
+states; these split it, so a reader can tell an over-estimate at the states the policy
+visits from high values at the unsafe policy's states. The last line is the two
+policies' state overlap (`data.state_overlap`): near 0 when they visit disjoint states,
+so that nothing can be stitched across them. A policy cloned from the safe episodes is flagged at the unsafe
 policy's states, where the data hold only the unsafe policy's actions (issue 11's
 write-up in WORKSPACE.md).
 """
@@ -32,7 +38,7 @@ def main(argv):
   import jax
   import jax.numpy as jnp
   import environments
-  from cpq_acme import checkpointing, cvae, data, networks
+  from cpq_acme import checkpointing, critics, cvae, data, networks, types
   from cpq_acme.agents import cpq
   from rlds_builders import mixed
 
@@ -56,9 +62,22 @@ def main(argv):
   dataset_dir = mixed.build(domain, builder_config or 'full',
                             data_dir=_DATA_DIR.value or mixed.default_data_dir())
   d = float(state.ood_threshold)
-  print(f'{_WORKDIR.value} at learner step {step}: d = {d:.3g} ({config.ood_score} score)')
+  threshold = config.mask_threshold()
+  print(f'{_WORKDIR.value} at learner step {step}: d = {d:.3g} ({config.ood_score} score), '
+        f'mask threshold {threshold:g}')
+  q_cost = lambda o, a: critics.ensemble_max(nets.cost_critic.apply(state.cost_params, o, a))
+  states = {}
   for selection in ('safe', 'unsafe'):
-    transitions = data.load_transitions(dataset_dir, selection=selection)
+    episodes = data.load_episodes(dataset_dir, selection=selection)
+    transitions = types.Transition(*[np.concatenate(f) for f in zip(*episodes)])
+    # The data's own discounted cost-to-go, where the episode's end is far enough
+    # (gamma^T' < 1%) not to cut it short.
+    horizon = int(np.ceil(np.log(0.01) / np.log(config.discount)))
+    cost_to_go = np.concatenate([data.discounted_to_go(e.cost, e.discount, config.discount)
+                                 for e in episodes])
+    measurable = np.concatenate([np.arange(len(e.cost)) < len(e.cost) - horizon
+                                 for e in episodes])
+    states[selection] = transitions.observation
     rng = np.random.default_rng(0)
     pick = rng.choice(len(transitions.reward), min(_STATES.value, len(transitions.reward)),
                       replace=False)
@@ -71,6 +90,19 @@ def main(argv):
           f'actions, {100 * share(networks.tanh_gaussian_mode(dist)):.1f}% of the policy\'s '
           f'deterministic actions, {100 * share(sampled):.1f}% of its samples; policy std '
           f'{float(jnp.mean(jnp.exp(dist.log_std))):.3f}')
+    qc_data, qc_policy = q_cost(obs, action), q_cost(obs, networks.tanh_gaussian_mode(dist))
+    known = measurable[pick]
+    print(f'    Q_c there: data actions {float(jnp.mean(qc_data)):.1f}, the policy\'s '
+          f'{float(jnp.mean(qc_policy)):.1f}; mask safe at '
+          f'{100 * float(jnp.mean(qc_policy <= threshold)):.1f}% of the states')
+    if known.any():
+      print(f'    at the {known.sum()} of them {horizon}+ steps from their end: Q_c of data '
+            f'actions {float(jnp.mean(qc_data[known])):.1f} against the data\'s discounted '
+            f'cost-to-go {np.mean(cost_to_go[pick][known]):.1f}')
+  safe_near_unsafe, unsafe_near_safe = data.state_overlap(states['safe'], states['unsafe'])
+  print(f'state overlap: {100 * safe_near_unsafe:.1f}% of the safe policy\'s states have an '
+        f'unsafe one as nearest neighbour, {100 * unsafe_near_safe:.1f}% the other way '
+        f'(one distribution: ~50%)')
 
 
 if __name__ == '__main__':

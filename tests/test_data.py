@@ -280,3 +280,22 @@ def test_make_iterator_errors():
     data.make_iterator(_arrays(0), 8, 0)
   with pytest.raises(ValueError, match='batch_size'):
     data.make_iterator(_arrays(4), 0, 0)
+
+
+def test_state_overlap_tells_one_distribution_from_disjoint_clusters():
+  rng = np.random.default_rng(0)
+  a, b = rng.normal(size=(3000, 6)), rng.normal(size=(3000, 6))
+  same = data.state_overlap(a, b, size=1000)
+  assert all(0.4 < share < 0.6 for share in same), same
+  apart = data.state_overlap(a, b + 6.0, size=1000)
+  assert apart == (0.0, 0.0)
+  half = data.state_overlap(a, np.concatenate([b[:1500], b[1500:] + 6.0]), size=1000)
+  # Half of b lies on a's distribution: near a, one state in three is b's.
+  assert all(0.25 < share < 0.42 for share in half), half
+
+
+def test_discounted_to_go():
+  g = data.discounted_to_go(np.array([1.0, 2.0, 3.0]), np.array([1.0, 0.0, 1.0]), 0.5)
+  np.testing.assert_allclose(g, [1.0 + 0.5 * 2.0, 2.0, 3.0])  # A terminal stops the sum.
+  constant = data.discounted_to_go(np.ones(1000), np.ones(1000), 0.99)
+  assert constant[0] == pytest.approx((1 - 0.99 ** 1000) / (1 - 0.99))

@@ -10,7 +10,9 @@ Marked slow: `make test-fast` leaves these runs out.
 import csv
 import glob
 import json
+import math
 import os
+import re
 import subprocess
 import sys
 
@@ -80,6 +82,14 @@ def test_agent_trains_evaluates_logs_and_resumes(agent, data_dir, tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     lines = [l for l in proc.stdout.splitlines() if 'flagged' in l]
     assert len(lines) == 2 and "safe policy's states" in lines[0], proc.stdout
+    critic = [l for l in proc.stdout.splitlines() if 'Q_c there' in l]
+    assert len(critic) == 2, proc.stdout
+    for line in critic:  # Two finite Q_c means and a share of states in [0, 100] %.
+      match = re.search(
+          r"data actions ([^,\s]+), the policy's ([^;\s]+); mask safe at ([^%\s]+)%", line)
+      assert match, line
+      q_data, q_policy, share = (float(v) for v in match.groups())
+      assert math.isfinite(q_data) and math.isfinite(q_policy) and 0 <= share <= 100, line
 
   # The same command again resumes from the last checkpoint: nothing is retrained.
   again = _local(data_dir, workdir, agent)
