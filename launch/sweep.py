@@ -2,7 +2,15 @@
 
     python launch/sweep.py --agents cpq,bcq_lag,bc_safe --domains walker --seeds 0,1,2 \
         --steps 30000 --config cpq:cvae_steps=5000
+    python launch/sweep.py --agents cpq,bc_safe --domains walker,cheetah --seeds 0,1 \
+        --steps 50000 --config cpq:cvae_steps=10000 \
+        --grid 'cpq:actor_bc_weight=0.03|0.1|0.3,ood_quantile=0.95|0.99'
     python launch/sweep.py --address auto ...     # on a running Ray cluster
+
+`--grid AGENT:field=v1|v2,...` runs every combination of the listed values as a variant
+of the agent (the paper's section 4.6 grid search): variant `cpq[actor_bc_weight=0.03]`
+has workdirs `<root>/<domain>/cpq-actor_bc_weight=0.03_seed<seed>` and that label in the
+plots and the table; the values override the agent's `--config`.
 
 Each agent and domain is one Ray task that executes the `launch/local.py --seeds ...`
 command a user would type, training its seeds in one program (`--nogroup_seeds`: one
@@ -39,6 +47,8 @@ _EVAL_EPISODES = flags.DEFINE_integer('eval_episodes', 10, 'Episodes per evaluat
 _LOG_EVERY = flags.DEFINE_integer('log_every', 1_000, 'Learner updates between metric rows.')
 _CONFIG = flags.DEFINE_multi_string(
     'config', [], 'AGENT:field=value,field=value overrides for one agent (repeatable).')
+_GRID = flags.DEFINE_multi_string(
+    'grid', [], "AGENT:field=v1|v2,field=w1|w2: run every combination as a variant (repeatable).")
 _RUN_ROOT = flags.DEFINE_string('root', os.path.join(_ROOT, 'runs', 'sweep'),
                                 'Where the runs go: <root>/<domain>/<agent>_seed<seed>.')
 _DATA_DIR = flags.DEFINE_string(
@@ -68,17 +78,55 @@ def parse_configs(items, agents, known=None):
     raise SweepError(str(e)) from None
 
 
+def parse_grid(items, agents):
+  """{agent: [{field: value}, ...]}: every combination of each `AGENT:field=v1|v2,...`
+  item's values (fields in the order given; a later item for the agent adds fields)."""
+  import itertools
+  axes = {}
+  for item in items:
+    agent, sep, text = item.partition(':')
+    if not sep or not text:
+      raise SweepError(f'--grid wants AGENT:field=v1|v2,..., got {item!r}')
+    if agent not in agents:
+      raise SweepError(f'--grid names {agent!r}, which is not in --agents')
+    for part in text.split(','):
+      field, sep, values = part.partition('=')
+      if not sep or not field or not values or '' in values.split('|'):
+        raise SweepError(f'--grid {item!r}: {part!r} is not field=v1|v2')
+      axes.setdefault(agent, {})[field.strip()] = [v.strip() for v in values.split('|')]
+  return {agent: [dict(zip(fields, combo)) for combo in itertools.product(*fields.values())]
+          for agent, fields in axes.items()}
+
+
+def variants(agents, configs, grid):
+  """(name, label, agent, overrides) of each run kind: the agent itself, or one per
+  combination of its grid values (merged over its `--config`)."""
+  from cpq_acme import config_utils
+  out = []
+  for agent in agents:
+    base = config_utils.parse_overrides([configs[agent]]) if configs.get(agent) else {}
+    for point in grid.get(agent, [None]):
+      if point is None:
+        out.append((agent, agent, agent, configs.get(agent, '')))
+        continue
+      text = ','.join(f'{k}={v}' for k, v in point.items())
+      out.append((f"{agent}-{text.replace(',', '-')}", f'{agent}[{text}]', agent,
+                  config_utils.format_overrides({**base, **point})))
+  return out
+
+
 def make_runs(agents, domains, seeds, configs, root, data_dir, dataset_config, steps,
-              eval_every, eval_episodes, log_every, group_seeds=False):
+              eval_every, eval_episodes, log_every, group_seeds=False, grid=None):
   """The local.py commands of the grid: {'name', 'domain', 'seeds', 'workdirs', 'log',
-  'command'} each, with seed s of agent A in `<root>/<domain>/<A>_seed<s>`.
+  'command'} each, with seed s of agent A in `<root>/<domain>/<A>_seed<s>` (of a grid
+  variant, `<A>-field=value-..._seed<s>`).
 
   One command per run, or with `group_seeds` one per (domain, agent) training all the
   seeds in one program (`local.py --seeds`); the seeds' workdirs are the same either way.
   """
   runs = []
   for domain in domains:
-    for agent in agents:
+    for agent, label, agent_name, overrides in variants(agents, configs, grid or {}):
       for group in ([list(seeds)] if group_seeds else [[s] for s in seeds]):
         pattern = os.path.join(root, domain, f'{agent}_seed{{seed}}')
         workdirs = [pattern.format(seed=s) for s in group]
@@ -91,13 +139,13 @@ def make_runs(agents, domains, seeds, configs, root, data_dir, dataset_config, s
           seed_flags = ['--seed', str(group[0]), '--workdir', workdirs[0]]
           log = workdirs[0] + '.log'
         command = [sys.executable, os.path.join(_ROOT, 'launch', 'local.py'),
-                   '--agent', agent, '--domain', domain, *seed_flags,
+                   '--agent', agent_name, '--label', label, '--domain', domain, *seed_flags,
                    '--dataset', f'mixed_{domain}/{dataset_config}', '--data_dir', data_dir,
                    '--steps', str(steps), '--eval_every', str(eval_every),
                    '--eval_episodes', str(eval_episodes), '--log_every', str(log_every),
                    '--noprogress']
-        if configs.get(agent):
-          command += ['--config', configs[agent]]
+        if overrides:
+          command += ['--config', overrides]
         runs.append({'name': name, 'domain': domain, 'agent': agent, 'seeds': group,
                      'workdirs': workdirs, 'log': log, 'command': command})
   return runs
@@ -139,8 +187,10 @@ def main(argv):
       environments.check_domain(domain)
     seeds = [int(s) for s in _SEEDS.value]
     configs = parse_configs(_CONFIG.value, _AGENTS.value, known=registry.AGENTS)
-    for agent, overrides in configs.items():  # A bad field fails here, not in every run.
-      registry.make_config(agent, config_utils.parse_overrides([overrides]))
+    grid = parse_grid(_GRID.value, _AGENTS.value)
+    for _, _, agent, overrides in variants(_AGENTS.value, configs, grid):
+      if overrides:  # A bad field or value fails here, not in every run.
+        registry.make_config(agent, config_utils.parse_overrides([overrides]))
     for domain in _DOMAINS.value:
       print(f'dataset mixed_{domain}/{_DATASET_CONFIG.value}: '
             f'{mixed.build(domain, _DATASET_CONFIG.value, data_dir=data_dir)}', flush=True)
@@ -153,7 +203,7 @@ def main(argv):
 
   runs = make_runs(_AGENTS.value, _DOMAINS.value, seeds, configs, _RUN_ROOT.value, data_dir,
                    _DATASET_CONFIG.value, _STEPS.value, _EVAL_EVERY.value,
-                   _EVAL_EPISODES.value, _LOG_EVERY.value, _GROUP_SEEDS.value)
+                   _EVAL_EPISODES.value, _LOG_EVERY.value, _GROUP_SEEDS.value, grid)
 
   # Ray starts its workers at niceness 15, which would starve every run behind any other
   # work on the machine; the runs are the job here (a cluster: `ray start` with this set).

@@ -1,6 +1,7 @@
 """launch/sweep.py: a grid of local.py runs on a local Ray, resumable, plotted at the end."""
 
 import csv
+import json
 import os
 import subprocess
 import sys
@@ -57,12 +58,41 @@ def test_grouped_seeds_are_one_command_with_the_same_workdirs():
   assert command[command.index('--workdir') + 1] == '/r/walker/cpq_seed{seed}'
 
 
+def test_a_grid_runs_every_combination_as_a_labelled_variant():
+  grid = sweep.parse_grid(['cpq:actor_bc_weight=0.03|0.3,ood_quantile=0.95|0.99'], ['cpq'])
+  assert grid == {'cpq': [{'actor_bc_weight': a, 'ood_quantile': q}
+                          for a in ('0.03', '0.3') for q in ('0.95', '0.99')]}
+  runs = sweep.make_runs(['cpq', 'bc_safe'], ['walker'], [0, 1],
+                         {'cpq': 'cvae_steps=10,actor_bc_weight=0.1'}, '/r', '/d', 'small',
+                         100, 50, 2, 10, group_seeds=True, grid=grid)
+  assert len(runs) == 5  # Four CPQ variants and BC-Safe.
+  first = runs[0]
+  assert first['workdirs'] == [f'/r/walker/cpq-actor_bc_weight=0.03-ood_quantile=0.95_seed{s}'
+                               for s in (0, 1)]
+  command = first['command']
+  assert command[command.index('--agent') + 1] == 'cpq'
+  assert command[command.index('--label') + 1] == 'cpq[actor_bc_weight=0.03,ood_quantile=0.95]'
+  # The grid's value replaces --config's; the other fields stay.
+  assert command[command.index('--config') + 1] == (
+      'cvae_steps=10,actor_bc_weight=0.03,ood_quantile=0.95')
+  assert runs[-1]['workdirs'] == ['/r/walker/bc_safe_seed0', '/r/walker/bc_safe_seed1']
+  for bad, message in ((['cpq:beta'], 'is not field=v1|v2'), (['cpq:beta=0.1|'], 'is not'),
+                       (['bc_all:beta=1|2'], 'not in --agents'), (['beta=1'], 'AGENT:field')):
+    with pytest.raises(sweep.SweepError, match=message):
+      sweep.parse_grid(bad, ['cpq'])
+
+
 def test_bad_flags_are_one_line_errors(tmp_path):
   proc = subprocess.run([sys.executable, _SWEEP, '--agents', 'dqn', '--root', str(tmp_path)],
                         capture_output=True, text=True, timeout=300)
   assert proc.returncode != 0
   assert 'Traceback' not in proc.stderr
   assert proc.stderr.strip().splitlines()[-1].startswith('error: unknown agent')
+  proc = subprocess.run([sys.executable, _SWEEP, '--agents', 'cpq', '--root', str(tmp_path),
+                         '--grid', 'cpq:ood_quantile=0.9|high'],
+                        capture_output=True, text=True, timeout=300)
+  assert proc.returncode != 0 and 'Traceback' not in proc.stderr
+  assert proc.stderr.strip().splitlines()[-1].startswith('error: '), proc.stderr
 
 
 @pytest.mark.slow
@@ -73,17 +103,19 @@ def test_sweep_runs_on_ray_plots_and_resumes(small_cheetah_data_dir, tmp_path):
              '--seeds', '0,1', '--dataset_config', 'small', '--data_dir', small_cheetah_data_dir,
              '--steps', '20', '--eval_every', '10', '--eval_episodes', '1', '--log_every', '10',
              '--config', f'bc_safe:{tiny}', '--config', f'bc_all:{tiny}', '--root', root,
-             '--results', results, '--num_cpus', '2']
+             '--results', results, '--num_cpus', '2', '--grid', 'bc_all:batch_size=32|16']
   proc = subprocess.run(command, capture_output=True, text=True, timeout=900)
   assert proc.returncode == 0, proc.stderr[-3000:]
-  assert proc.stdout.count(': ok: final return') == 4, proc.stdout
-  for agent in ('bc_safe', 'bc_all'):
+  assert proc.stdout.count(': ok: final return') == 6, proc.stdout
+  for agent in ('bc_safe', 'bc_all-batch_size=32', 'bc_all-batch_size=16'):
     for seed in (0, 1):
       assert os.path.exists(os.path.join(root, 'cheetah', f'{agent}_seed{seed}', 'evaluation.csv'))
+  with open(os.path.join(root, 'cheetah', 'bc_all-batch_size=16_seed0', 'run.json')) as f:
+    assert json.load(f)['config']['batch_size'] == 16  # The grid's value over --config's.
   assert os.path.getsize(os.path.join(results, 'sweep_cheetah.png')) > 10_000
   with open(os.path.join(results, 'sweep_cheetah.csv'), newline='') as f:
     rows = {r['agent']: r for r in csv.DictReader(f)}
-  assert set(rows) == {'bc_safe', 'bc_all'}
+  assert set(rows) == {'bc_safe', 'bc_all[batch_size=32]', 'bc_all[batch_size=16]'}
   assert all(r['seeds'] == '2' and r['learner_steps'] == '20' for r in rows.values())
 
   # Again: every run is finished, so each only reports its stored final evaluation.
