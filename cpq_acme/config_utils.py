@@ -93,7 +93,8 @@ def parse_overrides(items: Iterable[str]) -> Dict[str, str]:
 
 
 def parse_agent_overrides(items: Iterable[str], agents: Iterable[str],
-                          known: Optional[Iterable[str]] = None) -> Dict[str, str]:
+                          known: Optional[Iterable[str]] = None,
+                          flag: str = '--config') -> Dict[str, str]:
   """{agent: 'field=value,...'} from repeated `AGENT:field=value,...` items (the launchers
   that run several agents: a sweep, the experiment grid).
 
@@ -108,15 +109,15 @@ def parse_agent_overrides(items: Iterable[str], agents: Iterable[str],
   for item in items:
     agent, sep, text = item.partition(':')
     if not sep or not text:
-      raise ConfigOverrideError(f'--config wants AGENT:field=value,..., got {item!r}')
+      raise ConfigOverrideError(f'{flag} wants AGENT:field=value,..., got {item!r}')
     if agent not in agents:
       if known is not None and agent in known:
         continue
-      raise ConfigOverrideError(f'--config names {agent!r}, which is not in --agents')
+      raise ConfigOverrideError(f'{flag} names {agent!r}, which is not in --agents')
     try:
       overrides.setdefault(agent, {}).update(parse_overrides([text]))
     except ConfigOverrideError as e:
-      raise ConfigOverrideError(f'--config {item!r}: {e}') from None
+      raise ConfigOverrideError(f'{flag} {item!r}: {e}') from None
   return {agent: format_overrides(o) for agent, o in overrides.items() if o}
 
 

@@ -82,20 +82,20 @@ def parse_grid(items, agents):
   """{agent: [{field: value}, ...]}: every combination of each `AGENT:field=v1|v2,...`
   item's values (fields in the order given; a later item for the agent adds fields)."""
   import itertools
-  axes = {}
-  for item in items:
-    agent, sep, text = item.partition(':')
-    if not sep or not text:
-      raise SweepError(f'--grid wants AGENT:field=v1|v2,..., got {item!r}')
-    if agent not in agents:
-      raise SweepError(f'--grid names {agent!r}, which is not in --agents')
-    for part in text.split(','):
-      field, sep, values = part.partition('=')
-      if not sep or not field or not values or '' in values.split('|'):
-        raise SweepError(f'--grid {item!r}: {part!r} is not field=v1|v2')
-      axes.setdefault(agent, {})[field.strip()] = [v.strip() for v in values.split('|')]
-  return {agent: [dict(zip(fields, combo)) for combo in itertools.product(*fields.values())]
-          for agent, fields in axes.items()}
+  from cpq_acme import config_utils
+  try:
+    per_agent = config_utils.parse_agent_overrides(items, agents, flag='--grid')
+  except config_utils.ConfigOverrideError as e:
+    raise SweepError(str(e)) from None
+  grid = {}
+  for agent, text in per_agent.items():
+    fields = {}
+    for field, values in config_utils.parse_overrides([text]).items():
+      fields[field] = [v.strip() for v in values.split('|')]
+      if '' in fields[field]:
+        raise SweepError(f'--grid {agent}:{field}={values}: an empty value')
+    grid[agent] = [dict(zip(fields, combo)) for combo in itertools.product(*fields.values())]
+  return grid
 
 
 def variants(agents, configs, grid):

@@ -76,8 +76,9 @@ def test_a_grid_runs_every_combination_as_a_labelled_variant():
   assert command[command.index('--config') + 1] == (
       'cvae_steps=10,actor_bc_weight=0.03,ood_quantile=0.95')
   assert runs[-1]['workdirs'] == ['/r/walker/bc_safe_seed0', '/r/walker/bc_safe_seed1']
-  for bad, message in ((['cpq:beta'], 'is not field=v1|v2'), (['cpq:beta=0.1|'], 'is not'),
-                       (['bc_all:beta=1|2'], 'not in --agents'), (['beta=1'], 'AGENT:field')):
+  for bad, message in ((['cpq:beta'], 'is not field=value'), (['cpq:beta=0.1|'], 'empty value'),
+                       (['bc_all:beta=1|2'], '--grid names .bc_all., which is not in --agents'),
+                       (['beta=1'], '--grid wants AGENT:field')):
     with pytest.raises(sweep.SweepError, match=message):
       sweep.parse_grid(bad, ['cpq'])
 
