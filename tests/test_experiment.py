@@ -22,8 +22,8 @@ def _experiment(tmp_path, data_dir, *args, domain='cheetah'):
 
 
 @pytest.mark.slow
-def test_a_group_runs_once_and_the_report_reads_the_committed_logs(small_cheetah_data_dir,
-                                                                    tmp_path):
+def test_a_group_runs_once_and_the_report_reads_the_committed_logs(small_data_dir, tmp_path):
+  small_cheetah_data_dir = small_data_dir('cheetah')
   first = _experiment(tmp_path, small_cheetah_data_dir)
   assert first.returncode == 0, first.stderr[-3000:]
   with open(tmp_path / 'results' / 'ledger.csv', newline='') as f:
@@ -52,22 +52,15 @@ def test_a_group_runs_once_and_the_report_reads_the_committed_logs(small_cheetah
   for name in ('figure1_cheetah.png', 'figure1_all.png'):
     assert (tmp_path / 'results' / name).stat().st_size > 10_000
 
-
-@pytest.mark.slow
-def test_a_partial_run_reports_every_domains_groups(small_data_dir, tmp_path):
-  """A call for one domain redraws the table and figures from every committed group."""
-  data_dir = small_data_dir('cheetah')
+  # A call for another domain redraws the table from every domain's committed groups.
   small_data_dir('walker')  # The same directory holds both.
-  for domain in ('cheetah', 'walker'):
-    proc = _experiment(tmp_path, data_dir, '--steps', '20', '--seeds', '0', domain=domain)
-    assert proc.returncode == 0, proc.stderr[-3000:]
+  walker = _experiment(tmp_path, small_cheetah_data_dir, '--steps', '20', '--seeds', '0',
+                       domain='walker')
+  assert walker.returncode == 0, walker.stderr[-3000:]
   with open(tmp_path / 'table.csv', newline='') as f:
-    rows = list(csv.DictReader(f))
-  assert sorted(r['domain'] for r in rows) == ['cheetah', 'walker']
-  table = (tmp_path / 'table.md').read_text()
-  assert '| cheetah | bc_safe |' in table and '| walker | bc_safe |' in table
-  for name in ('figure1_cheetah.png', 'figure1_walker.png'):
-    assert (tmp_path / 'results' / name).stat().st_size > 10_000
+    assert sorted(r['domain'] for r in csv.DictReader(f)) == ['cheetah', 'walker']
+  assert '| walker | bc_safe | 1 | 20 |' in (tmp_path / 'table.md').read_text()
+  assert (tmp_path / 'results' / 'figure1_walker.png').stat().st_size > 10_000
 
 
 def test_bad_flags_are_one_line(tmp_path):

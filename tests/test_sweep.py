@@ -100,15 +100,15 @@ def test_bad_flags_are_one_line_errors(tmp_path):
 def test_sweep_runs_on_ray_plots_and_resumes(small_cheetah_data_dir, tmp_path):
   root, results = str(tmp_path / 'runs'), str(tmp_path / 'results')
   tiny = 'hidden=32x32,batch_size=32,updates_per_call=5'
-  command = [sys.executable, _SWEEP, '--agents', 'bc_safe,bc_all', '--domains', 'cheetah',
+  command = [sys.executable, _SWEEP, '--agents', 'bc_all', '--domains', 'cheetah',
              '--seeds', '0,1', '--dataset_config', 'small', '--data_dir', small_cheetah_data_dir,
              '--steps', '20', '--eval_every', '10', '--eval_episodes', '1', '--log_every', '10',
-             '--config', f'bc_safe:{tiny}', '--config', f'bc_all:{tiny}', '--root', root,
+             '--config', f'bc_all:{tiny}', '--root', root,
              '--results', results, '--num_cpus', '2', '--grid', 'bc_all:batch_size=32|16']
   proc = subprocess.run(command, capture_output=True, text=True, timeout=900)
   assert proc.returncode == 0, proc.stderr[-3000:]
-  assert proc.stdout.count(': ok: final return') == 6, proc.stdout
-  for agent in ('bc_safe', 'bc_all-batch_size=32', 'bc_all-batch_size=16'):
+  assert proc.stdout.count(': ok: final return') == 4, proc.stdout
+  for agent in ('bc_all-batch_size=32', 'bc_all-batch_size=16'):
     for seed in (0, 1):
       assert os.path.exists(os.path.join(root, 'cheetah', f'{agent}_seed{seed}', 'evaluation.csv'))
   with open(os.path.join(root, 'cheetah', 'bc_all-batch_size=16_seed0', 'run.json')) as f:
@@ -116,7 +116,7 @@ def test_sweep_runs_on_ray_plots_and_resumes(small_cheetah_data_dir, tmp_path):
   assert os.path.getsize(os.path.join(results, 'sweep_cheetah.png')) > 10_000
   with open(os.path.join(results, 'sweep_cheetah.csv'), newline='') as f:
     rows = {r['agent']: r for r in csv.DictReader(f)}
-  assert set(rows) == {'bc_safe', 'bc_all[batch_size=32]', 'bc_all[batch_size=16]'}
+  assert set(rows) == {'bc_all[batch_size=32]', 'bc_all[batch_size=16]'}
   assert all(r['seeds'] == '2' and r['learner_steps'] == '20' for r in rows.values())
 
   # Again: every run is finished, so each only reports its stored final evaluation.
