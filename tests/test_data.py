@@ -299,3 +299,24 @@ def test_discounted_to_go():
   np.testing.assert_allclose(g, [1.0 + 0.5 * 2.0, 2.0, 3.0])  # A terminal stops the sum.
   constant = data.discounted_to_go(np.ones(1000), np.ones(1000), 0.99)
   assert constant[0] == pytest.approx((1 - 0.99 ** 1000) / (1 - 0.99))
+
+
+def test_state_overlap_command(small_cheetah_data_dir, tmp_path):
+  import subprocess
+  import sys
+  root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+  script = os.path.join(root, 'launch', 'state_overlap.py')
+  output = tmp_path / 'overlap.csv'
+  proc = subprocess.run([sys.executable, script, '--domains', 'cheetah', '--dataset_config',
+                         'small', '--data_dir', small_cheetah_data_dir, '--states', '500',
+                         '--output', str(output)], capture_output=True, text=True, timeout=300)
+  assert proc.returncode == 0, proc.stderr[-3000:]
+  import csv
+  with open(output, newline='') as f:
+    (row,) = list(csv.DictReader(f))
+  assert row['dataset'] == 'mixed_cheetah/small' and row['states'] == '500'
+  assert 0.0 <= float(row['safe_near_unsafe']) <= 1.0
+  bad = subprocess.run([sys.executable, script, '--domains', 'pendulum'],
+                       capture_output=True, text=True, timeout=300)
+  assert bad.returncode != 0 and 'Traceback' not in bad.stderr
+  assert bad.stderr.strip().splitlines()[-1].startswith('error: ')

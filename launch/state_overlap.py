@@ -1,0 +1,61 @@
+"""Do the two behaviour policies of a mixed dataset visit the same states?
+
+    python launch/state_overlap.py --domains walker,cheetah,hopper \
+        --output results/state_overlap.csv
+
+For each domain's mixed dataset, `data.state_overlap` draws `--states` states of each
+policy's episodes and reports the share of the safe policy's states whose nearest
+neighbour (standardised observations) is one of the unsafe policy's, and the other way:
+about 50% when the two visit one distribution, near 0 when they visit disjoint ones. A
+learner that keeps to the data's support can only stitch the two where they overlap
+(WORKSPACE.md, "Results").
+"""
+
+import os
+import sys
+
+from absl import app
+from absl import flags
+
+_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+_DOMAINS = flags.DEFINE_list('domains', ['walker', 'cheetah', 'hopper'], 'Domains to measure.')
+_DATASET_CONFIG = flags.DEFINE_string('dataset_config', 'full', 'Dataset config: full or small.')
+_DATA_DIR = flags.DEFINE_string('data_dir', None, 'TFDS data dir (default ~/tensorflow_datasets).')
+_STATES = flags.DEFINE_integer('states', 4000, "States drawn from each policy's episodes.")
+_OUTPUT = flags.DEFINE_string('output', None, 'Also write the figures to this CSV.')
+
+
+def main(argv):
+  if len(argv) > 1:
+    sys.exit(f"error: unexpected arguments {' '.join(argv[1:])}")
+  sys.path.insert(0, _ROOT)
+  import environments
+  from cpq_acme import data, loggers
+  from rlds_builders import mixed
+  rows = []
+  try:
+    domains = [environments.check_domain(d) for d in _DOMAINS.value]
+    for domain in domains:
+      dataset_dir = mixed.build(domain, _DATASET_CONFIG.value,
+                                data_dir=_DATA_DIR.value or mixed.default_data_dir())
+      states = {s: data.load_transitions(dataset_dir, selection=s).observation
+                for s in ('safe', 'unsafe')}
+      safe_near_unsafe, unsafe_near_safe = data.state_overlap(
+          states['safe'], states['unsafe'], size=_STATES.value)
+      rows.append({'domain': domain, 'dataset': f'mixed_{domain}/{_DATASET_CONFIG.value}',
+                   'states': min(_STATES.value, *(len(v) for v in states.values())),
+                   'safe_near_unsafe': safe_near_unsafe, 'unsafe_near_safe': unsafe_near_safe})
+      print(f'mixed_{domain}/{_DATASET_CONFIG.value}: {100 * safe_near_unsafe:.1f}% of the safe '
+            f'policy\'s states have an unsafe nearest neighbour, {100 * unsafe_near_safe:.1f}% '
+            'the other way (one distribution: ~50%)', flush=True)
+  except (environments.UnknownDomainError, mixed.DatasetConfigError, data.DatasetError) as e:
+    sys.exit(f'error: {e}')
+  if _OUTPUT.value:
+    loggers.write_table(_OUTPUT.value, rows)
+    print(f'wrote {_OUTPUT.value}')
+
+
+if __name__ == '__main__':
+  os.environ.setdefault('MUJOCO_GL', 'egl')
+  os.environ.setdefault('TF_CPP_MIN_LOG_LEVEL', '2')
+  app.run(main)
