@@ -316,6 +316,7 @@ def test_state_overlap_command(small_cheetah_data_dir, tmp_path):
     (row,) = list(csv.DictReader(f))
   assert row['dataset'] == 'mixed_cheetah/small' and row['states'] == '500'
   assert 0.0 <= float(row['safe_near_unsafe']) <= 1.0
+  assert 0.3 < float(row['control_safe_halves']) < 0.7  # One policy's episodes: ~0.5.
   bad = subprocess.run([sys.executable, script, '--domains', 'pendulum'],
                        capture_output=True, text=True, timeout=300)
   assert bad.returncode != 0 and 'Traceback' not in bad.stderr
