@@ -66,6 +66,7 @@ def main(argv):
   print(f'{_WORKDIR.value} at learner step {step}: d = {d:.3g} ({config.ood_score} score), '
         f'mask threshold {threshold:g}')
   q_cost = lambda o, a: critics.ensemble_max(nets.cost_critic.apply(state.cost_params, o, a))
+  q_reward = lambda o, a: critics.ensemble_min(nets.reward_critic.apply(state.reward_params, o, a))
   states = {}
   for selection in ('safe', 'unsafe'):
     episodes = data.load_episodes(dataset_dir, selection=selection)
@@ -75,6 +76,8 @@ def main(argv):
     horizon = int(np.ceil(np.log(0.01) / np.log(config.discount)))
     cost_to_go = np.concatenate([data.discounted_to_go(e.cost, e.discount, config.discount)
                                  for e in episodes])
+    reward_to_go = np.concatenate([data.discounted_to_go(e.reward, e.discount, config.discount)
+                                   for e in episodes])
     measurable = np.concatenate([np.arange(len(e.cost)) < len(e.cost) - horizon
                                  for e in episodes])
     states[selection] = transitions.observation
@@ -96,9 +99,12 @@ def main(argv):
           f'{float(jnp.mean(qc_policy)):.1f}; mask safe at '
           f'{100 * float(jnp.mean(qc_policy <= threshold)):.1f}% of the states')
     if known.any():
-      print(f'    at the {known.sum()} of them {horizon}+ steps from their end: Q_c of data '
-            f'actions {float(jnp.mean(qc_data[known])):.1f} against the data\'s discounted '
-            f'cost-to-go {np.mean(cost_to_go[pick][known]):.1f}')
+      qr_data = q_reward(obs[known], action[known])
+      print(f'    at the {known.sum()} of them {horizon}+ steps from their end, the data\'s '
+            f'actions: Q_c {float(jnp.mean(qc_data[known])):.1f} against their discounted '
+            f'cost-to-go {np.mean(cost_to_go[pick][known]):.1f}, Q_r '
+            f'{float(jnp.mean(qr_data)):.1f} against their discounted return-to-go '
+            f'{np.mean(reward_to_go[pick][known]):.1f}')
   safe_near_unsafe, unsafe_near_safe = data.state_overlap(states['safe'], states['unsafe'])
   print(f'state overlap: {100 * safe_near_unsafe:.1f}% of the safe policy\'s states have an '
         f'unsafe one as nearest neighbour, {100 * unsafe_near_safe:.1f}% the other way '
