@@ -23,6 +23,7 @@ import sys
 
 from absl import app
 from absl import flags
+from absl import logging
 import numpy as np
 
 _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -34,6 +35,8 @@ _STATES = flags.DEFINE_integer('states', 20_000, 'States sampled from each polic
 
 def main(argv):
   del argv
+  if not flags.FLAGS['verbosity'].present:  # TFDS's INFO lines only with --verbosity=0.
+    logging.set_verbosity(logging.WARNING)
   sys.path.insert(0, _ROOT)
   import jax
   import jax.numpy as jnp
@@ -112,4 +115,6 @@ def main(argv):
 
 
 if __name__ == '__main__':
+  os.environ.setdefault('MUJOCO_GL', 'egl')
+  os.environ.setdefault('TF_CPP_MIN_LOG_LEVEL', '2')
   app.run(main)
