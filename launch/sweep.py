@@ -10,7 +10,10 @@
 `--grid AGENT:field=v1|v2,...` runs every combination of the listed values as a variant
 of the agent (the paper's section 4.6 grid search): variant `cpq[actor_bc_weight=0.03]`
 has workdirs `<root>/<domain>/cpq-actor_bc_weight=0.03_seed<seed>` and that label in the
-plots and the table; the values override the agent's `--config`.
+plots and the table; the values override the agent's `--config`. `--grid_design axes`
+varies one field at a time instead, around the agent's own run (`--config`), which it
+runs too: for the grid above 1 + 3 + 2 = 6 runs, not 3 x 2 (more fields: the sum grows,
+not the product).
 
 Each agent and domain is one Ray task that executes the `launch/local.py --seeds ...`
 command a user would type, training its seeds in one program (`--nogroup_seeds`: one
@@ -36,6 +39,7 @@ from absl import flags
 from absl import logging
 
 _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+GRID_DESIGNS = ('product', 'axes')
 
 _AGENTS = flags.DEFINE_list('agents', ['cpq', 'bc_safe'], 'Agents to run.')
 _DOMAINS = flags.DEFINE_list('domains', ['walker'], 'Domains to run.')
@@ -49,6 +53,10 @@ _CONFIG = flags.DEFINE_multi_string(
     'config', [], 'AGENT:field=value,field=value overrides for one agent (repeatable).')
 _GRID = flags.DEFINE_multi_string(
     'grid', [], "AGENT:field=v1|v2,field=w1|w2: run every combination as a variant (repeatable).")
+_GRID_DESIGN = flags.DEFINE_enum(
+    'grid_design', 'product', GRID_DESIGNS,
+    "product: every combination of the --grid values; axes: each field's values one at a time "
+    "(the others at the agent's --config), plus the agent's own run as the common base.")
 _RUN_ROOT = flags.DEFINE_string('root', os.path.join(_ROOT, 'runs', 'sweep'),
                                 'Where the runs go: <root>/<domain>/<agent>_seed<seed>.')
 _DATA_DIR = flags.DEFINE_string(
@@ -78,9 +86,14 @@ def parse_configs(items, agents, known=None):
     raise SweepError(str(e)) from None
 
 
-def parse_grid(items, agents):
-  """{agent: [{field: value}, ...]}: every combination of each `AGENT:field=v1|v2,...`
-  item's values (fields in the order given; a later item for the agent adds fields)."""
+def parse_grid(items, agents, design='product'):
+  """{agent: [point, ...]}, a point a {field: value} dict: with `design` 'product' every
+  combination of each `AGENT:field=v1|v2,...` item's values (fields in the order given; a
+  later item for the agent adds fields); with 'axes' each field's values one at a time,
+  led by None, the agent's own run (a one-factor-at-a-time sensitivity study: sum rather
+  than product of the fields' value counts)."""
+  if design not in GRID_DESIGNS:
+    raise SweepError(f'--grid_design {design!r}: choose one of {", ".join(GRID_DESIGNS)}')
   import itertools
   from cpq_acme import config_utils
   try:
@@ -94,7 +107,10 @@ def parse_grid(items, agents):
       fields[field] = [v.strip() for v in values.split('|')]
       if '' in fields[field]:
         raise SweepError(f'--grid {agent}:{field}={values}: an empty value')
-    grid[agent] = [dict(zip(fields, combo)) for combo in itertools.product(*fields.values())]
+    if design == 'axes':
+      grid[agent] = [None] + [{f: v} for f, values in fields.items() for v in values]
+    else:
+      grid[agent] = [dict(zip(fields, combo)) for combo in itertools.product(*fields.values())]
   return grid
 
 
@@ -187,7 +203,7 @@ def main(argv):
       environments.check_domain(domain)
     seeds = [int(s) for s in _SEEDS.value]
     configs = parse_configs(_CONFIG.value, _AGENTS.value, known=registry.AGENTS)
-    grid = parse_grid(_GRID.value, _AGENTS.value)
+    grid = parse_grid(_GRID.value, _AGENTS.value, _GRID_DESIGN.value)
     for _, _, agent, overrides in variants(_AGENTS.value, configs, grid):
       if overrides:  # A bad field or value fails here, not in every run.
         registry.make_config(agent, config_utils.parse_overrides([overrides]))

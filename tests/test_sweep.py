@@ -83,6 +83,23 @@ def test_a_grid_runs_every_combination_as_a_labelled_variant():
       sweep.parse_grid(bad, ['cpq'])
 
 
+def test_an_axes_grid_varies_one_field_at_a_time_around_the_base_run():
+  grid = sweep.parse_grid(['cpq:ood_quantile=0.9|0.99,ood_cost_target=1.5'], ['cpq'],
+                          design='axes')
+  assert grid == {'cpq': [None, {'ood_quantile': '0.9'}, {'ood_quantile': '0.99'},
+                          {'ood_cost_target': '1.5'}]}
+  runs = sweep.make_runs(['cpq'], ['walker'], [0, 1], {'cpq': 'cvae_steps=10'}, '/r', '/d',
+                         'small', 100, 50, 2, 10, group_seeds=True, grid=grid)
+  assert [r['workdirs'][0] for r in runs] == [
+      '/r/walker/cpq_seed0', '/r/walker/cpq-ood_quantile=0.9_seed0',
+      '/r/walker/cpq-ood_quantile=0.99_seed0', '/r/walker/cpq-ood_cost_target=1.5_seed0']
+  configs = [r['command'][r['command'].index('--config') + 1] for r in runs]
+  assert configs == ['cvae_steps=10', 'cvae_steps=10,ood_quantile=0.9',
+                     'cvae_steps=10,ood_quantile=0.99', 'cvae_steps=10,ood_cost_target=1.5']
+  with pytest.raises(sweep.SweepError, match='--grid_design .latin.'):
+    sweep.parse_grid(['cpq:beta=1'], ['cpq'], design='latin')
+
+
 def test_bad_flags_are_one_line_errors(tmp_path):
   proc = subprocess.run([sys.executable, _SWEEP, '--agents', 'dqn', '--root', str(tmp_path)],
                         capture_output=True, text=True, timeout=300)
