@@ -157,6 +157,41 @@ def test_the_warm_start_clones_the_clone_half_and_the_critics_warm_up_before_the
   assert not chex_equal(learner.get_variables(['policy'])[0], cloned)
 
 
+@pytest.mark.parametrize('pretrain', [False, True])
+def test_pretrain_critics_fits_both_critics_to_the_data_in_the_cvae_phase(pretrain):
+  """With `pretrain_critics` the CVAE phase also runs plain TD: on the tiny CMDP (discount
+  0) Q_c and Q_r of the data's actions then read their cost and reward; without it the
+  critics stay at their initial weights until the policy phase."""
+  builder = _builder(cvae_steps=1000, pretrain_critics=pretrain)
+  dataset = tiny_cmdp.make_dataset(20_000, seed=0)
+  iterator = tiny_cmdp.make_iterator(dataset, builder.iterator_batch_size, seed=0)
+  if builder.clone_selection:
+    iterator = data.zip_iterators(iterator, tiny_cmdp.make_iterator(
+        tiny_cmdp.make_dataset(20_000, seed=0, selection=builder.clone_selection),
+        builder.iterator_batch_size, seed=1))
+  learner = builder.make_learner(iterator, jax.random.PRNGKey(0))
+  critics_at_start = learner.get_variables(['reward_critic', 'cost_critic'])
+  for _ in range(1000 // builder.config.updates_per_call):
+    metrics = learner.step()
+  assert float(metrics['phase']) == 0.0  # Still the CVAE phase.
+  reward_params, cost_params = learner.get_variables(['reward_critic', 'cost_critic'])
+  networks = builder.networks
+  obs, action = jnp.asarray(dataset.observation[:2000]), jnp.asarray(dataset.action[:2000])
+  q_c = np.asarray(networks.cost_critic.apply(cost_params, obs, action)).max(axis=0)
+  q_r = np.asarray(networks.reward_critic.apply(reward_params, obs, action)).min(axis=0)
+  cost_error = np.mean(np.abs(q_c - dataset.cost[:2000]))
+  usual = np.asarray(dataset.reward[:2000]) == tiny_cmdp.true_reward(dataset.action[:2000])
+  reward_error = np.mean(np.abs(q_r - dataset.reward[:2000])[usual])
+  if pretrain:
+    assert cost_error < 0.03 and reward_error < 0.06, (cost_error, reward_error)
+    assert float(metrics['cost_critic_loss']) > 0.0
+  else:
+    assert cost_error > 0.2 and float(metrics['cost_critic_loss']) == 0.0
+    same = jax.tree_util.tree_map(lambda a, b: bool(np.array_equal(a, b)), critics_at_start,
+                                  [reward_params, cost_params])
+    assert jax.tree_util.tree_all(same)
+
+
 def test_the_anchor_holds_the_actor_on_the_cloned_actions_in_the_policy_phase():
   """`actor_bc_weight` adds the cloned data's log-likelihood to the actor's loss: a strong
   anchor keeps the policy on the clone half's actions, none lets the critics move it."""

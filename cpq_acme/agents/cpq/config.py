@@ -149,6 +149,13 @@ class CPQConfig:
       from random weights when the policy phase begins; an actor following them at once
       walks off the warm start's support before Q_c has any meaning. (On walker, 5000 did
       not suffice alone: Q_r(s, pi(s)) was 9 of a true ~20 when the actor started.)
+    pretrain_critics: train the reward and cost critics in the CVAE phase too, by plain TD
+      on the data's actions with a' from the actor being cloned (no OOD term: d is still
+      being measured), so that the policy phase starts on critics of cvae_steps +
+      critic_warmup_steps updates, not critic_warmup_steps (False: Algorithm 1 trains them
+      in the policy phase only). At 100k updates the default's Q_r of the data's actions
+      read 18.8 against their discounted return-to-go 22.9 at walker's safe states (WORKSPACE
+      "Results"): the critics had had 50k of the 100k updates.
     mask_reward_target: Eq. 5's mask on the reward target, y_r = r + gamma 1[Q_c'(s', a')
       <= q] Q_r'(s', a') (True: the paper). A constrained optimum sits on the boundary
       Q_c = q, where the mask flips with the critic's noise: on tests/chain_cmdp.py the
@@ -209,6 +216,7 @@ class CPQConfig:
   warm_start_learning_rate: float = 1e-3
   actor_bc_weight: float = 0.1
   critic_warmup_steps: int = 5_000
+  pretrain_critics: bool = False
   mask_reward_target: bool = False
   plain_cost_targets: bool = False
   actor_cost_weight: float = 0.0

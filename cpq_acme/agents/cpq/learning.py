@@ -99,10 +99,42 @@ def _clone_nll(networks: cpq_networks.CPQNetworks, policy_params, clone: types.T
       networks.policy.apply(policy_params, clone.observation), clone.action, _BC_ACTION_CLIP)
 
 
+def _td_targets(networks: cpq_networks.CPQNetworks, config: cpq_config.CPQConfig,
+                opts: _Optimizers, state: TrainingState, batch: types.Transition, next_action):
+  """(y_c, y_r, state): the TD targets of Eqs. 4 and 5 at a' = `next_action`, the cost's
+  clipped to its value range with `clip_cost_target`; with `plain_cost_targets` y_c comes
+  from the plain critic, which takes its own TD step here (the returned state holds it)."""
+  gamma = config.discount
+  next_obs = batch.next_observation
+  next_qc = critics.ensemble_max(
+      networks.cost_critic.apply(state.cost_target, next_obs, next_action))
+  next_qr = networks.reward_critic.apply(state.reward_target, next_obs, next_action)
+  if config.plain_cost_targets:  # The push cannot leak through the targets.
+    next_qc_plain = critics.ensemble_max(
+        networks.cost_critic.apply(state.plain_cost_target, next_obs, next_action))
+    y_c = losses.cost_target(batch.cost, batch.discount, gamma, next_qc_plain)
+  else:
+    y_c = losses.cost_target(batch.cost, batch.discount, gamma, next_qc)
+  if config.clip_cost_target:  # The cost of a step is in [0, 1] (environments/).
+    y_c = critics.clip_to_value_range(y_c, gamma)
+  if config.plain_cost_targets:
+    plain_params, plain_opt, _ = critics.regression_step(
+        networks.cost_critic, state.plain_cost_params, state.plain_cost_opt, opts.critic,
+        batch.observation, batch.action, y_c)
+    state = state._replace(
+        plain_cost_params=plain_params, plain_cost_opt=plain_opt,
+        plain_cost_target=core_networks.soft_update(state.plain_cost_target, plain_params,
+                                                    config.tau))
+  y_r = losses.reward_target(batch.reward, batch.discount, gamma, next_qr, next_qc,
+                             config.mask_threshold() if config.mask_reward_target else jnp.inf)
+  return y_c, y_r, state
+
+
 def make_cvae_step(networks: cpq_networks.CPQNetworks, config: cpq_config.CPQConfig):
   """The pure CVAE pre-training update (Eq. 6); it also tracks d in 'dataset_quantile' mode
   and, with `actor_warm_start`, behaviour-clones the actor on the batch's clone half."""
-  opt = _optimizers(config).cvae
+  critic_opts = _optimizers(config)
+  opt = critic_opts.cvae
   # The cloning's own step size; Adam's moments carry over to the policy phase's.
   policy_opt_fn = optax.adam(config.warm_start_learning_rate)
   cvae = networks.cvae
@@ -130,6 +162,24 @@ def make_cvae_step(networks: cpq_networks.CPQNetworks, config: cpq_config.CPQCon
     metrics = {**_zero_metrics(), **cvae_metrics, 'ood_kl_threshold': ood_threshold,
                'alpha': lagrange.value(state.alpha, config.alpha),
                'actor_loss': jnp.asarray(actor_loss, jnp.float32)}
+    if config.pretrain_critics:  # Plain TD on the data (no OOD term: d is not yet known).
+      key, k_next = jax.random.split(key)
+      next_action, _ = core_networks.tanh_gaussian_sample(
+          networks.policy.apply(policy_params, batch.next_observation), k_next)
+      y_c, y_r, state = _td_targets(networks, config, critic_opts, state, batch, next_action)
+      cost_params, cost_opt, cost_loss = critics.regression_step(
+          networks.cost_critic, state.cost_params, state.cost_opt, critic_opts.critic,
+          batch.observation, batch.action, y_c)
+      reward_params, reward_opt, reward_loss = critics.regression_step(
+          networks.reward_critic, state.reward_params, state.reward_opt, critic_opts.critic,
+          batch.observation, batch.action, y_r)
+      state = state._replace(
+          cost_params=cost_params, cost_opt=cost_opt, reward_params=reward_params,
+          reward_opt=reward_opt,
+          cost_target=core_networks.soft_update(state.cost_target, cost_params, config.tau),
+          reward_target=core_networks.soft_update(state.reward_target, reward_params,
+                                                  config.tau))
+      metrics.update(cost_critic_loss=cost_loss, reward_critic_loss=reward_loss)
     return state._replace(cvae_params=cvae_params, cvae_opt=cvae_opt,
                           policy_params=policy_params, policy_opt=policy_opt,
                           ood_threshold=ood_threshold, cvae_metrics=cvae_metrics, key=key,
@@ -147,7 +197,6 @@ def make_policy_step(networks: cpq_networks.CPQNetworks, config: cpq_config.CPQC
   ood_target = config.ood_cost_target * threshold
   if config.clip_cost_target:  # Reachable: below the range the TD targets are clipped to.
     ood_target = min(ood_target, 0.5 * (threshold + 1.0 / (1.0 - config.discount)))
-  gamma = config.discount
   n = config.num_sampled_actions
 
   def update_step(state: TrainingState, batch):
@@ -169,27 +218,7 @@ def make_policy_step(networks: cpq_networks.CPQNetworks, config: cpq_config.CPQC
     ood_actions, _ = core_networks.tanh_gaussian_sample(dist_n, k_ood)        # [n, B, A]
 
     # Targets (Eqs. 4 and 5).
-    next_qc = critics.ensemble_max(
-        networks.cost_critic.apply(state.cost_target, next_obs, next_action))
-    next_qr = networks.reward_critic.apply(state.reward_target, next_obs, next_action)
-    if config.plain_cost_targets:  # The push cannot leak through the targets.
-      next_qc_plain = critics.ensemble_max(
-          networks.cost_critic.apply(state.plain_cost_target, next_obs, next_action))
-      y_c = losses.cost_target(batch.cost, batch.discount, gamma, next_qc_plain)
-    else:
-      y_c = losses.cost_target(batch.cost, batch.discount, gamma, next_qc)
-    if config.clip_cost_target:  # The cost of a step is in [0, 1] (environments/).
-      y_c = critics.clip_to_value_range(y_c, gamma)
-    if config.plain_cost_targets:
-      plain_params, plain_opt, _ = critics.regression_step(
-          networks.cost_critic, state.plain_cost_params, state.plain_cost_opt, opts.critic,
-          obs, batch.action, y_c)
-      plain_target = core_networks.soft_update(state.plain_cost_target, plain_params, config.tau)
-    else:
-      plain_params, plain_opt = state.plain_cost_params, state.plain_cost_opt
-      plain_target = state.plain_cost_target
-    y_r = losses.reward_target(batch.reward, batch.discount, gamma, next_qr, next_qc,
-                               threshold if config.mask_reward_target else jnp.inf)
+    y_c, y_r, state = _td_targets(networks, config, opts, state, batch, next_action)
 
     # 2. OOD flags from the encoder's latent KL.
     kl = cvae_lib.ood_score(networks.cvae, state.cvae_params, obs, ood_actions,
@@ -252,8 +281,6 @@ def make_policy_step(networks: cpq_networks.CPQNetworks, config: cpq_config.CPQC
         reward_target=core_networks.soft_update(state.reward_target, reward_params, config.tau),
         cost_params=cost_params,
         cost_target=core_networks.soft_update(state.cost_target, cost_params, config.tau),
-        plain_cost_params=plain_params, plain_cost_target=plain_target,
-        plain_cost_opt=plain_opt,
         policy_opt=policy_opt, reward_opt=reward_opt, cost_opt=cost_opt, alpha=alpha_state,
         ood_threshold=jnp.asarray(ood_threshold, jnp.float32), key=key,
         steps=state.steps + 1)
