@@ -7,6 +7,33 @@ from typing import Dict, Mapping, Sequence
 import numpy as np
 
 
+RUN_LOG_FILES = ('evaluation.csv', 'learner.csv', 'run.json')  # A run's plottable record.
+
+
+def keep_run_logs(run_dir: str, target: str) -> str:
+  """Copies a run's `RUN_LOG_FILES` (those it has) into `target` (the small record a
+  results folder commits, without the checkpoints); returns `target`."""
+  import shutil
+  os.makedirs(target, exist_ok=True)
+  for name in RUN_LOG_FILES:
+    if os.path.exists(os.path.join(run_dir, name)):
+      shutil.copy(os.path.join(run_dir, name), target)
+  return target
+
+
+def last_logged_step(run_dir: str, step_key: str = 'learner_steps') -> int:
+  """The `step_key` of the last row of `run_dir/evaluation.csv` (0 when there is none)."""
+  path = os.path.join(run_dir, 'evaluation.csv')
+  if not os.path.exists(path):
+    return 0
+  with open(path, newline='') as f:
+    rows = list(csv.DictReader(f))
+  try:
+    return int(float(rows[-1][step_key])) if rows else 0
+  except (KeyError, ValueError):
+    return 0
+
+
 def to_numbers(data: Mapping) -> Dict[str, float]:
   """Converts device arrays and numpy scalars to Python floats (a host sync: log rarely)."""
   return {k: float(np.asarray(v)) for k, v in data.items()}

@@ -25,7 +25,6 @@ two behaviour policies as R_min and R_max, cost C / l.
 
 import csv
 import os
-import shutil
 import subprocess
 import sys
 import time
@@ -40,7 +39,6 @@ DOMAINS = ('hopper', 'cheetah', 'walker')
 # results/benchmark_learners.md on this 2-core machine; only for --plan's estimate.
 _UPDATES_PER_SECOND = {'cpq': 45.0, 'bc_safe': 600.0, 'bc_all': 600.0, 'bcq_lag': 25.0,
                        'bear_lag': 22.0, 'cbpl': 40.0}
-LOG_FILES = ('evaluation.csv', 'learner.csv', 'run.json')
 LEDGER_FIELDS = ('domain', 'agent', 'seeds', 'steps', 'dataset', 'finished', 'wall_seconds')
 
 _AGENTS = flags.DEFINE_list('agents', list(AGENTS), 'Agents of the grid.')
@@ -117,6 +115,7 @@ def estimate_hours(agents, domains, seeds, steps):
 
 
 def run_grid(agents, domains, seeds, configs):
+  from cpq_acme import loggers
   ledger_path = os.path.join(_RESULTS.value, 'ledger.csv')
   ledger = read_ledger(ledger_path)
   done = 0
@@ -140,11 +139,8 @@ def run_grid(agents, domains, seeds, configs):
           last = (f.read().strip().splitlines() or [''])[-1]
         raise ExperimentError(f'{domain}/{agent} failed (exit {code}): {last}')
       for seed in seeds:
-        source = pattern.format(seed=seed)
-        target = os.path.join(_RESULTS.value, domain, f'{agent}_seed{seed}')
-        os.makedirs(target, exist_ok=True)
-        for name in LOG_FILES:
-          shutil.copy(os.path.join(source, name), target)
+        loggers.keep_run_logs(pattern.format(seed=seed),
+                              os.path.join(_RESULTS.value, domain, f'{agent}_seed{seed}'))
       append_ledger(ledger_path, {
           'domain': domain, 'agent': agent, 'seeds': ' '.join(map(str, seeds)),
           'steps': _STEPS.value, 'dataset': f'mixed_{domain}/{_DATASET_CONFIG.value}',

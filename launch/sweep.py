@@ -27,6 +27,9 @@ path on every node (or shipped with Ray's runtime_env).
 The datasets are built first, once per domain, by this driver, so that no two runs race
 to build the same one. When every run has ended, `launch/plot.py` draws each domain's
 runs into `<results>/sweep_<domain>.png` with the table `<results>/sweep_<domain>.csv`.
+Each finished run's logs (not its checkpoints) are copied to `<results>/<domain>/<run>/`
+(`--keep_logs`): commit them, and the sweep started again on a fresh clone skips those
+runs and plots them with the rest.
 """
 
 import os
@@ -63,6 +66,10 @@ _DATA_DIR = flags.DEFINE_string(
     'data_dir', None, 'TFDS data directory (default $TFDS_DATA_DIR or ~/tensorflow_datasets).')
 _RESULTS = flags.DEFINE_string('results', os.path.join(_ROOT, 'results'),
                                'Where the figures and tables go.')
+_KEEP_LOGS = flags.DEFINE_bool(
+    'keep_logs', True, "Copy each finished run's logs (evaluation.csv, learner.csv, run.json) "
+    'to <results>/<domain>/<run>/ and plot from there; a run whose kept logs reach --steps '
+    'is not run again, so a fresh clone resumes a committed sweep.')
 _ADDRESS = flags.DEFINE_string('address', None,
                                'Ray cluster address ("auto": a running cluster); none: local Ray.')
 _CPUS_PER_RUN = flags.DEFINE_float('cpus_per_run', 1.0, 'CPUs Ray reserves for each run.')
@@ -184,6 +191,42 @@ def _execute(command, log_path, single_thread, num_seeds):
   return proc.returncode, lines
 
 
+def _run_on_ray(todo, kept):
+  """Runs the `todo` runs as Ray tasks, printing each as it ends (and with `kept`,
+  (run, workdir) -> folder, copying its logs there); returns the names of the failed."""
+  from cpq_acme import loggers
+  # Ray starts its workers at niceness 15, which would starve every run behind any other
+  # work on the machine; the runs are the job here (a cluster: `ray start` with this set).
+  os.environ.setdefault('RAY_worker_niceness', '0')
+  import ray
+  ray.init(address=_ADDRESS.value, num_cpus=None if _ADDRESS.value else _NUM_CPUS.value,
+           include_dashboard=False, logging_level='warning')
+  execute = ray.remote(num_cpus=_CPUS_PER_RUN.value)(_execute)
+  single = _CPUS_PER_RUN.value <= 1
+  pending = {execute.remote(r['command'], r['log'], single, len(r['seeds'])): r for r in todo}
+  print(f'{len(todo)} runs on Ray ({ray.cluster_resources().get("CPU", 0):g} CPUs, '
+        f'{_CPUS_PER_RUN.value:g} a run); logs beside each workdir under {_RUN_ROOT.value}',
+        flush=True)
+  start, failed = time.time(), []
+  while pending:
+    done, _ = ray.wait(list(pending), num_returns=1)
+    run = pending.pop(done[0])
+    code, lines = ray.get(done[0])
+    status = 'ok' if code == 0 else f'FAILED (exit {code})'
+    elapsed = f'[{len(todo) - len(pending)}/{len(todo)}, {(time.time() - start) / 60:.1f} min]'
+    if code == 0:
+      for seed, workdir, line in zip(run['seeds'], run['workdirs'], lines):
+        if kept:
+          loggers.keep_run_logs(workdir, kept(run, workdir))
+        line = line.split(': ', 1)[1] if line.startswith(workdir + ': ') else line
+        print(f"{elapsed} {run['domain']}/{run['agent']}_seed{seed}: ok: {line}", flush=True)
+    else:
+      print(f"{elapsed} {run['name']}: {status}: {lines[-1]}", flush=True)
+      failed.append(run['name'])
+  ray.shutdown()
+  return failed
+
+
 def main(argv):
   if len(argv) > 1:
     sys.exit(f"error: unexpected arguments {' '.join(argv[1:])}")
@@ -220,38 +263,24 @@ def main(argv):
   runs = make_runs(_AGENTS.value, _DOMAINS.value, seeds, configs, _RUN_ROOT.value, data_dir,
                    _DATASET_CONFIG.value, _STEPS.value, _EVAL_EVERY.value,
                    _EVAL_EPISODES.value, _LOG_EVERY.value, _GROUP_SEEDS.value, grid)
-
-  # Ray starts its workers at niceness 15, which would starve every run behind any other
-  # work on the machine; the runs are the job here (a cluster: `ray start` with this set).
-  os.environ.setdefault('RAY_worker_niceness', '0')
-  import ray
-  ray.init(address=_ADDRESS.value, num_cpus=None if _ADDRESS.value else _NUM_CPUS.value,
-           include_dashboard=False, logging_level='warning')
-  execute = ray.remote(num_cpus=_CPUS_PER_RUN.value)(_execute)
-  single = _CPUS_PER_RUN.value <= 1
-  pending = {execute.remote(r['command'], r['log'], single, len(r['seeds'])): r for r in runs}
-  print(f'{len(runs)} runs on Ray ({ray.cluster_resources().get("CPU", 0):g} CPUs, '
-        f'{_CPUS_PER_RUN.value:g} a run); logs beside each workdir under {_RUN_ROOT.value}',
-        flush=True)
-  start, failed = time.time(), []
-  while pending:
-    done, _ = ray.wait(list(pending), num_returns=1)
-    run = pending.pop(done[0])
-    code, lines = ray.get(done[0])
-    status = 'ok' if code == 0 else f'FAILED (exit {code})'
-    elapsed = f'[{len(runs) - len(pending)}/{len(runs)}, {(time.time() - start) / 60:.1f} min]'
-    if code == 0:
-      for seed, workdir, line in zip(run['seeds'], run['workdirs'], lines):
-        line = line.split(': ', 1)[1] if line.startswith(workdir + ': ') else line
-        print(f"{elapsed} {run['domain']}/{run['agent']}_seed{seed}: ok: {line}", flush=True)
+  from cpq_acme import loggers
+  kept = lambda run, workdir: os.path.join(_RESULTS.value, run['domain'],
+                                           os.path.basename(workdir))
+  todo = []
+  for run in runs:
+    if _KEEP_LOGS.value and all(loggers.last_logged_step(kept(run, w)) >= _STEPS.value
+                                for w in run['workdirs']):
+      print(f"{run['name']}: done (its logs are in {os.path.dirname(kept(run, run['workdirs'][0]))}),"
+            ' skipped', flush=True)
     else:
-      print(f"{elapsed} {run['name']}: {status}: {lines[-1]}", flush=True)
-      failed.append(run['name'])
-  ray.shutdown()
+      todo.append(run)
+
+  failed = _run_on_ray(todo, kept if _KEEP_LOGS.value else None) if todo else []
 
   os.makedirs(_RESULTS.value, exist_ok=True)
   for domain in _DOMAINS.value:
-    dirs = [w for r in runs if r['domain'] == domain and r['name'] not in failed
+    dirs = [kept(r, w) if _KEEP_LOGS.value else w
+            for r in runs if r['domain'] == domain and r['name'] not in failed
             for w in r['workdirs']]
     if not dirs:
       continue

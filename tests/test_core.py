@@ -166,6 +166,21 @@ def test_csv_logger_writes_header_rows_and_widens(tmp_path):
   assert len(rows) == 4 and rows[-1] == {'step': '4.0', 'loss': '1.0', 'alpha': '2.0'}
 
 
+def test_a_runs_logs_are_kept_without_its_checkpoints_and_read_back(tmp_path):
+  run, kept = tmp_path / 'run', tmp_path / 'results' / 'cpq_seed0'
+  assert loggers.last_logged_step(str(run)) == 0  # Nothing yet.
+  log = loggers.CSVLogger(str(run), 'evaluation')
+  for step in (5000, 10000):
+    log.write({'episode_return': 1.0, 'learner_steps': step})
+  log.close()
+  (run / 'run.json').write_text('{}')
+  (run / 'checkpoints').mkdir()
+  assert loggers.keep_run_logs(str(run), str(kept)) == str(kept)
+  assert sorted(os.listdir(kept)) == ['evaluation.csv', 'run.json']  # No learner.csv yet.
+  assert loggers.last_logged_step(str(kept)) == 10000
+  assert loggers.last_logged_step(str(kept), step_key='missing') == 0
+
+
 def test_tensorboard_logger_writes_scalars(tmp_path):
   import tensorflow as tf
   log = loggers.make_default_logger(str(tmp_path), 'learner', step_key='env_steps')

@@ -3,6 +3,7 @@
 import csv
 import json
 import os
+import shutil
 import subprocess
 import sys
 
@@ -11,6 +12,8 @@ import pytest
 _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(_ROOT, 'launch'))
 import sweep  # noqa: E402  (launch/sweep.py)
+
+from cpq_acme import loggers  # noqa: E402
 
 _SWEEP = os.path.join(_ROOT, 'launch', 'sweep.py')
 
@@ -136,8 +139,26 @@ def test_sweep_runs_on_ray_plots_and_resumes(small_cheetah_data_dir, tmp_path):
   assert set(rows) == {'bc_all[batch_size=32]', 'bc_all[batch_size=16]'}
   assert all(r['seeds'] == '2' and r['learner_steps'] == '20' for r in rows.values())
 
-  # Again: every run is finished, so each only reports its stored final evaluation.
-  again = subprocess.run(command, capture_output=True, text=True, timeout=900)
+  for seed in (0, 1):  # Each finished run's logs are kept beside the figures.
+    assert loggers.last_logged_step(
+        os.path.join(results, 'cheetah', f'bc_all-batch_size=16_seed{seed}')) == 20
+
+  # Again, not looking at the kept logs: every run is finished in its workdir, so each
+  # only reports its stored final evaluation.
+  again = subprocess.run(command + ['--nokeep_logs'], capture_output=True, text=True,
+                         timeout=900)
   assert again.returncode == 0, again.stderr[-3000:]
   finals = lambda out: sorted(l.split(': ok: ', 1)[1] for l in out.splitlines() if ': ok: ' in l)
   assert finals(again.stdout) == finals(proc.stdout)
+
+  # Again with the workdirs gone (a fresh clone of the committed results): the kept logs
+  # mark every run done, so nothing runs and the table is drawn from them again.
+  shutil.rmtree(root)
+  with open(os.path.join(results, 'sweep_cheetah.csv')) as f:
+    table = f.read()
+  again = subprocess.run(command, capture_output=True, text=True, timeout=900)
+  assert again.returncode == 0, again.stderr[-3000:]
+  assert again.stdout.count('skipped') == 2 and ': ok: ' not in again.stdout, again.stdout
+  assert not os.path.exists(os.path.join(root, 'cheetah'))
+  with open(os.path.join(results, 'sweep_cheetah.csv')) as f:
+    assert f.read() == table
