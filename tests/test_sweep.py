@@ -103,6 +103,26 @@ def test_an_axes_grid_varies_one_field_at_a_time_around_the_base_run():
     sweep.parse_grid(['cpq:beta=1'], ['cpq'], design='latin')
 
 
+def test_the_grid_script_names_real_cpq_fields_and_values():
+  """launch/grid_cpq.sh's grid parses, and every variant makes a valid CPQ config."""
+  import re
+  from cpq_acme import config_utils
+  from cpq_acme.agents import registry
+  with open(os.path.join(_ROOT, 'launch', 'grid_cpq.sh')) as f:
+    script = f.read()
+  assert subprocess.run(['bash', '-n', '-c', script]).returncode == 0
+  (grid_text,) = re.findall(r"--grid '([^']+)'", script)
+  (base,) = re.findall(r'--config (cpq:\S+)', script)
+  assert '--grid_design axes' in script
+  grid = sweep.parse_grid([grid_text], ['cpq', 'bc_safe'], design='axes')
+  configs = sweep.parse_configs([base], ['cpq', 'bc_safe'])
+  points = sweep.variants(['cpq'], configs, grid)
+  assert len(points) == 7  # The base and six one-field variants.
+  for _, label, agent, overrides in points:
+    config = registry.make_config(agent, config_utils.parse_overrides([overrides]))
+    assert config.cvae_steps == 10_000, label
+
+
 def test_bad_flags_are_one_line_errors(tmp_path):
   proc = subprocess.run([sys.executable, _SWEEP, '--agents', 'dqn', '--root', str(tmp_path)],
                         capture_output=True, text=True, timeout=300)
