@@ -29,7 +29,8 @@ _HELD_OUT = flags.DEFINE_float('held_out', 0.1, 'Share of transitions held out.'
 _SETTINGS = flags.DEFINE_list(
     'settings', ['mse:0.5', 'mse:0.05', 'gaussian:1:0.1', 'gaussian:1:0.2',
                  'gaussian:1:0.1:0.05'],
-    'mse:BETA or gaussian:BETA:DECODER_STD[:FREE_BITS].')
+    'mse:BETA[:FREE_BITS] or gaussian:BETA:DECODER_STD[:FREE_BITS[:LATENT_SIZE]] '
+    '(latent size default 2 x the action size).')
 _OUTPUT = flags.DEFINE_string('output', None, 'CSV of the figures.')
 _SEED = flags.DEFINE_integer('seed', 0, 'Seed.')
 
@@ -38,11 +39,14 @@ def _parse(setting: str):
   parts = setting.split(':')
   if parts[0] == 'mse' and len(parts) in (2, 3):
     return {'likelihood': 'mse', 'beta': float(parts[1]),
-            'free_bits': float(parts[2]) if len(parts) > 2 else 0.0, 'decoder_std': 1.0}
-  if parts[0] == 'gaussian' and len(parts) in (3, 4):
+            'free_bits': float(parts[2]) if len(parts) > 2 else 0.0, 'decoder_std': 1.0,
+            'latent_size': None}
+  if parts[0] == 'gaussian' and len(parts) in (3, 4, 5):
     return {'likelihood': 'gaussian', 'beta': float(parts[1]), 'decoder_std': float(parts[2]),
-            'free_bits': float(parts[3]) if len(parts) > 3 else 0.0}
-  raise ValueError(f'bad setting {setting!r}: mse:BETA or gaussian:BETA:STD[:FREE_BITS]')
+            'free_bits': float(parts[3]) if len(parts) > 3 else 0.0,
+            'latent_size': int(parts[4]) if len(parts) > 4 else None}
+  raise ValueError(f'bad setting {setting!r}: mse:BETA[:FREE_BITS] or '
+                   'gaussian:BETA:STD[:FREE_BITS[:LATENT_SIZE]]')
 
 
 def main(argv):
@@ -88,7 +92,7 @@ def main(argv):
 
   rows = []
   for name, options in settings:
-    cvae = cvae_lib.make_cvae(spec.action_size, (256, 256))
+    cvae = cvae_lib.make_cvae(spec.action_size, (256, 256), options['latent_size'])
     key = jax.random.PRNGKey(_SEED.value)
     key, k_init = jax.random.split(key)
     params = cvae.init(k_init, obs[:1], act[:1])

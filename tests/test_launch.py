@@ -296,5 +296,28 @@ class PolicyFlagsTest(absltest.TestCase):
     self.assertIn('holds no run.json of a CPQ run', proc.stderr.strip().splitlines()[-1])
 
 
+class DetectorStudyTest(absltest.TestCase):
+
+  def test_settings_parse_with_an_optional_latent_size(self):
+    # In a process of its own: its flags would clash with other launch scripts' here.
+    code = ('import json, sys; sys.path.insert(0, "launch"); import detector_study as d; '
+            'print(json.dumps([d._parse(s) for s in ("gaussian:1:0.1", "gaussian:2:0.1:0:4", '
+            '"mse:0.5")]))')
+    proc = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
+                          cwd=_ROOT, timeout=300)
+    self.assertEqual(proc.returncode, 0, proc.stderr)
+    default, small, mse = json.loads(proc.stdout)
+    self.assertEqual(default, {'likelihood': 'gaussian', 'beta': 1.0, 'decoder_std': 0.1,
+                               'free_bits': 0.0, 'latent_size': None})
+    self.assertEqual((small['beta'], small['latent_size']), (2.0, 4))
+    self.assertEqual(mse['decoder_std'], 1.0)
+    proc = subprocess.run(
+        [sys.executable, os.path.join(_ROOT, 'launch', 'detector_study.py'),
+         '--settings', 'gaussian:1:0.1:0:4:9'], capture_output=True, text=True, timeout=300)
+    self.assertNotEqual(proc.returncode, 0)
+    self.assertNotIn('Traceback', proc.stderr)
+    self.assertIn('error: bad setting', proc.stderr.strip().splitlines()[-1])
+
+
 if __name__ == '__main__':
   absltest.main()
