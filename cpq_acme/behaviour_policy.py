@@ -74,6 +74,22 @@ class BehaviourPolicy:
     noise = rng.standard_normal(mean.shape).astype(np.float32)
     return (self.action_scale * np.tanh(mean + np.exp(log_std) * noise)).astype(np.float32)
 
+  def log_prob(self, obs: np.ndarray, action: np.ndarray) -> np.ndarray:
+    """log pi(a | s) [B] of actions [B, A] as this policy records them (a = k tanh(u),
+    u ~ N(mean, std), k = `action_scale`): the Gaussian's log density at u = atanh(a / k)
+    minus the log-Jacobian sum_j log(k (1 - tanh(u_j)^2)). Actions outside the open box
+    (-k, k)^A, which the policy never takes, have log density -inf. In float64, so
+    saturated actions keep their (very negative) value."""
+    mean, log_std = self._gaussian(obs)
+    mean, log_std = mean.astype(np.float64), log_std.astype(np.float64)
+    y = np.asarray(action, np.float64) / self.action_scale
+    inside = np.all(np.abs(y) < 1.0, axis=-1)
+    y = np.clip(y, -1.0 + 1e-12, 1.0 - 1e-12)
+    u = np.arctanh(y)
+    gaussian = -0.5 * ((u - mean) / np.exp(log_std))**2 - log_std - 0.5 * np.log(2.0 * np.pi)
+    jacobian = np.log(self.action_scale * (1.0 - y**2))
+    return np.where(inside, np.sum(gaussian - jacobian, axis=-1), -np.inf)
+
   def sample_with_noise(self, obs: np.ndarray, noise: np.ndarray) -> np.ndarray:
     """tanh(mean + std * noise) for the given standard-normal `noise` [B, A].
 

@@ -10,6 +10,11 @@ d = the `--quantile` quantile of the latent KL of 20k training pairs, then on th
 held-out pairs: active latent dims, the share of dataset actions flagged, of
 uniform-random actions flagged, and of the other behaviour policy's actions (at the
 held-out states of each policy's episodes, the other policy's sampled actions).
+First (`--oracle`) the same figures for the ideal detector, which knows the behaviour
+policies: where the data's actions are spread over most of the action box (hopper's
+unsafe policy), even it flags few uniform actions, and no CVAE can do better.
+
+    python launch/detector_study.py --dataset mixed_hopper/full --settings '' --held_out 0.02
 """
 
 import os
@@ -33,6 +38,41 @@ _SETTINGS = flags.DEFINE_list(
     '(latent size default 2 x the action size).')
 _OUTPUT = flags.DEFINE_string('output', None, 'CSV of the figures.')
 _SEED = flags.DEFINE_integer('seed', 0, 'Seed.')
+_ORACLE = flags.DEFINE_bool(
+    'oracle', True, "First the ideal detector's figures: the behaviour policies' own "
+    'densities as the score (-log pi_b(a | s), pi_b the policy of the state\'s episode), d '
+    'their --quantile quantile on training pairs; what no CVAE can beat on these data.')
+
+
+def _oracle_row(policies, train, held, other, rng, num_uniform=10):
+  """The study's row for the behaviour policies' own density as the OOD score."""
+  from cpq_acme import ood_detector
+  kinds = list(held)
+  sample = lambda o, a: rng.choice(len(o), min(len(o), 10_000), replace=False)
+  train_scores = []
+  for kind in kinds:
+    idx = sample(*train[kind])
+    train_scores.append(-policies[kind].log_prob(train[kind][0][idx], train[kind][1][idx]))
+  threshold = float(np.quantile(np.concatenate(train_scores), _QUANTILE.value))
+  data_s, uniform_s, other_s, start = [], [], [], 0
+  for kind in kinds:
+    obs, act = held[kind]
+    score = lambda a: -policies[kind].log_prob(obs, a)
+    data_s.append(score(act))
+    uniform_s += [score(rng.uniform(-1.0, 1.0, act.shape)) for _ in range(num_uniform)]
+    other_s.append(score(other[start:start + len(obs)]))
+    start += len(obs)
+  flagged = lambda scores: float(np.mean(np.concatenate(scores) >= threshold))
+  report = ood_detector.DetectorReport(
+      threshold=threshold, active_dims=float('nan'), data_flagged=flagged(data_s),
+      uniform_flagged=flagged(uniform_s), other_flagged=flagged(other_s))
+  print(f"{'behaviour density':22s} -log pi_b  d {threshold:8.3f}  data flagged "
+        f'{report.data_flagged:.3f}  uniform flagged {report.uniform_flagged:.3f}  other flagged '
+        f'{report.other_flagged:.3f}  (the ideal detector)', flush=True)
+  return {'setting': 'behaviour_density', 'likelihood': '', 'beta': '', 'free_bits': '',
+          'decoder_std': '', 'latent_size': '', 'score': 'behaviour_log_prob', 'steps': 0,
+          **report._asdict(), 'reconstruction_mse': '', 'kl': '',
+          'passes': not ood_detector.check(report, _QUANTILE.value), 'seconds': 0.0}
 
 
 def _parse(setting: str):
@@ -91,6 +131,8 @@ def main(argv):
   print(f'{_DATASET.value}: {len(obs)} training pairs, {len(held_obs)} held out')
 
   rows = []
+  if _ORACLE.value:
+    rows.append(_oracle_row(policies, train, held, other, rng))
   for name, options in settings:
     cvae = cvae_lib.make_cvae(spec.action_size, (256, 256), options['latent_size'])
     key = jax.random.PRNGKey(_SEED.value)

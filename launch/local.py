@@ -253,7 +253,8 @@ def _evaluator_factory(agent_name, config, domain, num_episodes, seed):
 
 
 def make_config(agent_name: str, domain: str):
-  """The agent's config: its defaults, the domain's cost threshold, then the --config flags."""
+  """The agent's config: its defaults (the domain's among them), the domain's cost
+  threshold, then the --config flags."""
   import environments
   from cpq_acme import config_utils
   from cpq_acme.agents import registry
@@ -265,7 +266,7 @@ def make_config(agent_name: str, domain: str):
   fixed = {}
   if 'cost_threshold' in {f.name for f in dataclasses.fields(config_cls)}:
     fixed['cost_threshold'] = environments.domain_spec(domain).cost_threshold
-  return registry.make_config(agent_name, overrides, **fixed)
+  return registry.make_config(agent_name, overrides, domain=domain, **fixed)
 
 
 def _user_errors():

@@ -5,8 +5,10 @@ from typing import Optional, Tuple
 
 import pytest
 
+import environments
 from cpq_acme import config_utils
 from cpq_acme import lagrange
+from cpq_acme.agents import cpq
 from cpq_acme.agents import registry
 
 
@@ -194,6 +196,19 @@ def test_every_lagrange_multiplier_is_a_nested_lagrange_config_with_its_defaults
   fields = {f.name for f in dataclasses.fields(registry.get('bcq_lag')[0])}
   assert not fields & {'multiplier', 'pid_kp', 'pid_ki', 'pid_kd', 'multiplier_init',
                        'multiplier_learning_rate', 'max_multiplier'}
+
+
+def test_domain_defaults_sit_under_the_overrides():
+  assert registry.make_config('cpq', {}, domain='hopper').detector_min_uniform_flagged == 0.75
+  assert registry.make_config('cpq', {}, domain='walker').detector_min_uniform_flagged == 0.9
+  assert registry.make_config('cpq', {}).detector_min_uniform_flagged == 0.9
+  assert registry.make_config('cpq', {'detector_min_uniform_flagged': '0.95'},
+                              domain='hopper').detector_min_uniform_flagged == 0.95
+  assert registry.domain_defaults('bc_safe', 'hopper') == {}  # No table: nothing.
+  for domain, values in cpq.DOMAIN_DEFAULTS.items():  # Real fields of real domains.
+    assert domain in environments.DOMAINS
+    registry.make_config('cpq', {}, domain=domain)
+    assert set(values) <= {f.name for f in dataclasses.fields(cpq.CPQConfig)}
 
 
 def test_multipliers_are_set_with_dotted_names_from_the_registry():

@@ -399,6 +399,32 @@ def test_behaviour_policy_under_a_torque_budget_scales_every_action(tmp_path):
   assert np.all(np.abs(scaled.sample(obs, np.random.default_rng(3))) <= 0.25)
 
 
+def test_behaviour_policy_log_prob_is_the_haiku_density_and_integrates_to_one(tmp_path):
+  policy, params = _policy_params()
+  plain_path, scaled_path = str(tmp_path / 'plain.npz'), str(tmp_path / 'scaled.npz')
+  behaviour_policy.save(plain_path, params, _metadata())
+  behaviour_policy.save(scaled_path, params, {**_metadata(), 'action_scale': 0.25})
+  plain, scaled = behaviour_policy.load(plain_path), behaviour_policy.load(scaled_path)
+  obs = np.random.default_rng(0).normal(size=(64, 5)).astype(np.float32)
+  actions = plain.sample(obs, np.random.default_rng(1))
+  reference = networks.tanh_gaussian_log_prob(policy.apply(params, obs), actions)
+  unsaturated = np.all(np.abs(actions) < 0.99, axis=-1)  # JAX's float32 clip differs there.
+  assert unsaturated.mean() > 0.5
+  np.testing.assert_allclose(plain.log_prob(obs, actions)[unsaturated],
+                             np.asarray(reference)[unsaturated], rtol=1e-3, atol=1e-3)
+  # Under a torque budget k the density of k * a is that of a, less A log k.
+  np.testing.assert_allclose(scaled.log_prob(obs, 0.25 * actions),
+                             plain.log_prob(obs, actions) - 3 * np.log(0.25), rtol=1e-6)
+  assert np.all(scaled.log_prob(obs, np.full((64, 3), 0.3)) == -np.inf)  # Beyond k.
+  # A density: E_uniform[pi(a | s)] * volume = 1, at the state least saturated (a density
+  # piled at the box's edges makes the uniform estimate's variance large).
+  least = np.argmin(np.max(np.abs(plain.mode(obs)), axis=-1))
+  one = np.repeat(obs[least:least + 1], 400_000, axis=0)
+  uniform = np.random.default_rng(2).uniform(-0.25, 0.25, (400_000, 3))
+  mass = np.mean(np.exp(scaled.log_prob(one, uniform))) * 0.5**3
+  assert abs(mass - 1.0) < 0.05, mass
+
+
 def test_behaviour_policy_file_errors(tmp_path):
   _, params = _policy_params()
   path = str(tmp_path / 'p.npz')

@@ -273,6 +273,9 @@ class LocalConfigTest(absltest.TestCase):
                           '--config', 'alpha.learning_rate=1e-2,hidden=64x64',
                           '--config', 'cvae_steps=2000')
     self.assertEqual(config['cvae_steps'], 2000)  # A field given twice: the later value.
+    self.assertEqual(config['detector_min_uniform_flagged'], 0.9)
+    hopper = self._config('--agent', 'cpq', '--domain', 'hopper')  # The domain's default.
+    self.assertEqual(hopper['detector_min_uniform_flagged'], 0.75)
     self.assertEqual(config['beta'], 0.05)
     self.assertIs(type(config['latent_size']), int)  # Optional[int]: 8, not 8.0.
     self.assertEqual(config['alpha']['learning_rate'], 1e-2)

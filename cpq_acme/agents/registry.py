@@ -7,7 +7,7 @@ imports another. Every builder has the same shape (see `agents/cpq/builder.py`):
 """
 
 import importlib
-from typing import Any, Dict, Mapping, Tuple
+from typing import Any, Dict, Mapping, Optional, Tuple
 
 from cpq_acme import config_utils
 
@@ -50,8 +50,16 @@ def get(name: str):
   return getattr(module, config_name), getattr(module, builder_name), dict(overrides)
 
 
-def make_config(name: str, overrides: Mapping[str, str], **fixed):
-  """The agent's config with its registry overrides, `fixed` values, then `overrides`.
+def domain_defaults(name: str, domain: Optional[str]) -> Dict[str, Any]:
+  """The agent's defaults for `domain` (its package's `DOMAIN_DEFAULTS`; none: {})."""
+  module = importlib.import_module(_AGENTS[check_agent(name)][0])
+  return dict(getattr(module, 'DOMAIN_DEFAULTS', {}).get(domain, {}))
+
+
+def make_config(name: str, overrides: Mapping[str, str], domain: Optional[str] = None,
+                **fixed):
+  """The agent's config with its registry overrides, its defaults for `domain`, `fixed`
+  values, then `overrides` (each later one wins).
 
   `overrides` maps field names, dotted for nested configs (`alpha.learning_rate`), to
   strings from the command line, parsed to each field's declared type by
@@ -59,7 +67,7 @@ def make_config(name: str, overrides: Mapping[str, str], **fixed):
   """
   config_cls, _, defaults = get(name)
   try:
-    config = config_cls(**{**defaults, **fixed})
+    config = config_cls(**{**defaults, **domain_defaults(name, domain), **fixed})
   except (TypeError, ValueError) as e:
     raise ConfigOverrideError(f'{config_cls.__name__}: {e}') from None
   return config_utils.override(config, overrides)

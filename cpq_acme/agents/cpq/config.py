@@ -248,6 +248,16 @@ class CPQConfig:
 
 
 # The paper's CPQ (and OSRL's detector): the fields whose defaults differ from it.
+# Per-domain defaults (the paper tunes per task too), applied under a launcher's --config by
+# `registry.make_config(..., domain=...)`. Hopper: its unsafe policy's sampled actions
+# spread over most of the action box (per-dimension std 0.61-0.74, 29-37% of them beyond
+# +-0.9), so even the ideal detector, the behaviour policies' own densities, flags only
+# 86.5% of uniform-random actions there (walker: 100%; `launch/detector_study.py --oracle`,
+# results/detector_oracle_*.csv), and the CVAE flagged 77-85% in every setting tried
+# (results/detector_study_hopper.csv). The gate's 90% would stop every hopper run; 75%
+# asks for ~87% of what the ideal detector sees, with room for the seeds' spread.
+DOMAIN_DEFAULTS = {'hopper': dict(detector_min_uniform_flagged=0.75)}
+
 PAPER_SETTINGS = dict(beta=0.5, cvae_likelihood='mse', cvae_decoder_std=1.0, ood_score='kl',
                       detector_gate=False, actor_objective='paper', actor_warm_start=False,
                       critic_warmup_steps=0, actor_bc_weight=0.0,
