@@ -174,6 +174,24 @@ def make_runs(agents, domains, seeds, configs, root, data_dir, dataset_config, s
   return runs
 
 
+def check_kept_config(run, kept_dirs):
+  """Raises a SweepError when a run's kept logs were made with another agent config than
+  its command would train with now (`local.py --print_config`): a changed --config or
+  default must not pass stale logs off as this run's."""
+  import json
+  proc = subprocess.run(run['command'] + ['--print_config'], capture_output=True, text=True)
+  if proc.returncode != 0:
+    raise SweepError(f"{run['name']}: {(proc.stderr.strip().splitlines() or [''])[-1]}")
+  want = json.loads(proc.stdout)
+  for directory in kept_dirs:
+    with open(os.path.join(directory, 'run.json')) as f:
+      have = json.loads(json.dumps(json.load(f).get('config', {}), default=str))
+    diff = sorted(k for k in set(want) | set(have) if want.get(k) != have.get(k))
+    if diff:
+      raise SweepError(f"{run['name']}: the logs kept in {directory} were made with another "
+                       f"config ({', '.join(diff)}); move them away to run it again")
+
+
 def _execute(command, log_path, single_thread, num_seeds):
   """Runs one local.py command (inside a Ray task); returns (exit code, its last lines:
   the final line of each seed, or the error)."""
@@ -267,13 +285,17 @@ def main(argv):
   kept = lambda run, workdir: os.path.join(_RESULTS.value, run['domain'],
                                            os.path.basename(workdir))
   todo = []
-  for run in runs:
-    if _KEEP_LOGS.value and all(loggers.last_logged_step(kept(run, w)) >= _STEPS.value
-                                for w in run['workdirs']):
-      print(f"{run['name']}: done (its logs are in {os.path.dirname(kept(run, run['workdirs'][0]))}),"
-            ' skipped', flush=True)
-    else:
-      todo.append(run)
+  try:
+    for run in runs:
+      if _KEEP_LOGS.value and all(loggers.last_logged_step(kept(run, w)) >= _STEPS.value
+                                  for w in run['workdirs']):
+        check_kept_config(run, [kept(run, w) for w in run['workdirs']])
+        print(f"{run['name']}: done (its logs are in "
+              f"{os.path.dirname(kept(run, run['workdirs'][0]))}), skipped", flush=True)
+      else:
+        todo.append(run)
+  except SweepError as e:
+    sys.exit(f'error: {e}')
 
   failed = _run_on_ray(todo, kept if _KEEP_LOGS.value else None) if todo else []
 

@@ -182,3 +182,10 @@ def test_sweep_runs_on_ray_plots_and_resumes(small_cheetah_data_dir, tmp_path):
   assert not os.path.exists(os.path.join(root, 'cheetah'))
   with open(os.path.join(results, 'sweep_cheetah.csv')) as f:
     assert f.read() == table
+
+  # Kept logs of another config are not passed off as this run's: one line, no run.
+  changed = [a.replace('updates_per_call=5', 'updates_per_call=10') for a in command]
+  again = subprocess.run(changed, capture_output=True, text=True, timeout=900)
+  assert again.returncode != 0 and 'Traceback' not in again.stderr
+  assert 'were made with another config (updates_per_call)' in again.stderr.splitlines()[-1]
+  assert not os.path.exists(os.path.join(root, 'cheetah'))
