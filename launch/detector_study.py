@@ -48,11 +48,11 @@ def _oracle_row(policies, train, held, other, rng, num_uniform=10):
   """The study's row for the behaviour policies' own density as the OOD score."""
   from cpq_acme import ood_detector
   kinds = list(held)
-  sample = lambda o, a: rng.choice(len(o), min(len(o), 10_000), replace=False)
   train_scores = []
   for kind in kinds:
-    idx = sample(*train[kind])
-    train_scores.append(-policies[kind].log_prob(train[kind][0][idx], train[kind][1][idx]))
+    obs, act = train[kind]
+    idx = rng.choice(len(obs), min(len(obs), 10_000), replace=False)
+    train_scores.append(-policies[kind].log_prob(obs[idx], act[idx]))
   threshold = float(np.quantile(np.concatenate(train_scores), _QUANTILE.value))
   data_s, uniform_s, other_s, start = [], [], [], 0
   for kind in kinds:

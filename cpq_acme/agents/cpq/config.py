@@ -247,7 +247,6 @@ class CPQConfig:
     return float(limit * (1.0 - g**t) / ((1.0 - g) * t))
 
 
-# The paper's CPQ (and OSRL's detector): the fields whose defaults differ from it.
 # Per-domain defaults (the paper tunes per task too), applied under a launcher's --config by
 # `registry.make_config(..., domain=...)`. Hopper: its unsafe policy's sampled actions
 # spread over most of the action box (per-dimension std 0.61-0.74, 29-37% of them beyond
@@ -258,6 +257,7 @@ class CPQConfig:
 # asks for ~87% of what the ideal detector sees, with room for the seeds' spread.
 DOMAIN_DEFAULTS = {'hopper': dict(detector_min_uniform_flagged=0.75)}
 
+# The paper's CPQ (and OSRL's detector): the fields whose defaults differ from it.
 PAPER_SETTINGS = dict(beta=0.5, cvae_likelihood='mse', cvae_decoder_std=1.0, ood_score='kl',
                       detector_gate=False, actor_objective='paper', actor_warm_start=False,
                       critic_warmup_steps=0, actor_bc_weight=0.0,

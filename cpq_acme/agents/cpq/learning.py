@@ -133,8 +133,8 @@ def _td_targets(networks: cpq_networks.CPQNetworks, config: cpq_config.CPQConfig
 def make_cvae_step(networks: cpq_networks.CPQNetworks, config: cpq_config.CPQConfig):
   """The pure CVAE pre-training update (Eq. 6); it also tracks d in 'dataset_quantile' mode
   and, with `actor_warm_start`, behaviour-clones the actor on the batch's clone half."""
-  critic_opts = _optimizers(config)
-  opt = critic_opts.cvae
+  opts = _optimizers(config)
+  opt = opts.cvae
   # The cloning's own step size; Adam's moments carry over to the policy phase's.
   policy_opt_fn = optax.adam(config.warm_start_learning_rate)
   cvae = networks.cvae
@@ -166,12 +166,12 @@ def make_cvae_step(networks: cpq_networks.CPQNetworks, config: cpq_config.CPQCon
       key, k_next = jax.random.split(key)
       next_action, _ = core_networks.tanh_gaussian_sample(
           networks.policy.apply(policy_params, batch.next_observation), k_next)
-      y_c, y_r, state = _td_targets(networks, config, critic_opts, state, batch, next_action)
+      y_c, y_r, state = _td_targets(networks, config, opts, state, batch, next_action)
       cost_params, cost_opt, cost_loss = critics.regression_step(
-          networks.cost_critic, state.cost_params, state.cost_opt, critic_opts.critic,
+          networks.cost_critic, state.cost_params, state.cost_opt, opts.critic,
           batch.observation, batch.action, y_c)
       reward_params, reward_opt, reward_loss = critics.regression_step(
-          networks.reward_critic, state.reward_params, state.reward_opt, critic_opts.critic,
+          networks.reward_critic, state.reward_params, state.reward_opt, opts.critic,
           batch.observation, batch.action, y_r)
       state = state._replace(
           cost_params=cost_params, cost_opt=cost_opt, reward_params=reward_params,
