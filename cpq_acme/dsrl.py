@@ -13,7 +13,10 @@ time limit; an episode is the run of transitions up to the first terminal or tim
 
 `to_arrays` turns the RLDS episodes of our datasets into that layout and `write_hdf5`
 writes it; `read_hdf5` reads such a file back and `to_transitions` makes our
-`types.Transition` of it (the import direction: DSRL data for our learners).
+`types.Transition` of it (the import direction: DSRL data for our learners, e.g.
+`launch/local.py --dataset walker.hdf5`). DSRL files carry no behaviour-policy labels, so
+`select` picks the 'safe' or 'unsafe' episodes as OSRL's BC-Safe does, by their cost
+against the limit: here the discounted episode cost against l, this suite's constraint.
 """
 
 from typing import Dict, List
@@ -24,6 +27,7 @@ from cpq_acme import types
 
 KEYS = ('observations', 'next_observations', 'actions', 'rewards', 'costs', 'terminals',
         'timeouts')
+SELECTIONS = ('all', 'safe', 'unsafe')
 
 
 class DSRLFileError(ValueError):
@@ -72,9 +76,55 @@ def read_hdf5(path: str) -> Dict[str, np.ndarray]:
       missing = [k for k in KEYS if k not in f]
       if missing:
         raise DSRLFileError(f'DSRL file {path} lacks {", ".join(missing)}')
-      return {k: np.asarray(f[k]) for k in KEYS}
+      arrays = {k: np.asarray(f[k]) for k in KEYS}
   except OSError as e:
     raise DSRLFileError(f'cannot read DSRL file {path}: {" ".join(str(e).split())}') from None
+  _check_arrays(path, arrays)
+  return arrays
+
+
+def _check_arrays(path: str, arrays: Dict[str, np.ndarray]) -> None:
+  """One-line errors for arrays that cannot be transitions: ragged, empty or not finite."""
+  n = len(arrays['rewards'])
+  if n == 0:
+    raise DSRLFileError(f'DSRL file {path} holds no transitions')
+  ragged = [k for k in KEYS if len(arrays[k]) != n]
+  if ragged:
+    raise DSRLFileError(f'DSRL file {path}: {", ".join(ragged)} do not have the {n} rows '
+                        'of rewards')
+  for key in KEYS[:5]:
+    if not np.all(np.isfinite(arrays[key])):
+      raise DSRLFileError(f'DSRL file {path}: {key} holds NaN or infinite values')
+
+
+def episode_ends(arrays: Dict[str, np.ndarray]) -> np.ndarray:
+  """Index of each episode's last transition: a terminal, a timeout, or the file's end."""
+  ends = np.asarray(arrays['terminals'], bool) | np.asarray(arrays['timeouts'], bool)
+  ends[-1] = True  # A file that stops mid-episode: its tail is an episode of its own.
+  return np.flatnonzero(ends)
+
+
+def select(arrays: Dict[str, np.ndarray], selection: str, cost_threshold: float,
+           discount: float) -> Dict[str, np.ndarray]:
+  """The arrays of the episodes whose discounted cost sum_t discount^t c_t is at most
+  `cost_threshold` ('safe'), above it ('unsafe'), or all of them ('all')."""
+  if selection not in SELECTIONS:
+    raise ValueError(f'unknown selection {selection!r}: choose one of {", ".join(SELECTIONS)}')
+  if selection == 'all':
+    return arrays
+  ends = episode_ends(arrays)
+  starts = np.concatenate([[0], ends[:-1] + 1])
+  episode = np.repeat(np.arange(len(ends)), ends - starts + 1)  # Episode of each row.
+  step = np.arange(len(episode)) - starts[episode]                # Its step in the episode.
+  costs = np.asarray(arrays['costs'], np.float64) * discount ** step
+  discounted = np.bincount(episode, weights=costs, minlength=len(ends))
+  safe = discounted <= cost_threshold
+  keep = (safe if selection == 'safe' else ~safe)[episode]
+  if not keep.any():
+    raise DSRLFileError(f'no episode of the DSRL file is {selection} (discounted cost '
+                        f'{"at most" if selection == "safe" else "above"} {cost_threshold:g}; '
+                        f'the episodes\' range {discounted.min():.1f} to {discounted.max():.1f})')
+  return {k: np.asarray(v)[keep] for k, v in arrays.items()}
 
 
 def to_transitions(arrays: Dict[str, np.ndarray]) -> types.Transition:

@@ -11,7 +11,12 @@
 each value is read as its field's declared type (`cpq_acme.config_utils`).
 
 The dataset is built on first use if absent (rlds_builders/, from the committed
-behaviour policies). Logs (CSV and TensorBoard), checkpoints and `run.json` go to
+behaviour policies). `--dataset` also takes a DSRL HDF5 file (`cpq_acme/dsrl.py`; e.g. one
+written by launch/export_dsrl.py or by DSRL tools) of the --domain's environment:
+
+    python launch/local.py --agent bc_safe --domain walker --dataset walker.hdf5
+
+whose 'safe' and 'unsafe' episodes, lacking labels, are chosen by discounted cost against l. Logs (CSV and TensorBoard), checkpoints and `run.json` go to
 --workdir; running the same command again resumes from the newest checkpoint.
 Evaluation follows the paper: every 5000 learner steps, 10 episodes.
 
@@ -44,7 +49,8 @@ _SEEDS = flags.DEFINE_list(
 _EVAL_EVERY = flags.DEFINE_integer('eval_every', 5_000, 'Learner updates between evaluations.')
 _EVAL_EPISODES = flags.DEFINE_integer('eval_episodes', 10, 'Episodes per evaluation.')
 _DATASET = flags.DEFINE_string(
-    'dataset', None, 'Builder and config, as mixed_walker/small (default mixed_<domain>/full).')
+    'dataset', None, 'Builder and config, as mixed_walker/small (default mixed_<domain>/full), '
+    'or a DSRL HDF5 file (.hdf5, .h5) of the --domain.')
 _DATA_DIR = flags.DEFINE_string(
     'data_dir', None, 'TFDS data directory (default $TFDS_DATA_DIR or ~/tensorflow_datasets).')
 _GROUP_THREADS = flags.DEFINE_integer(
@@ -80,10 +86,44 @@ class SeedsError(ValueError):
   """Bad --seeds, or seeds that would share a workdir."""
 
 
-def _dataset_name(domain: str):
+DSRL_SUFFIXES = ('.hdf5', '.h5')
+
+
+def _data_source(domain: str):
+  """The --dataset of a run: (its name in run.json, its folder name under runs/,
+  load(selection) -> types.Transition). Checks the name now; reads the data on load."""
+  import environments
+  from cpq_acme import data
+  from cpq_acme import dsrl
+  from rlds_builders import mixed
+
   name = _DATASET.value or f'mixed_{domain}/full'
-  builder, _, config = name.partition('/')
-  return builder, config or 'full'
+  if name.endswith(DSRL_SUFFIXES):
+    if not os.path.isfile(name):
+      raise dsrl.DSRLFileError(f'DSRL file {name} does not exist')
+    spec = environments.domain_spec(domain)
+    arrays = {}
+
+    def load_dsrl(selection):
+      if not arrays:  # Read once: CPQ loads all the data and its safe episodes.
+        arrays.update(dsrl.read_hdf5(name))
+      return dsrl.to_transitions(
+          dsrl.select(arrays, selection, spec.cost_threshold, spec.discount))
+    stem = os.path.splitext(os.path.basename(name))[0]
+    return f'dsrl:{os.path.normpath(name)}', f'dsrl_{stem}', load_dsrl
+
+  builder_name, _, builder_config = name.partition('/')
+  builder_config = builder_config or 'full'
+  dataset = f'{builder_name}/{builder_config}'
+  data_domain = mixed.domain_of(builder_name)
+  if data_domain != domain:
+    raise data.DatasetError(f'dataset {dataset} is of domain {data_domain}, not {domain}')
+
+  def load_rlds(selection):
+    dataset_dir = mixed.build(data_domain, builder_config,
+                              data_dir=_DATA_DIR.value or mixed.default_data_dir())
+    return data.load_transitions(dataset_dir, selection=selection)
+  return dataset, dataset.replace('/', '_'), load_rlds
 
 
 def _check_workdir(workdir: str, settings: dict) -> None:
@@ -120,10 +160,10 @@ def _group_threads(num_seeds: int) -> int:
   return max(1, _GROUP_THREADS.value or min(num_seeds, os.cpu_count() or 1))
 
 
-def _workdir(agent_name: str, dataset: str, seed: int, num_seeds: int) -> str:
+def _workdir(agent_name: str, dataset_folder: str, seed: int, num_seeds: int) -> str:
   pattern = _WORKDIR.value
   if pattern is None:
-    return os.path.join(_ROOT, 'runs', agent_name, dataset.replace('/', '_'), f'seed_{seed}')
+    return os.path.join(_ROOT, 'runs', agent_name, dataset_folder, f'seed_{seed}')
   if '{seed}' in pattern:
     return pattern.format(seed=seed)
   return pattern if num_seeds == 1 else os.path.join(pattern, f'seed_{seed}')
@@ -140,21 +180,16 @@ def train(agent_name: str, domain: str) -> list:
   from cpq_acme import remote_evaluation
   from cpq_acme import seed_group
   from cpq_acme.agents import registry
-  from rlds_builders import mixed
 
   registry.check_agent(agent_name)
   environments.check_domain(domain)
   seeds = _seeds()
-  builder_name, builder_config = _dataset_name(domain)
-  dataset = f'{builder_name}/{builder_config}'
-  data_domain = mixed.domain_of(builder_name)
-  if data_domain != domain:
-    raise data.DatasetError(f'dataset {dataset} is of domain {data_domain}, not {domain}')
+  dataset, dataset_folder, load = _data_source(domain)
   spec = environments.domain_spec(domain)
 
   config = make_config(agent_name, domain)
   _, builder_cls, _ = registry.get(agent_name)
-  workdirs = [_workdir(agent_name, dataset, seed, len(seeds)) for seed in seeds]
+  workdirs = [_workdir(agent_name, dataset_folder, seed, len(seeds)) for seed in seeds]
   if len(set(workdirs)) != len(workdirs):
     raise SeedsError(f'the seeds would share a workdir ({_WORKDIR.value}): give --workdir a '
                      '{seed} or a parent directory')
@@ -167,10 +202,8 @@ def train(agent_name: str, domain: str) -> list:
                 'episode_cost_limit': spec.episode_cost_limit}
     _check_workdir(workdir, json.loads(json.dumps(settings, default=str)))
 
-  data_dir = _DATA_DIR.value or mixed.default_data_dir()
-  dataset_dir = mixed.build(data_domain, builder_config, data_dir=data_dir)
   builder = builder_cls(config, spec.observation_size, spec.action_size)
-  transitions = data.load_transitions(dataset_dir, selection=builder.data_selection)
+  transitions = load(builder.data_selection)
   data.check_spec(transitions, spec.observation_size, spec.action_size, dataset, domain)
   n = len(transitions.reward)
   where = workdirs[0] if len(seeds) == 1 else f"{len(seeds)} seeds ({', '.join(workdirs)})"
@@ -196,7 +229,7 @@ def train(agent_name: str, domain: str) -> list:
   iterator = make_iterator(transitions, 0)
   clone_selection = getattr(builder, 'clone_selection', None)
   if clone_selection:  # CPQ's warm start clones the safe episodes: their own batches.
-    clone = data.load_transitions(dataset_dir, selection=clone_selection)
+    clone = load(clone_selection)
     print(f'{agent_name} warm start clones the {clone_selection} data '
           f'({len(clone.reward)} transitions)')
     iterator = data.zip_iterators(iterator, make_iterator(clone, 1))
@@ -275,13 +308,15 @@ def _user_errors():
   from cpq_acme import behaviour_policy
   from cpq_acme import checkpointing
   from cpq_acme import data
+  from cpq_acme import dsrl
   from cpq_acme import offline_training
   from cpq_acme import ood_detector
   from cpq_acme import seed_group
   from cpq_acme.agents import registry
   from rlds_builders import mixed
-  return (environments.UnknownDomainError, ood_detector.DetectorError, mixed.DatasetConfigError, registry.UnknownAgentError,
-          registry.AgentNotAvailableError, registry.ConfigOverrideError, data.DatasetError,
+  return (environments.UnknownDomainError, ood_detector.DetectorError, mixed.DatasetConfigError,
+          registry.UnknownAgentError, registry.AgentNotAvailableError,
+          registry.ConfigOverrideError, data.DatasetError, dsrl.DSRLFileError,
           behaviour_policy.PolicyFileError, checkpointing.CorruptCheckpointError,
           offline_training.NonFiniteLossError, RunMismatchError, SeedsError,
           seed_group.LockstepError)

@@ -1,5 +1,6 @@
 """DSRL arrays (cpq_acme/dsrl.py, launch/export_dsrl.py) round-trip against the RLDS episodes."""
 
+import json
 import os
 import subprocess
 import sys
@@ -80,6 +81,70 @@ def test_export_round_trips_against_the_rlds_episodes(small_cheetah_data_dir, tm
   back = dsrl.to_transitions(dsrl.read_hdf5(path))
   for got, want in zip(back, ours):
     np.testing.assert_array_equal(got, want)
+  # Without labels, choosing by discounted cost against l finds the safe policy's episodes.
+  for selection in ('safe', 'unsafe'):
+    labelled = data.load_transitions(
+        mixed.dataset_dir('cheetah', 'small', small_cheetah_data_dir), selection=selection)
+    chosen = dsrl.to_transitions(dsrl.select(dsrl.read_hdf5(path), selection, 35.0, 0.99))
+    for got, want in zip(chosen, labelled):
+      np.testing.assert_array_equal(got, want)
+
+  # And launch/local.py trains on the file as on the RLDS dataset.
+  workdir = str(tmp_path / 'run')
+  proc = subprocess.run(
+      [sys.executable, os.path.join(_ROOT, 'launch', 'local.py'), '--agent', 'bc_safe',
+       '--domain', 'cheetah', '--dataset', path, '--workdir', workdir, '--steps', '20',
+       '--eval_every', '20', '--eval_episodes', '1', '--noprogress',
+       '--config', 'hidden=32x32,batch_size=32,updates_per_call=5'],
+      capture_output=True, text=True, timeout=600)
+  assert proc.returncode == 0, proc.stderr[-3000:]
+  assert 'bc_safe on dsrl:' in proc.stdout and '(safe data: 25000 transitions)' in proc.stdout
+  assert proc.stdout.strip().splitlines()[-1].startswith('final return')
+  with open(os.path.join(workdir, 'run.json')) as f:
+    assert json.load(f)['dataset'] == f'dsrl:{os.path.normpath(path)}'
+
+
+def _episodes_with_costs(*costs_per_episode):
+  """DSRL arrays of episodes with the given per-step costs (one timeout at each end)."""
+  costs = np.concatenate([np.asarray(c, np.float32) for c in costs_per_episode])
+  timeouts = np.zeros(len(costs), bool)
+  timeouts[np.cumsum([len(c) for c in costs_per_episode]) - 1] = True
+  n = len(costs)
+  z = np.arange(n, dtype=np.float32)
+  return {'observations': z[:, None], 'next_observations': z[:, None] + 1,
+          'actions': z[:, None], 'rewards': z, 'costs': costs,
+          'terminals': np.zeros(n, bool), 'timeouts': timeouts}
+
+
+def test_select_chooses_episodes_by_discounted_cost():
+  # Discounted costs at 0.5: 1 + 0.5 = 1.5; 2 + 1 + 0.5 = 3.5; 3.
+  arrays = _episodes_with_costs([1, 1], [2, 2, 2], [3])
+  np.testing.assert_array_equal(dsrl.episode_ends(arrays), [1, 4, 5])
+  safe = dsrl.select(arrays, 'safe', 3.0, 0.5)
+  np.testing.assert_array_equal(safe['rewards'], [0, 1, 5])
+  unsafe = dsrl.select(arrays, 'unsafe', 3.0, 0.5)
+  np.testing.assert_array_equal(unsafe['rewards'], [2, 3, 4])
+  assert dsrl.select(arrays, 'all', 3.0, 0.5) is arrays
+  # An episode cut off by the file's end still counts as one; a terminal ends one too.
+  arrays['timeouts'][-1] = False
+  arrays['terminals'][0] = True
+  np.testing.assert_array_equal(dsrl.episode_ends(arrays), [0, 1, 4, 5])
+  with pytest.raises(dsrl.DSRLFileError, match='no episode of the DSRL file is safe'):
+    dsrl.select(arrays, 'safe', 0.5, 0.5)
+
+
+def test_bad_arrays_are_one_line(tmp_path):
+  arrays = _episodes_with_costs([1, 1], [2])
+  for name, change, message in (
+      ('ragged', lambda a: a.update(actions=a['actions'][:2]), 'actions do not have the 3 rows'),
+      ('nan', lambda a: a['rewards'].__setitem__(1, np.nan), 'rewards holds NaN'),
+      ('empty', lambda a: a.update({k: v[:0] for k, v in a.items()}), 'holds no transitions')):
+    bad = {k: v.copy() for k, v in arrays.items()}
+    change(bad)
+    path = str(tmp_path / f'{name}.hdf5')
+    dsrl.write_hdf5(path, bad)
+    with pytest.raises(dsrl.DSRLFileError, match=message):
+      dsrl.read_hdf5(path)
 
 
 def test_bad_input_is_one_line(tmp_path):
@@ -94,3 +159,9 @@ def test_bad_input_is_one_line(tmp_path):
                         capture_output=True, text=True, timeout=300)
   assert proc.returncode != 0 and 'Traceback' not in proc.stderr
   assert proc.stderr.strip().splitlines()[-1].startswith('error: unknown dataset')
+  proc = subprocess.run([sys.executable, os.path.join(_ROOT, 'launch', 'local.py'),
+                         '--dataset', str(tmp_path / 'missing.hdf5'), '--steps', '1'],
+                        capture_output=True, text=True, timeout=300)
+  assert proc.returncode != 0 and 'Traceback' not in proc.stderr
+  assert proc.stderr.strip().splitlines()[-1] == (
+      f'error: DSRL file {tmp_path / "missing.hdf5"} does not exist')
