@@ -29,7 +29,7 @@ run: $(STAMP)
 	$(PY) launch/local.py $(RUN_FLAGS)
 
 test: $(STAMP)
-	$(PY) -m pytest -q tests
+	$(PY) -m pytest -q --durations=15 tests
 
 # The suite without the tests marked slow (end-to-end runs, Ray, the tfds build CLI, Beam,
 # killed runs, the longest tiny-CMDP learning runs): a few minutes on 2 cores. CI runs `make test`.
