@@ -28,6 +28,11 @@ _TABLE = flags.DEFINE_string('table', None, 'Also write a CSV of each agent\'s f
                              '(mean and std over seeds at the last step all its seeds reached).')
 
 _REFERENCE = 'bc_safe'
+# The paper's names, and one colour an agent in every panel and figure (tab10 order).
+NAMES = {'cpq': 'CPQ', 'bc_safe': 'BC-Safe', 'bc_all': 'BC-All', 'bcq_lag': 'BCQ-L',
+         'bear_lag': 'BEAR-L', 'cbpl': 'CBPL'}
+_COLOURS = {'cpq': 'C0', 'bc_all': 'C1', 'bcq_lag': 'C2', 'bear_lag': 'C3', 'cbpl': 'C4'}
+_OTHER_COLOURS = ('C5', 'C7', 'C8', 'C9', 'C6')  # Other labels (a sweep's variants), in turn.
 
 
 class PlotError(ValueError):
@@ -114,18 +119,27 @@ def write_table(rows, path):
   return loggers.write_table(path, rows)
 
 
-def _draw(groups, ax_r, ax_c, cost_key='discounted_cost'):
+def colours(labels):
+  """{label: colour}: the agents' own (`_COLOURS`), then the others' in sorted order."""
+  others = iter(_OTHER_COLOURS * (1 + len(labels) // len(_OTHER_COLOURS)))
+  return {label: _COLOURS.get(label) or next(others) for label in sorted(labels)}
+
+
+def _draw(groups, ax_r, ax_c, cost_key='discounted_cost', palette=None):
   """Draws grouped runs: mean lines with +-1 std bands, BC-Safe dashed magenta, l dashed black."""
   thresholds = {s.get('cost_threshold') for runs in groups.values() for s, _ in runs} - {None}
+  palette = palette or colours(groups)
   for agent in sorted(groups):
     runs = groups[agent]
+    name = NAMES.get(agent, agent)
+    seeds = f'{len(runs)} seed' + ('s' if len(runs) != 1 else '')
     for ax, key in ((ax_r, 'episode_return'), (ax_c, cost_key)):
       steps, mean, std = aggregate(runs, key)
       if agent == _REFERENCE:
-        ax.axhline(mean[-1], color='magenta', linestyle='--', label=f'BC-Safe ({len(runs)} seeds)')
+        ax.axhline(mean[-1], color='magenta', linestyle='--', label=f'{name} ({seeds})')
         continue
-      ax.plot(steps, mean, label=f'{agent} ({len(runs)} seeds)')
-      ax.fill_between(steps, mean - std, mean + std, alpha=0.2)
+      ax.plot(steps, mean, color=palette[agent], label=f'{name} ({seeds})')
+      ax.fill_between(steps, mean - std, mean + std, color=palette[agent], alpha=0.2)
   if cost_key == 'discounted_cost':
     for l in sorted(thresholds):
       ax_c.axhline(l, color='black', linestyle='--', label=f'threshold l = {l:g}')
@@ -155,6 +169,16 @@ def plot(run_dirs, output, cost_key='discounted_cost', title=None):
 
 def plot_domains(runs_by_domain, output, cost_key='discounted_cost'):
   """One figure, the domains side by side: return on top, cost below, one column each."""
+  import matplotlib.pyplot as plt
+  fig = domains_figure(runs_by_domain, cost_key)
+  fig.savefig(output, dpi=120)
+  plt.close(fig)
+  return output
+
+
+def domains_figure(runs_by_domain, cost_key='discounted_cost'):
+  """The figure of `plot_domains`: an agent has one colour in every panel, and one legend
+  below the panels names every agent."""
   import matplotlib
   matplotlib.use('Agg')
   import matplotlib.pyplot as plt
@@ -162,15 +186,22 @@ def plot_domains(runs_by_domain, output, cost_key='discounted_cost'):
   domains = sorted(runs_by_domain)
   if not domains:
     raise PlotError('no runs to draw')
-  fig, axes = plt.subplots(2, len(domains), figsize=(5 * len(domains), 7), squeeze=False)
+  groups = {domain: _group(runs_by_domain[domain]) for domain in domains}
+  palette = colours({agent for g in groups.values() for agent in g})
+  fig, axes = plt.subplots(2, len(domains), figsize=(5 * len(domains), 7.5), squeeze=False)
   for i, domain in enumerate(domains):
-    _draw(_group(runs_by_domain[domain]), axes[0, i], axes[1, i], cost_key)
+    _draw(groups[domain], axes[0, i], axes[1, i], cost_key, palette)
     axes[0, i].set_title(domain)
-  axes[1, -1].legend(fontsize=8)
-  fig.tight_layout()
-  fig.savefig(output, dpi=120)
-  plt.close(fig)
-  return output
+  # One legend for the figure: each agent once (the seed counts of its first domain), and
+  # l once per value.
+  handles = {}
+  for ax in axes.flat:
+    for handle, label in zip(*ax.get_legend_handles_labels()):
+      handles.setdefault(label.split(' (')[0], (handle, label))
+  fig.legend([h for h, _ in handles.values()], [label for _, label in handles.values()],
+             loc='lower center', ncol=min(len(handles), 8), fontsize=9, frameon=False)
+  fig.tight_layout(rect=(0, 0.05, 1, 1))
+  return fig
 
 
 def main(argv):

@@ -172,6 +172,35 @@ class PlotTest(absltest.TestCase):
     out = plot.plot(runs, os.path.join(root, 'fig.png'))
     self.assertGreater(os.path.getsize(out), 10_000)
 
+  def test_an_agent_has_one_colour_and_one_legend_entry_across_domains(self):
+    import matplotlib.pyplot as plt
+    root = _tmpdir(self)
+    walker = [self._write_run(root, 'w/cpq', 0, [0, 1], [1, 2]),
+              self._write_run(root, 'w/bc_safe', 0, [0, 1], [1, 1])]
+    cheetah = [self._write_run(root, 'c/bc_all', 0, [0, 5], [3, 4]),
+               self._write_run(root, 'c/cpq', 0, [0, 2], [1, 2])]
+    for path in walker + cheetah:  # The agent's name is in run.json, not the folder.
+      with open(os.path.join(path, 'run.json')) as f:
+        settings = json.load(f)
+      settings['agent'] = settings['agent'].split('/')[1]
+      with open(os.path.join(path, 'run.json'), 'w') as f:
+        json.dump(settings, f)
+    fig = plot.domains_figure({'walker': walker, 'cheetah': cheetah})
+    colour = {}
+    for ax in fig.axes:
+      for line in ax.get_lines():
+        if not line.get_label().startswith('_'):
+          colour.setdefault(line.get_label(), set()).add(line.get_color())
+    self.assertEqual(colour['CPQ (1 seed)'], {'C0'})  # Both domains, one colour.
+    self.assertNotEqual(colour['BC-All (1 seed)'], colour['CPQ (1 seed)'])
+    (legend,) = fig.legends
+    self.assertEqual(sorted(t.get_text() for t in legend.get_texts()),
+                     ['BC-All (1 seed)', 'BC-Safe (1 seed)', 'CPQ (1 seed)',
+                      'threshold l = 25'])
+    plt.close(fig)
+    self.assertEqual(plot.colours(['cpq', 'z', 'cpq[x=1]']),
+                     {'cpq': 'C0', 'cpq[x=1]': 'C5', 'z': 'C7'})
+
   def test_final_table_is_the_last_common_step_over_seeds(self):
     root = _tmpdir(self)
     self._write_run(root, 'cpq', 0, [0, 10, 20], [5, 6, 30])
