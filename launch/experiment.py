@@ -5,14 +5,19 @@
     python launch/experiment.py --report               # figures and table from the results
     python launch/experiment.py --agents cpq,bc_safe --domains walker   # a part of the grid
 
-A *group* is one agent on one domain with all its seeds, trained in one program
-(`launch/local.py --seeds 0,1,2`, the seeds vmapped). Groups run one after another, each
-in `runs/experiment/<domain>/<agent>_seed<s>` (resuming from its checkpoints if it was
-stopped). When a group finishes, its logs (evaluation.csv, learner.csv, run.json of every
-seed) are copied to `results/experiment/<domain>/<agent>_seed<s>/` and the group is
-written to the ledger `results/experiment/ledger.csv`, with its wall time. Those are
-committed, so a second call, on this machine or a fresh clone, skips every group the
-ledger holds and runs the rest: a group done is never done again.
+A *group* is one agent on one domain with all its seeds. It trains as one program
+(`launch/local.py --seeds 0,1,2`, the seeds vmapped), or, where that program's estimate
+exceeds --max_hours_per_run, as several programs of fewer seeds (BCQ-L and BEAR-L: seeds
+0,1 then 2), so that each run fits a working session; a seed trained in a smaller program
+is the same run as in the group (local.py derives each seed's keys alone). Runs go one
+after another, each seed in `runs/experiment/<domain>/<agent>_seed<s>` (resuming from its
+checkpoints if it was stopped). When a run finishes, its logs (evaluation.csv,
+learner.csv, run.json of every seed) are copied to
+`results/experiment/<domain>/<agent>_seed<s>/` and its seeds are written to the ledger
+`results/experiment/ledger.csv`, with its wall time. Those are committed, so a second
+call, on this machine or a fresh clone, skips every seed the ledger holds and runs the
+rest: a run done is never done again. `--hours` starts a run only if its estimate ends
+within that many hours, so a call can be fitted to the time a session has left.
 
 `--report` draws, from the committed logs only, one figure per domain in the style of
 the paper's Figure 1 (return and discounted cost against learner steps, mean +- 1 std
@@ -58,7 +63,13 @@ _TABLE = flags.DEFINE_string('table_prefix', os.path.join(_ROOT, 'results', 'tab
 _CONFIG = flags.DEFINE_multi_string('config', [], 'AGENT:field=value,... overrides.')
 _PLAN = flags.DEFINE_bool('plan', False, 'Print the grid, its estimated cost and the ledger.')
 _REPORT = flags.DEFINE_bool('report', False, 'Only draw the figures and write the table.')
-_MAX_GROUPS = flags.DEFINE_integer('max_groups', None, 'Stop after this many groups.')
+_MAX_GROUPS = flags.DEFINE_integer('max_groups', None, 'Stop after this many runs.')
+_MAX_HOURS = flags.DEFINE_float(
+    'max_hours_per_run', 2.25, 'Split a group whose one program would take longer than this '
+    '(the estimate of --plan) into programs of fewer seeds.')
+_HOURS = flags.DEFINE_float(
+    'hours', None, 'Start a run only if its estimate ends within this many hours of the '
+    'call\'s start (default: no limit).')
 
 
 class ExperimentError(ValueError):
@@ -66,11 +77,20 @@ class ExperimentError(ValueError):
 
 
 def read_ledger(path):
-  """{(domain, agent): row} of the groups done."""
-  if not os.path.exists(path):
-    return {}
-  with open(path, newline='') as f:
-    return {(r['domain'], r['agent']): r for r in csv.DictReader(f)}
+  """{(domain, agent): {seed: row}} of the seeds done (a row is one finished run)."""
+  ledger = {}
+  if os.path.exists(path):
+    with open(path, newline='') as f:
+      for row in csv.DictReader(f):
+        seeds = ledger.setdefault((row['domain'], row['agent']), {})
+        seeds.update({int(seed): row for seed in row['seeds'].split()})
+  return ledger
+
+
+def seeds_to_run(ledger, domain, agent, seeds):
+  """The seeds of the group that the ledger does not hold, in order."""
+  done = ledger.get((domain, agent), {})
+  return [seed for seed in seeds if seed not in done]
 
 
 def append_ledger(path, row):
@@ -104,14 +124,29 @@ def _parse_configs(items, agents):
     raise ExperimentError(str(e)) from None
 
 
+def run_hours(agent, num_seeds, steps):
+  """Hours of one program of `num_seeds` seeds on this machine: a group of seeds runs at
+  ~1.3x one seed's speed, and an evaluation episode takes ~1 s (0.8-1.3 s in the BC
+  groups of the ledger, whose learning is a few minutes). Pessimistic for CPQ, whose
+  CVAE phase is cheaper than its updates (its groups took 54-65 min against ~1.6 h)."""
+  speedup = 1.0 if num_seeds == 1 else 1.3
+  learning = num_seeds * steps / (speedup * _UPDATES_PER_SECOND[agent])
+  evaluation = num_seeds * (steps // _EVAL_EVERY.value + 1) * _EVAL_EPISODES.value * 1.0
+  return (learning + evaluation) / 3600.0
+
+
+def plan_runs(agent, seeds, steps, max_hours):
+  """The seeds in programs of the most seeds whose estimate is within `max_hours` (one at
+  least): [[0, 1, 2]] for CPQ, [[0, 1], [2]] for BCQ-L at 100k updates."""
+  size = max([n for n in range(1, len(seeds) + 1) if run_hours(agent, n, steps) <= max_hours],
+             default=1)
+  return [seeds[i:i + size] for i in range(0, len(seeds), size)]
+
+
 def estimate_hours(agents, domains, seeds, steps):
-  """Hours of the grid on this machine (grouped seeds at ~1.3x one seed's speed)."""
-  total = 0.0
-  for agent in agents:
-    per_group = len(seeds) * steps / (1.3 * _UPDATES_PER_SECOND[agent])
-    evaluation = len(seeds) * (steps // _EVAL_EVERY.value) * _EVAL_EPISODES.value * 5.0 / 10
-    total += len(domains) * (per_group + evaluation)
-  return total / 3600.0
+  """Hours of the grid on this machine, its groups split as `plan_runs` splits them."""
+  return len(domains) * sum(run_hours(agent, len(run), steps) for agent in agents
+                            for run in plan_runs(agent, seeds, steps, _MAX_HOURS.value))
 
 
 def run_grid(agents, domains, seeds, configs):
@@ -119,35 +154,51 @@ def run_grid(agents, domains, seeds, configs):
   ledger_path = os.path.join(_RESULTS.value, 'ledger.csv')
   ledger = read_ledger(ledger_path)
   done = 0
+  call_start = time.time()
   for domain in domains:
     for agent in agents:
-      if (domain, agent) in ledger:
-        print(f'{domain}/{agent}: done ({ledger[(domain, agent)]["finished"]}), skipped', flush=True)
+      todo = seeds_to_run(ledger, domain, agent, seeds)
+      if not todo:
+        finished = sorted({row['finished'] for row in ledger[(domain, agent)].values()})
+        print(f'{domain}/{agent}: done ({", ".join(finished)}), skipped', flush=True)
         continue
-      if _MAX_GROUPS.value is not None and done >= _MAX_GROUPS.value:
-        return
-      pattern = os.path.join(_RUNS.value, domain, f'{agent}_seed{{seed}}')
-      log = os.path.join(_RUNS.value, domain, f'{agent}.log')
-      os.makedirs(os.path.dirname(log), exist_ok=True)
-      command = group_command(domain, agent, seeds, pattern, _DATA_DIR.value, configs)
-      print(f'{domain}/{agent}: seeds {seeds}, {_STEPS.value} updates; log {log}', flush=True)
-      start = time.time()
-      with open(log, 'a') as f:
-        code = subprocess.call(command, stdout=f, stderr=subprocess.STDOUT)
-      if code != 0:
-        with open(log) as f:
-          last = (f.read().strip().splitlines() or [''])[-1]
-        raise ExperimentError(f'{domain}/{agent} failed (exit {code}): {last}')
-      for seed in seeds:
-        loggers.keep_run_logs(pattern.format(seed=seed),
-                              os.path.join(_RESULTS.value, domain, f'{agent}_seed{seed}'))
-      append_ledger(ledger_path, {
-          'domain': domain, 'agent': agent, 'seeds': ' '.join(map(str, seeds)),
-          'steps': _STEPS.value, 'dataset': f'mixed_{domain}/{_DATASET_CONFIG.value}',
-          'finished': time.strftime('%Y-%m-%dT%H:%M:%S'),
-          'wall_seconds': f'{time.time() - start:.0f}'})
-      done += 1
-      print(f'{domain}/{agent}: done in {(time.time() - start) / 60:.1f} min', flush=True)
+      for run in plan_runs(agent, todo, _STEPS.value, _MAX_HOURS.value):
+        if _MAX_GROUPS.value is not None and done >= _MAX_GROUPS.value:
+          return
+        hours = run_hours(agent, len(run), _STEPS.value)
+        if _HOURS.value is not None and (time.time() - call_start) / 3600 + hours > _HOURS.value:
+          print(f'{domain}/{agent}: seeds {run} (~{hours:.1f} h) would not end within '
+                f'--hours {_HOURS.value:g}; stopping here', flush=True)
+          return
+        _run(domain, agent, run, configs, ledger_path, loggers)
+        done += 1
+
+
+def _run(domain, agent, seeds, configs, ledger_path, loggers):
+  """Trains one program of the group's seeds, keeps their logs and writes them to the ledger."""
+  pattern = os.path.join(_RUNS.value, domain, f'{agent}_seed{{seed}}')
+  name = f'{agent}_seeds{"_".join(map(str, seeds))}'
+  log = os.path.join(_RUNS.value, domain, f'{name}.log')
+  os.makedirs(os.path.dirname(log), exist_ok=True)
+  command = group_command(domain, agent, seeds, pattern, _DATA_DIR.value, configs)
+  print(f'{domain}/{agent}: seeds {seeds}, {_STEPS.value} updates; log {log}', flush=True)
+  start = time.time()
+  with open(log, 'a') as f:
+    code = subprocess.call(command, stdout=f, stderr=subprocess.STDOUT)
+  if code != 0:
+    with open(log) as f:
+      last = (f.read().strip().splitlines() or [''])[-1]
+    raise ExperimentError(f'{domain}/{agent} failed (exit {code}): {last}')
+  for seed in seeds:
+    loggers.keep_run_logs(pattern.format(seed=seed),
+                          os.path.join(_RESULTS.value, domain, f'{agent}_seed{seed}'))
+  append_ledger(ledger_path, {
+      'domain': domain, 'agent': agent, 'seeds': ' '.join(map(str, seeds)),
+      'steps': _STEPS.value, 'dataset': f'mixed_{domain}/{_DATASET_CONFIG.value}',
+      'finished': time.strftime('%Y-%m-%dT%H:%M:%S'),
+      'wall_seconds': f'{time.time() - start:.0f}'})
+  print(f'{domain}/{agent}: seeds {seeds} done in {(time.time() - start) / 60:.1f} min',
+        flush=True)
 
 
 def normalised_scores(row, references, threshold):
@@ -211,12 +262,20 @@ def main(argv):
     data_dir = _DATA_DIR.value or mixed.default_data_dir()
     if _PLAN.value:
       ledger = read_ledger(os.path.join(_RESULTS.value, 'ledger.csv'))
-      todo = [(d, a) for d in domains for a in _AGENTS.value if (d, a) not in ledger]
+      runs = [(d, a, run) for d in domains for a in _AGENTS.value
+              for run in plan_runs(a, seeds_to_run(ledger, d, a, seeds), _STEPS.value,
+                                   _MAX_HOURS.value) if run]
+      groups_done = sum(not seeds_to_run(ledger, d, a, seeds)
+                        for d in domains for a in _AGENTS.value)
       hours = estimate_hours(_AGENTS.value, domains, seeds, _STEPS.value)
+      left = sum(run_hours(a, len(run), _STEPS.value) for _, a, run in runs)
       print(f'grid: {len(_AGENTS.value)} agents x {len(domains)} domains x {len(seeds)} seeds '
             f'at {_STEPS.value} updates: ~{hours:.1f} h on this machine (0.5M updates: '
-            f'~{hours * 500_000 / _STEPS.value:.0f} h); {len(ledger)} groups done, '
-            f'{len(todo)} to run: {", ".join(f"{d}/{a}" for d, a in todo) or "none"}')
+            f'~{hours * 500_000 / _STEPS.value:.0f} h); {groups_done} groups done, '
+            f'{len(runs)} runs to go (~{left:.1f} h):')
+      for d, a, run in runs:
+        print(f'  {d}/{a} seeds {",".join(map(str, run))}: '
+              f'~{run_hours(a, len(run), _STEPS.value):.1f} h')
       return
     if _REPORT.value:
       report(domains, data_dir)

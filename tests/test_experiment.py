@@ -24,12 +24,20 @@ def _experiment(tmp_path, data_dir, *args, domain='cheetah'):
 @pytest.mark.slow
 def test_a_group_runs_once_and_the_report_reads_the_committed_logs(small_data_dir, tmp_path):
   small_cheetah_data_dir = small_data_dir('cheetah')
-  first = _experiment(tmp_path, small_cheetah_data_dir)
+  # Each program limited to one seed: seed 0 runs and the call stops (--max_groups); the
+  # next call runs seed 1 only, since the ledger counts seeds, not whole groups.
+  split = ('--max_hours_per_run', '0')
+  first = _experiment(tmp_path, small_cheetah_data_dir, *split, '--max_groups', '1')
   assert first.returncode == 0, first.stderr[-3000:]
+  plan = _experiment(tmp_path, small_cheetah_data_dir, *split, '--plan')
+  assert '0 groups done, 1 runs to go' in plan.stdout and 'cheetah/bc_safe seeds 1:' in plan.stdout
+  rest = _experiment(tmp_path, small_cheetah_data_dir, *split)
+  assert rest.returncode == 0, rest.stderr[-3000:]
+  assert 'seeds [1], 40 updates' in rest.stdout and 'seeds [0]' not in rest.stdout
   with open(tmp_path / 'results' / 'ledger.csv', newline='') as f:
-    (row,) = list(csv.DictReader(f))
-  assert (row['domain'], row['agent'], row['seeds'], row['steps']) == ('cheetah', 'bc_safe',
-                                                                       '0 1', '40')
+    rows = list(csv.DictReader(f))
+  assert [(r['domain'], r['agent'], r['seeds'], r['steps']) for r in rows] == [
+      ('cheetah', 'bc_safe', '0', '40'), ('cheetah', 'bc_safe', '1', '40')]
   for seed in (0, 1):
     logs = tmp_path / 'results' / 'cheetah' / f'bc_safe_seed{seed}'
     assert {'evaluation.csv', 'learner.csv', 'run.json'} <= set(os.listdir(logs))
@@ -41,7 +49,7 @@ def test_a_group_runs_once_and_the_report_reads_the_committed_logs(small_data_di
   assert 'cheetah/bc_safe: done' in second.stdout and 'skipped' in second.stdout
   assert not (tmp_path / 'runs' / 'cheetah' / 'bc_safe_seed0').exists()
   plan = _experiment(tmp_path, small_cheetah_data_dir, '--plan')
-  assert '1 groups done, 0 to run' in plan.stdout, plan.stdout
+  assert '1 groups done, 0 runs to go' in plan.stdout, plan.stdout
   # The table: final figures over the two seeds and the DSRL-normalised scores.
   with open(tmp_path / 'table.csv', newline='') as f:
     (table,) = list(csv.DictReader(f))
@@ -61,6 +69,18 @@ def test_a_group_runs_once_and_the_report_reads_the_committed_logs(small_data_di
     assert sorted(r['domain'] for r in csv.DictReader(f)) == ['cheetah', 'walker']
   assert '| walker | bc_safe | 1 | 20 |' in (tmp_path / 'table.md').read_text()
   assert (tmp_path / 'results' / 'figure1_walker.png').stat().st_size > 10_000
+
+
+def test_plan_splits_only_the_groups_too_long_for_one_run(tmp_path):
+  proc = subprocess.run([sys.executable, os.path.join(_ROOT, 'launch', 'experiment.py'),
+                         '--agents', 'cpq,bcq_lag', '--domains', 'walker', '--plan',
+                         '--results', str(tmp_path / 'results')],
+                        capture_output=True, text=True, timeout=300)
+  assert proc.returncode == 0, proc.stderr[-2000:]
+  runs = [line.split(':')[0].strip() for line in proc.stdout.splitlines()
+          if line.startswith('  ')]
+  assert runs == ['walker/cpq seeds 0,1,2', 'walker/bcq_lag seeds 0,1', 'walker/bcq_lag seeds 2']
+  assert '0 groups done, 3 runs to go' in proc.stdout
 
 
 def test_bad_flags_are_one_line(tmp_path):
