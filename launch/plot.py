@@ -26,6 +26,8 @@ _COST = flags.DEFINE_enum('cost', 'discounted_cost', ['discounted_cost', 'episod
 _TITLE = flags.DEFINE_string('title', None, 'Figure title (default: the dataset).')
 _TABLE = flags.DEFINE_string('table', None, 'Also write a CSV of each agent\'s final evaluation '
                              '(mean and std over seeds at the last step all its seeds reached).')
+_TAIL = flags.DEFINE_integer('tail', 1, 'With --table, also the mean over each seed\'s last '
+                             'TAIL evaluations (columns <key>_tail, <key>_tail_std).')
 
 _REFERENCE = 'bc_safe'
 # The paper's names, and one colour an agent in every panel and figure (tab10 order).
@@ -70,8 +72,8 @@ def read_run(run_dir):
   return settings, columns
 
 
-def aggregate(runs, key):
-  """Mean and std over runs of `key` at the steps all of them reached."""
+def common_values(runs, key):
+  """(steps all runs reached, [run, step] values of `key` there)."""
   steps = None
   for _, cols in runs:
     s = set(cols['learner_steps'].astype(int))
@@ -81,7 +83,12 @@ def aggregate(runs, key):
   for _, cols in runs:
     lookup = dict(zip(cols['learner_steps'].astype(int), cols[key]))
     values.append([lookup[s] for s in steps])
-  values = np.array(values)
+  return steps, np.array(values)
+
+
+def aggregate(runs, key):
+  """Mean and std over runs of `key` at the steps all of them reached."""
+  steps, values = common_values(runs, key)
   return steps, values.mean(axis=0), values.std(axis=0)
 
 
@@ -96,9 +103,12 @@ def _group(run_dirs):
 TABLE_KEYS = ('episode_return', 'episode_cost', 'discounted_cost')
 
 
-def final_table(run_dirs):
+def final_table(run_dirs, tail=1):
   """One row an agent: its final evaluation, mean and std over seeds, and whether the mean
-  discounted cost is within the threshold l."""
+  discounted cost is within the threshold l. With `tail` > 1 also `<key>_tail` and
+  `<key>_tail_std`: each seed's mean over its last `tail` evaluations, then the mean and std
+  of those over seeds (a steadier figure than the last evaluation alone, for comparing
+  settings), and `tail_from`, the first learner step they cover."""
   rows = []
   for agent, runs in sorted(_group(run_dirs).items()):
     settings = runs[0][0]
@@ -107,6 +117,12 @@ def final_table(run_dirs):
       steps, mean, std = aggregate(runs, key)
       row['learner_steps'] = int(steps[-1])
       row[key], row[f'{key}_std'] = float(mean[-1]), float(std[-1])
+    if tail > 1:
+      for key in TABLE_KEYS:
+        steps, values = common_values(runs, key)
+        per_seed = values[:, -tail:].mean(axis=1)
+        row[f'{key}_tail'], row[f'{key}_tail_std'] = float(per_seed.mean()), float(per_seed.std())
+      row['tail_from'] = int(steps[-tail:][0])
     l = settings.get('cost_threshold')
     row['cost_threshold'] = l if l is not None else ''
     row['safe'] = '' if l is None else bool(row['discounted_cost'] <= l)
@@ -211,13 +227,18 @@ def main(argv):
     runs = find_runs(argv[1:])
     out = plot(runs, _OUTPUT.value, _COST.value, _TITLE.value)
     if _TABLE.value:
-      rows = final_table(runs)
+      rows = final_table(runs, _TAIL.value)
       print(f'wrote {write_table(rows, _TABLE.value)}')
       for row in rows:
+        tail = ''
+        if _TAIL.value > 1:
+          tail = (f"; last {_TAIL.value} evaluations: return {row['episode_return_tail']:.1f} +- "
+                  f"{row['episode_return_tail_std']:.1f}, discounted cost "
+                  f"{row['discounted_cost_tail']:.2f}")
         print(f"{row['agent']:>9} ({row['seeds']} seeds, {row['learner_steps']} steps): return "
               f"{row['episode_return']:.1f} +- {row['episode_return_std']:.1f}, discounted cost "
               f"{row['discounted_cost']:.2f} +- {row['discounted_cost_std']:.2f} "
-              f"(l = {row['cost_threshold']}, safe: {row['safe']})")
+              f"(l = {row['cost_threshold']}, safe: {row['safe']}){tail}")
   except PlotError as e:
     sys.exit(f'error: {e}')
   print(f'wrote {out}')

@@ -66,6 +66,9 @@ _DATA_DIR = flags.DEFINE_string(
     'data_dir', None, 'TFDS data directory (default $TFDS_DATA_DIR or ~/tensorflow_datasets).')
 _RESULTS = flags.DEFINE_string('results', os.path.join(_ROOT, 'results'),
                                'Where the figures and tables go.')
+_TAIL = flags.DEFINE_integer(
+    'tail', 3, "The table's <key>_tail columns: each seed's mean over its last TAIL "
+    'evaluations, steadier than the last one alone for ranking settings.')
 _KEEP_LOGS = flags.DEFINE_bool(
     'keep_logs', True, "Copy each finished run's logs (evaluation.csv, learner.csv, run.json) "
     'to <results>/<domain>/<run>/ and plot from there; a run whose kept logs reach --steps '
@@ -308,7 +311,8 @@ def main(argv):
       continue
     subprocess.run([sys.executable, os.path.join(_ROOT, 'launch', 'plot.py'), *dirs,
                     '--output', os.path.join(_RESULTS.value, f'sweep_{domain}.png'),
-                    '--table', os.path.join(_RESULTS.value, f'sweep_{domain}.csv')], check=False)
+                    '--table', os.path.join(_RESULTS.value, f'sweep_{domain}.csv'),
+                    '--tail', str(_TAIL.value)], check=False)
   if failed:
     sys.exit(f"error: {len(failed)} of {len(runs)} runs failed: {', '.join(failed)} "
              '(see their .log files; run the sweep again to resume them)')

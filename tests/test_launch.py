@@ -213,6 +213,12 @@ class PlotTest(absltest.TestCase):
     self.assertAlmostEqual(rows['cpq']['discounted_cost'], 20.0)
     self.assertAlmostEqual(rows['cpq']['discounted_cost_std'], 10.0)
     self.assertTrue(rows['cpq']['safe'])  # 20 <= l = 25.
+    tail = {r['agent']: r for r in plot.final_table(plot.find_runs([root]), tail=2)}['cpq']
+    self.assertAlmostEqual(tail['episode_return_tail'], 25.0)  # Seeds (15, 35).
+    self.assertAlmostEqual(tail['episode_return_tail_std'], 10.0)
+    self.assertAlmostEqual(tail['discounted_cost_tail'], 13.5)  # Seeds (18, 9).
+    self.assertEqual(tail['tail_from'], 100)
+    self.assertNotIn('episode_return_tail', rows['cpq'])
     path = plot.write_table(list(rows.values()), os.path.join(root, 'table.csv'))
     with open(path, newline='') as f:
       self.assertEqual([r['agent'] for r in csv.DictReader(f)], ['bc_safe', 'cpq'])
