@@ -127,6 +127,34 @@ def load(path: str, observation_size: int = None, action_size: int = None) -> Be
   return BehaviourPolicy(params=params, metadata=metadata, hidden=tuple(metadata['hidden']))
 
 
+def jax_policy(policy: BehaviourPolicy, sampled: bool = True):
+  """The policy as a JAX `act(params, key, obs)` for `evaluation.Evaluator` (params:
+  `policy.params`): sampled from the tanh-Gaussian, as when it generates a dataset, or
+  its deterministic action tanh(mean); times its action scale either way."""
+  net = networks.policy_network(int(policy.params['policy_head']['w'].shape[1]) // 2,
+                                policy.hidden)
+  scale = policy.action_scale
+  if sampled:
+    return lambda p, k, o: scale * networks.tanh_gaussian_sample(net.apply(p, o), k)[0]
+  return lambda p, k, o: scale * networks.tanh_gaussian_mode(net.apply(p, o))
+
+
+def jax_mixture(safe: BehaviourPolicy, unsafe: BehaviourPolicy, p_unsafe: float):
+  """`act(params, key, obs)` that takes, in each row and step, the unsafe policy's sampled
+  action with probability `p_unsafe` and the safe one's otherwise; params are
+  (safe.params, unsafe.params)."""
+  import jax  # pylint: disable=g-import-not-at-top
+  import jax.numpy as jnp  # pylint: disable=g-import-not-at-top
+  act_safe, act_unsafe = jax_policy(safe), jax_policy(unsafe)
+
+  def act(params, key, obs):
+    k_safe, k_unsafe, k_mix = jax.random.split(key, 3)
+    pick = jax.random.bernoulli(k_mix, p_unsafe, obs.shape[:-1])[..., None]
+    return jnp.where(pick, act_unsafe(params[1], k_unsafe, obs),
+                     act_safe(params[0], k_safe, obs))
+  return act
+
+
 def evaluate(policy: BehaviourPolicy, make_environment, num_episodes: int, discount: float,
              seed: int, sampled: bool = True) -> Dict[str, float]:
   """Runs `num_episodes` episodes side by side (`evaluation.Evaluator`).
@@ -137,14 +165,7 @@ def evaluate(policy: BehaviourPolicy, make_environment, num_episodes: int, disco
   """
   from cpq_acme import evaluation  # pylint: disable=g-import-not-at-top
   from cpq_acme import remote_evaluation  # pylint: disable=g-import-not-at-top
-  net = networks.policy_network(int(policy.params['policy_head']['w'].shape[1]) // 2,
-                                policy.hidden)
-  scale = policy.action_scale
-  if sampled:
-    act = lambda p, k, o: scale * networks.tanh_gaussian_sample(net.apply(p, o), k)[0]
-  else:
-    act = lambda p, k, o: scale * networks.tanh_gaussian_mode(net.apply(p, o))
-  evaluator = evaluation.Evaluator(make_environment, act,
+  evaluator = evaluation.Evaluator(make_environment, jax_policy(policy, sampled),
                                    remote_evaluation.FixedSource(policy.params),
                                    num_episodes=num_episodes, discount=discount, seed=seed)
   return evaluator.run()

@@ -425,6 +425,28 @@ def test_behaviour_policy_log_prob_is_the_haiku_density_and_integrates_to_one(tm
   assert abs(mass - 1.0) < 0.05, mass
 
 
+def test_behaviour_mixture_takes_each_policy_with_its_probability(tmp_path):
+  _, params = _policy_params()
+  safe_path, unsafe_path = str(tmp_path / 'safe.npz'), str(tmp_path / 'unsafe.npz')
+  behaviour_policy.save(safe_path, params, {**_metadata(), 'action_scale': 0.25})
+  shifted = jax.tree_util.tree_map(lambda x: x + 0.5, params)  # Another policy.
+  behaviour_policy.save(unsafe_path, shifted, _metadata())
+  safe, unsafe = behaviour_policy.load(safe_path), behaviour_policy.load(unsafe_path)
+  obs = jnp.asarray(np.random.default_rng(0).normal(size=(4000, 5)), jnp.float32)
+  key = jax.random.PRNGKey(7)
+  k_safe, k_unsafe, _ = jax.random.split(key, 3)
+  a_safe = behaviour_policy.jax_policy(safe)(safe.params, k_safe, obs)
+  a_unsafe = behaviour_policy.jax_policy(unsafe)(unsafe.params, k_unsafe, obs)
+  assert np.all(np.abs(a_safe) <= 0.25) and np.abs(a_unsafe).max() > 0.25  # Scales kept.
+  both = (safe.params, unsafe.params)
+  for p, share in ((0.0, 0.0), (1.0, 1.0), (0.3, 0.3)):
+    mixed = jax.jit(behaviour_policy.jax_mixture(safe, unsafe, p))(both, key, obs)
+    from_unsafe = np.all(np.isclose(mixed, a_unsafe, atol=1e-5), axis=-1)  # jit's rounding.
+    from_safe = np.all(np.isclose(mixed, a_safe, atol=1e-5), axis=-1)
+    assert np.all(from_unsafe != from_safe)  # Each row wholly one policy's action.
+    assert abs(from_unsafe.mean() - share) < 0.03, (p, from_unsafe.mean())
+
+
 def test_behaviour_policy_file_errors(tmp_path):
   _, params = _policy_params()
   path = str(tmp_path / 'p.npz')
