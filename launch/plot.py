@@ -34,7 +34,9 @@ _REFERENCE = 'bc_safe'
 NAMES = {'cpq': 'CPQ', 'bc_safe': 'BC-Safe', 'bc_all': 'BC-All', 'bcq_lag': 'BCQ-L',
          'bear_lag': 'BEAR-L', 'cbpl': 'CBPL'}
 _COLOURS = {'cpq': 'C0', 'bc_all': 'C1', 'bcq_lag': 'C2', 'bear_lag': 'C3', 'cbpl': 'C4'}
-_OTHER_COLOURS = ('C5', 'C7', 'C8', 'C9', 'C6')  # Other labels (a sweep's variants), in turn.
+# For other labels (a sweep's variants), in turn: those of no agent in the figure first.
+_PALETTE = tuple(f'C{i}' for i in range(10)) + ('navy', 'darkgoldenrod', 'teal', 'crimson',
+                                                'black', 'lime')
 
 
 class PlotError(ValueError):
@@ -136,9 +138,13 @@ def write_table(rows, path):
 
 
 def colours(labels):
-  """{label: colour}: the agents' own (`_COLOURS`), then the others' in sorted order."""
-  others = iter(_OTHER_COLOURS * (1 + len(labels) // len(_OTHER_COLOURS)))
-  return {label: _COLOURS.get(label) or next(others) for label in sorted(labels)}
+  """{label: colour}: the agents' own (`_COLOURS`); the other labels, in sorted order, the
+  colours left (BC-Safe is the magenta reference line and takes none)."""
+  labels = sorted(set(labels) - {_REFERENCE})
+  fixed = {label: _COLOURS[label] for label in labels if label in _COLOURS}
+  free = [c for c in _PALETTE if c not in fixed.values()]
+  others = [label for label in labels if label not in fixed]
+  return {**fixed, **{label: free[i % len(free)] for i, label in enumerate(others)}}
 
 
 def _draw(groups, ax_r, ax_c, cost_key='discounted_cost', palette=None):

@@ -198,8 +198,10 @@ class PlotTest(absltest.TestCase):
                      ['BC-All (1 seed)', 'BC-Safe (1 seed)', 'CPQ (1 seed)',
                       'threshold l = 25'])
     plt.close(fig)
-    self.assertEqual(plot.colours(['cpq', 'z', 'cpq[x=1]']),
-                     {'cpq': 'C0', 'cpq[x=1]': 'C5', 'z': 'C7'})
+    self.assertEqual(plot.colours(['bc_safe', 'cpq', 'z', 'cpq[x=1]']),
+                     {'cpq': 'C0', 'cpq[x=1]': 'C1', 'z': 'C2'})
+    many = plot.colours([f'v{i}' for i in range(12)])
+    self.assertLen(set(many.values()), 12)  # A sweep's variants: no colour twice.
 
   def test_final_table_is_the_last_common_step_over_seeds(self):
     root = _tmpdir(self)
