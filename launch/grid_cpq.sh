@@ -9,7 +9,7 @@
 #   critics in the CVAE phase pretrain_critics (false) | true
 # Figures and tables: results/grid/sweep_<domain>.{png,csv}; each finished run's logs in
 # results/grid/<domain>/<run>/ (commit them: a later call, on a fresh clone too, skips
-# those runs). Two runs at a time on this 2-core machine; ~2.5 h a domain here.
+# those runs). Two runs at a time on this 2-core machine, ~47 min a pair: ~3 h a domain here.
 #
 #   nohup launch/grid_cpq.sh walker > runs/grid_walker.log 2>&1 &
 #   SEEDS=0,1,2 STEPS=100000 launch/grid_cpq.sh cheetah --num_cpus 4
