@@ -67,7 +67,7 @@ _DATA_DIR = flags.DEFINE_string(
 _RESULTS = flags.DEFINE_string('results', os.path.join(_ROOT, 'results'),
                                'Where the figures and tables go.')
 _TAIL = flags.DEFINE_integer(
-    'tail', 3, "The table's <key>_tail columns: each seed's mean over its last TAIL "
+    'table_tail', 3, "The table's <key>_tail columns: each seed's mean over its last TAIL "
     'evaluations, steadier than the last one alone for ranking settings.')
 _KEEP_LOGS = flags.DEFINE_bool(
     'keep_logs', True, "Copy each finished run's logs (evaluation.csv, learner.csv, run.json) "
