@@ -23,11 +23,11 @@ from typing import Dict, List
 
 import numpy as np
 
+from cpq_acme import data
 from cpq_acme import types
 
 KEYS = ('observations', 'next_observations', 'actions', 'rewards', 'costs', 'terminals',
         'timeouts')
-SELECTIONS = ('all', 'safe', 'unsafe')
 
 
 class DSRLFileError(ValueError):
@@ -108,8 +108,9 @@ def select(arrays: Dict[str, np.ndarray], selection: str, cost_threshold: float,
            discount: float) -> Dict[str, np.ndarray]:
   """The arrays of the episodes whose discounted cost sum_t discount^t c_t is at most
   `cost_threshold` ('safe'), above it ('unsafe'), or all of them ('all')."""
-  if selection not in SELECTIONS:
-    raise ValueError(f'unknown selection {selection!r}: choose one of {", ".join(SELECTIONS)}')
+  if selection not in data.SELECTIONS:
+    raise ValueError(f'unknown selection {selection!r}: choose one of '
+                     f'{", ".join(data.SELECTIONS)}')
   if selection == 'all':
     return arrays
   ends = episode_ends(arrays)

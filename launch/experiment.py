@@ -150,7 +150,6 @@ def estimate_hours(agents, domains, seeds, steps):
 
 
 def run_grid(agents, domains, seeds, configs):
-  from cpq_acme import loggers
   ledger_path = os.path.join(_RESULTS.value, 'ledger.csv')
   ledger = read_ledger(ledger_path)
   done = 0
@@ -170,12 +169,13 @@ def run_grid(agents, domains, seeds, configs):
           print(f'{domain}/{agent}: seeds {run} (~{hours:.1f} h) would not end within '
                 f'--hours {_HOURS.value:g}; stopping here', flush=True)
           return
-        _run(domain, agent, run, configs, ledger_path, loggers)
+        _run(domain, agent, run, configs, ledger_path)
         done += 1
 
 
-def _run(domain, agent, seeds, configs, ledger_path, loggers):
+def _run(domain, agent, seeds, configs, ledger_path):
   """Trains one program of the group's seeds, keeps their logs and writes them to the ledger."""
+  from cpq_acme import loggers
   pattern = os.path.join(_RUNS.value, domain, f'{agent}_seed{{seed}}')
   name = f'{agent}_seeds{"_".join(map(str, seeds))}'
   log = os.path.join(_RUNS.value, domain, f'{name}.log')

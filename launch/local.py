@@ -16,8 +16,8 @@ written by launch/export_dsrl.py or by DSRL tools) of the --domain's environment
 
     python launch/local.py --agent bc_safe --domain walker --dataset walker.hdf5
 
-whose 'safe' and 'unsafe' episodes, lacking labels, are chosen by discounted cost against l. Logs (CSV and TensorBoard), checkpoints and `run.json` go to
---workdir; running the same command again resumes from the newest checkpoint.
+whose 'safe' and 'unsafe' episodes, lacking labels, are chosen by discounted cost against
+l. Logs (CSV and TensorBoard), checkpoints and `run.json` go to --workdir; running the same command again resumes from the newest checkpoint.
 Evaluation follows the paper: every 5000 learner steps, 10 episodes.
 
 With `--seeds`, the seeds train together in one jitted program (`cpq_acme.seed_group`:
@@ -30,6 +30,7 @@ if any seed failed.
 """
 
 import dataclasses
+import functools
 import json
 import os
 import sys
@@ -102,13 +103,11 @@ def _data_source(domain: str):
     if not os.path.isfile(name):
       raise dsrl.DSRLFileError(f'DSRL file {name} does not exist')
     spec = environments.domain_spec(domain)
-    arrays = {}
+    arrays = functools.cache(lambda: dsrl.read_hdf5(name))  # CPQ loads twice: all and safe.
 
     def load_dsrl(selection):
-      if not arrays:  # Read once: CPQ loads all the data and its safe episodes.
-        arrays.update(dsrl.read_hdf5(name))
       return dsrl.to_transitions(
-          dsrl.select(arrays, selection, spec.cost_threshold, spec.discount))
+          dsrl.select(arrays(), selection, spec.cost_threshold, spec.discount))
     stem = os.path.splitext(os.path.basename(name))[0]
     return f'dsrl:{os.path.normpath(name)}', f'dsrl_{stem}', load_dsrl
 
@@ -119,10 +118,11 @@ def _data_source(domain: str):
   if data_domain != domain:
     raise data.DatasetError(f'dataset {dataset} is of domain {data_domain}, not {domain}')
 
+  dataset_dir = functools.cache(lambda: mixed.build(  # Built or checked once.
+      data_domain, builder_config, data_dir=_DATA_DIR.value or mixed.default_data_dir()))
+
   def load_rlds(selection):
-    dataset_dir = mixed.build(data_domain, builder_config,
-                              data_dir=_DATA_DIR.value or mixed.default_data_dir())
-    return data.load_transitions(dataset_dir, selection=selection)
+    return data.load_transitions(dataset_dir(), selection=selection)
   return dataset, dataset.replace('/', '_'), load_rlds
 
 

@@ -115,14 +115,15 @@ def final_table(run_dirs, tail=1):
   for agent, runs in sorted(_group(run_dirs).items()):
     settings = runs[0][0]
     row = {'agent': agent, 'seeds': len(runs), 'dataset': settings.get('dataset', '')}
+    values = {key: common_values(runs, key) for key in TABLE_KEYS}
     for key in TABLE_KEYS:
-      steps, mean, std = aggregate(runs, key)
+      steps, final = values[key][0], values[key][1][:, -1]
       row['learner_steps'] = int(steps[-1])
-      row[key], row[f'{key}_std'] = float(mean[-1]), float(std[-1])
+      row[key], row[f'{key}_std'] = float(final.mean()), float(final.std())
     if tail > 1:
       for key in TABLE_KEYS:
-        steps, values = common_values(runs, key)
-        per_seed = values[:, -tail:].mean(axis=1)
+        steps, per_step = values[key]
+        per_seed = per_step[:, -tail:].mean(axis=1)
         row[f'{key}_tail'], row[f'{key}_tail_std'] = float(per_seed.mean()), float(per_seed.std())
       row['tail_from'] = int(steps[-tail:][0])
     l = settings.get('cost_threshold')
