@@ -39,8 +39,14 @@ def constant_policy(params, key, obs):
 
 
 def linear_policy(params, key, obs):
+  """State feedback, one gain per actuator on one observation entry, clipped to [-1, 1].
+
+  Elementwise on purpose: a matrix product is not batch-invariant (XLA's CPU kernels for
+  one row and for two may sum in different orders, machine by machine), and cheetah's
+  dynamics grow that last bit into a different episode within 1000 steps.
+  """
   del key
-  return jnp.tanh(obs @ params['w'])
+  return jnp.clip(obs[..., :params['w'].shape[0]] * params['w'], -1.0, 1.0)
 
 
 class CostRecorder:
@@ -104,8 +110,8 @@ def test_constant_actions_match_sequential_loop_exactly(sizes, value):
 
 
 def test_state_feedback_policy_matches_sequential_and_discounted_cost(sizes):
-  observation_size, action_size = sizes
-  w = jax.random.normal(jax.random.PRNGKey(1), (observation_size, action_size)) * 0.5
+  _, action_size = sizes
+  w = jax.random.normal(jax.random.PRNGKey(1), (action_size,)) * 2.0
   source = helpers.FixedVariableSource({'w': w})
   evaluator = evaluation.Evaluator(make_cheetah, linear_policy, source, num_episodes=2,
                                    discount=GAMMA, seed=4)
