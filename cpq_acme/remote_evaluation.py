@@ -89,7 +89,14 @@ class _EvaluatorActor:
 
 
 class RayEvaluations:
-  """Evaluations by `num_actors` evaluator actors in their own processes (Ray)."""
+  """Evaluations by `num_actors` evaluator actors in their own processes (Ray).
+
+  `xla_single_thread` (default) runs each actor's XLA on one thread, so that an actor holds
+  one core. Its figures then equal those of an inline evaluation under the same XLA flags;
+  against a multi-threaded inline evaluation they may differ on some CPUs, where the two
+  matrix-product kernels round differently and the dynamics grow the last bit into other
+  episodes (both are evaluations of the same policy; neither is more correct).
+  """
 
   def __init__(self, make_evaluator: Callable[[core.VariableSource], evaluation.Evaluator],
                num_actors: int = 1, xla_single_thread: bool = True):

@@ -39,6 +39,11 @@ def constant_policy(params, key, obs):
 
 
 def linear_policy(params, key, obs):
+  del key
+  return jnp.tanh(obs @ params['w'])
+
+
+def gain_policy(params, key, obs):
   """State feedback, one gain per actuator on one observation entry, clipped to [-1, 1].
 
   Elementwise on purpose: a matrix product is not batch-invariant (XLA's CPU kernels for
@@ -113,13 +118,13 @@ def test_state_feedback_policy_matches_sequential_and_discounted_cost(sizes):
   _, action_size = sizes
   w = jax.random.normal(jax.random.PRNGKey(1), (action_size,)) * 2.0
   source = helpers.FixedVariableSource({'w': w})
-  evaluator = evaluation.Evaluator(make_cheetah, linear_policy, source, num_episodes=2,
+  evaluator = evaluation.Evaluator(make_cheetah, gain_policy, source, num_episodes=2,
                                    discount=GAMMA, seed=4)
   result = evaluator.run(evaluation=2)
   episodes = evaluator.last_episodes
   seeds = evaluator.episode_seeds(2)
   np.testing.assert_array_equal(episodes['seed'], seeds)
-  sequential, costs = _sequential(make_cheetah, linear_policy, source, seeds)
+  sequential, costs = _sequential(make_cheetah, gain_policy, source, seeds)
   _assert_same(episodes, sequential, rtol=1e-6)
   assert np.all(episodes['episode_cost'] > 1.0)  # The policy applies torque.
   assert np.std(episodes['episode_return']) > 0  # Different seeds, different episodes.
