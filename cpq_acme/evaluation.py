@@ -12,13 +12,13 @@ sum_t gamma^t c_t (and the discounted return). Per-episode values are kept in
 Seeds: evaluation k of an evaluator with seed s runs its episode j in
 `make_environment(EVAL_SEED_OFFSET + (s * 100_000 + k * num_episodes + j) % 2^31)`.
 The offset (2^31) keeps evaluation episodes apart from the training and dataset seeds,
-which are below it; the same (s, k) always gives the same episodes, successive
+which are below it; the same (s, k) always gives the same environment seeds, successive
 evaluations see new initial states, and evaluators with seeds 0 to 21474 use disjoint
 seeds (10,000 evaluations of 10 episodes each). The policy's key is
 fold_in(PRNGKey(s), k). On one machine the same (s, k) gives the same episodes; across
 machines, or against a one-environment loop, a network policy may not: XLA's CPU matrix
 products may round an [N, O] batch differently from one row, and the dynamics grow that
-last bit into a different episode within a few hundred steps. The batched run equals the
+last bit into a different episode (cheetah, 1000 steps). The batched run equals the
 sequential loop exactly for batch-invariant (elementwise) policies (tested).
 
 Policies: a plain `policy(params, key, obs[B, O]) -> actions[B, A]` (as the builders'

@@ -55,10 +55,15 @@ def _learner(seed=0):
   return builder.make_learner(iterator, jax.random.PRNGKey(seed))
 
 
-# The evaluator processes run XLA with this process's settings (xla_single_thread=False): on
-# some CPUs (the AMD EPYC of session 11) XLA's single-threaded Eigen matrix products round
-# differently from the multi-threaded ones, and 1000 cheetah steps grow that into another
-# return (70.1 against 67.4 here), so only equal settings give equal figures.
+def _remote():
+  """One evaluator process running XLA with this process's settings.
+
+  `xla_single_thread=False`: on some CPUs (the AMD EPYC of session 11) XLA's single-threaded
+  Eigen matrix products round differently from the multi-threaded ones, and 1000 cheetah
+  steps grow that into another return (70.1 against 67.4 there), so only equal settings
+  give the inline figures.
+  """
+  return remote_evaluation.RayEvaluations(make_evaluator, num_actors=1, xla_single_thread=False)
 
 
 def _figures(summary):
@@ -75,7 +80,7 @@ def test_evaluator_process_gives_the_inline_figures_and_survives_a_kill(ray_sess
   expected = [_figures(s) for s in inline.drain()]
   assert [e['evaluation'] for e in expected] == [0, 1]
 
-  remote = remote_evaluation.RayEvaluations(make_evaluator, num_actors=1, xla_single_thread=False)
+  remote = _remote()
   try:
     pid = ray_session.get(remote.actors[0].pid.remote())
     remote.submit(0, 0, params)
@@ -113,7 +118,7 @@ def test_offline_run_with_evaluator_processes_matches_inline_and_resumes(ray_ses
   # A process run that stops (here: an exception) after its first evaluation result has
   # come back, with later evaluations requested and unanswered.
   workdir = str(tmp_path / 'process')
-  remote = remote_evaluation.RayEvaluations(make_evaluator, num_actors=1, xla_single_thread=False)
+  remote = _remote()
   seen = []
 
   def stop_after_two(summary):
@@ -131,7 +136,7 @@ def test_offline_run_with_evaluator_processes_matches_inline_and_resumes(ray_ses
   assert extra['pending_evaluations']  # The stopped run left requests unanswered.
   # Run again: the learner resumes from its checkpoint and the evaluations the checkpoint
   # lists as unanswered are submitted again; every evaluation is then logged.
-  remote = remote_evaluation.RayEvaluations(make_evaluator, num_actors=1, xla_single_thread=False)
+  remote = _remote()
   try:
     last = offline_training.run(_learner(), remote, schedule, workdir,
                                 CONFIG.updates_per_call, progress=False)
