@@ -28,13 +28,19 @@ RUN_FLAGS ?= --agent cpq --dataset mixed_walker/small --steps 5000 --eval_every 
 run: $(STAMP)
 	$(PY) launch/local.py $(RUN_FLAGS)
 
+# Two pytest-xdist workers: most tests keep one core busy (one learner update is too small
+# for XLA's threads); tests that start Ray share one worker (xdist_group). TEST_WORKERS=0
+# runs the suite in this one process.
+TEST_WORKERS ?= 2
+PYTEST := $(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadgroup
+
 test: $(STAMP)
-	$(PY) -m pytest -q --durations=15 tests
+	$(PYTEST) --durations=15 tests
 
 # The suite without the tests marked slow (end-to-end runs, Ray, the tfds build CLI, Beam,
 # killed runs, the longest tiny-CMDP learning runs): a few minutes on 2 cores. CI runs `make test`.
 test-fast: $(STAMP)
-	$(PY) -m pytest -q -m "not slow" tests
+	$(PYTEST) -m "not slow" tests
 
 clean:
 	rm -rf $(VENV)

@@ -21,17 +21,26 @@ def small_data_dir(tmp_path_factory):
   """`small_data_dir(domain)`: a TFDS data_dir holding mixed_<domain>/small, built on first use.
 
   Every domain's dataset lies in the same directory (`<dir>/mixed_<domain>/small/<version>`);
-  the tests only read it.
+  the tests only read it. Under pytest-xdist (`make test` runs two workers) the directory
+  is shared by the workers of the run and each build holds a file lock, so a dataset is
+  built once per run, not once per worker: the first worker to ask builds it, the others
+  wait and find it prepared.
   """
+  import filelock
   from rlds_builders import mixed
-  directory = str(tmp_path_factory.mktemp('tfds_small'))
+  base = tmp_path_factory.getbasetemp()
+  if os.environ.get('PYTEST_XDIST_WORKER'):  # <run>/popen-gw0: the run's directory is above.
+    base = base.parent
+  directory = base / 'tfds_small'
+  directory.mkdir(exist_ok=True)
   built = set()
 
   def get(domain: str) -> str:
     if domain not in built:
-      mixed.build(domain, 'small', data_dir=directory, num_workers=1)
+      with filelock.FileLock(str(directory / f'{domain}.lock')):
+        mixed.build(domain, 'small', data_dir=str(directory), num_workers=1)
       built.add(domain)
-    return directory
+    return str(directory)
 
   return get
 

@@ -18,6 +18,9 @@ from cpq_acme import remote_evaluation
 from cpq_acme import types
 from cpq_acme.agents import bc
 
+# Under pytest-xdist the tests that start a Ray cluster run on one worker, one at a time.
+pytestmark = pytest.mark.xdist_group('ray')
+
 DOMAIN = 'cheetah'
 OBS, ACT = 17, 6
 CONFIG = bc.BCConfig(selection='all', hidden=(16, 16), batch_size=64, updates_per_call=10)

@@ -3,8 +3,11 @@
 The reading tests take the session's mixed_<domain>/small of every domain (built once per
 pytest run from the committed behaviour policies, see conftest.py) and use nothing but
 `tfds.builder_from_directory`, tf.data and `rlds.transformations`. The command-line
-tests run `tfds build rlds_builders/mixed_cheetah`: the full build (slow) must give the
-same data as the Python API, and a build without policy files must fail in one line.
+tests run `tfds build rlds_builders/mixed_<domain>`: walker's build (slow; the command the
+README gives) must give the same data as the Python API, and every domain's builder
+directory, found and loaded by the CLI, must fail in one line without its policy files.
+The three builders share everything but the domain name (rlds_builders/mixed.py), so one
+full build through the CLI checks the CLI path; the Python API builds all three above.
 """
 
 import os
@@ -22,6 +25,9 @@ import helpers
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TFDS_CLI = os.path.join(os.path.dirname(sys.executable), 'tfds')
 EPISODES, STEPS = 50, 1001
+# Under pytest-xdist this module's tests stay on one worker, in order: its module fixtures
+# (one small dataset per domain) are set up once, not on each worker.
+pytestmark = pytest.mark.xdist_group('rlds_loading')
 
 
 def _tfds_build(data_dir, policy_dir=None, domain='cheetah'):
@@ -42,10 +48,14 @@ def domain(request):
   return request.param
 
 
-@pytest.fixture(scope='module')
-def dataset_dir(small_data_dir, domain):
+def _small_dataset_dir(domain, small_data_dir):
   from rlds_builders import mixed
   return mixed.dataset_dir(domain, 'small', small_data_dir(domain))
+
+
+@pytest.fixture(scope='module')
+def dataset_dir(small_data_dir, domain):
+  return _small_dataset_dir(domain, small_data_dir)
 
 
 @pytest.fixture(scope='module')
@@ -103,19 +113,23 @@ def test_episode_metadata_fields(episodes):
 
 
 @pytest.mark.slow
-def test_tfds_build_gives_the_same_data_as_the_python_api(dataset_dir, domain, tmp_path):
+def test_tfds_build_gives_the_same_data_as_the_python_api(small_data_dir, tmp_path):
+  dataset_dir = _small_dataset_dir('walker', small_data_dir)
   data_dir = str(tmp_path / 'tfds')
-  result = _tfds_build(data_dir, domain=domain)
+  result = _tfds_build(data_dir, domain='walker')
   assert result.returncode == 0, result.stderr[-3000:]
-  built = os.path.join(data_dir, f'mixed_{domain}', 'small', os.path.basename(dataset_dir))
+  built = os.path.join(data_dir, 'mixed_walker', 'small', os.path.basename(dataset_dir))
   assert tfds.builder_from_directory(built).info.splits['train'].num_examples == EPISODES
   helpers.assert_same_episodes(helpers.read_episodes(built), helpers.read_episodes(dataset_dir))
 
 
 @pytest.mark.slow
-def test_tfds_build_without_policies_fails_in_one_line(tmp_path):
-  result = _tfds_build(str(tmp_path / 'tfds'), str(tmp_path / 'no_policies'))
+@pytest.mark.parametrize('builder_domain', ['hopper', 'cheetah', 'walker'])
+def test_tfds_build_without_policies_fails_in_one_line(builder_domain, tmp_path):
+  result = _tfds_build(str(tmp_path / 'tfds'), str(tmp_path / 'no_policies'),
+                       domain=builder_domain)
   assert result.returncode != 0
   assert 'Traceback' not in result.stderr
   last = result.stderr.strip().splitlines()[-1]
-  assert last.startswith('error: behaviour policy file not found:') and 'cheetah_safe.npz' in last
+  assert last.startswith('error: behaviour policy file not found:') and (
+      f'{builder_domain}_safe.npz' in last), last

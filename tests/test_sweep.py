@@ -16,6 +16,8 @@ import sweep  # noqa: E402  (launch/sweep.py)
 from cpq_acme import loggers  # noqa: E402
 
 _SWEEP = os.path.join(_ROOT, 'launch', 'sweep.py')
+# Under pytest-xdist the tests that start a Ray cluster run on one worker, one at a time.
+pytestmark = pytest.mark.xdist_group('ray')
 
 
 def test_configs_are_per_agent_and_merged():
