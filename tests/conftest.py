@@ -1,9 +1,11 @@
-"""Shared test setup: headless MuJoCo, quiet TensorFlow, JAX on the CPU, the small datasets.
+"""Shared test setup: headless MuJoCo, quiet TensorFlow, JAX on the CPU with one compilation
+cache for the run, the small datasets.
 
 Each small dataset is built at most once per pytest run, into one session TFDS
-directory, from the committed behaviour policies, and only when a test asks for it: a
-test that reads a small dataset takes `small_cheetah_data_dir` (or `small_data_dir`
-for another domain) instead of building its own; only tests about building build.
+directory, from the committed behaviour policies (walker's by the `tfds build` CLI), and
+only when a test asks for it: a test that reads a small dataset takes
+`small_cheetah_data_dir` (or `small_data_dir` for another domain) instead of building its
+own; only tests about building build.
 Fakes and helpers shared by several test files are in `helpers.py`. Tests marked `slow`
 (pyproject.toml) are left out by `make test-fast`.
 """
@@ -16,6 +18,35 @@ os.environ.setdefault('MUJOCO_GL', 'egl')
 os.environ.setdefault('TF_CPP_MIN_LOG_LEVEL', '2')
 os.environ.setdefault('JAX_PLATFORMS', 'cpu')
 
+def _run_dir(tmp_path_factory):
+  """The pytest run's temporary directory, the same for all its pytest-xdist workers."""
+  base = tmp_path_factory.getbasetemp()
+  if os.environ.get('PYTEST_XDIST_WORKER'):  # <run>/popen-gw0: the run's directory is above.
+    base = base.parent
+  return base
+
+
+@pytest.fixture(scope='session', autouse=True)
+def jax_compilation_cache(tmp_path_factory):
+  """JAX's persistent compilation cache, one for the run: its workers and every program
+  a test starts (they inherit the environment) compile a function once and load it after.
+
+  Many tests compile the same programs: the seeds of one configuration (the chain CMDP),
+  a run and its resume, the launchers' end-to-end runs. The cache is JAX's own, keyed by
+  the program, the XLA flags and the versions, and an executable loaded from it is the one
+  compiled (a chain-CMDP run gives the same figures, bit for bit, with a cold or a warm
+  cache). A size limit turns on its file lock, for the processes that share it. The
+  directory is new for each run, so a run never reads another's.
+  """
+  import jax
+  path = str(_run_dir(tmp_path_factory) / 'jax_cache')
+  size = str(4 << 30)
+  os.environ['JAX_COMPILATION_CACHE_DIR'] = path
+  os.environ['JAX_COMPILATION_CACHE_MAX_SIZE'] = size
+  jax.config.update('jax_compilation_cache_dir', path)
+  jax.config.update('jax_compilation_cache_max_size', int(size))
+
+
 @pytest.fixture(scope='session')
 def small_data_dir(tmp_path_factory):
   """`small_data_dir(domain)`: a TFDS data_dir holding mixed_<domain>/small, built on first use.
@@ -24,20 +55,24 @@ def small_data_dir(tmp_path_factory):
   the tests only read it. Under pytest-xdist (`make test` runs two workers) the directory
   is shared by the workers of the run and each build holds a file lock, so a dataset is
   built once per run, not once per worker: the first worker to ask builds it, the others
-  wait and find it prepared.
+  wait and find it prepared. Walker's (helpers.CLI_BUILT_DOMAIN) is built with the `tfds
+  build` CLI, the README's command, the others with the Python API; the Python API then
+  finds each prepared. test_rlds_loading checks the CLI's episodes.
   """
   import filelock
+  import helpers
   from rlds_builders import mixed
-  base = tmp_path_factory.getbasetemp()
-  if os.environ.get('PYTEST_XDIST_WORKER'):  # <run>/popen-gw0: the run's directory is above.
-    base = base.parent
-  directory = base / 'tfds_small'
+  directory = _run_dir(tmp_path_factory) / 'tfds_small'
   directory.mkdir(exist_ok=True)
   built = set()
 
   def get(domain: str) -> str:
     if domain not in built:
       with filelock.FileLock(str(directory / f'{domain}.lock')):
+        if domain == helpers.CLI_BUILT_DOMAIN and not os.path.isdir(
+            mixed.dataset_dir(domain, 'small', str(directory))):
+          result = helpers.tfds_build(str(directory), domain)
+          assert result.returncode == 0, result.stderr[-3000:]
         mixed.build(domain, 'small', data_dir=str(directory), num_workers=1)
       built.add(domain)
     return str(directory)

@@ -1,5 +1,5 @@
 """Fakes and helpers shared by the tests: a dm_env time limit, a variable source, random
-behaviour policies, and reading and comparing built datasets.
+behaviour policies, the `tfds build` CLI, and reading and comparing built datasets.
 
 Imported as `import helpers` (pytest puts tests/ on sys.path; a subprocess that imports a
 test module puts it there itself). Heavy libraries are imported inside the functions
@@ -7,12 +7,17 @@ that need them, so that importing this module stays cheap.
 """
 
 import os
+from typing import Optional
 
 import dm_env
 import numpy as np
 
 from cpq_acme import core
 from environments import wrapper
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+# The domain whose small dataset the suite builds with the `tfds build` CLI (conftest.py).
+CLI_BUILT_DOMAIN = 'walker'
 
 
 # ---------------------------------------------------------------------------- environments
@@ -84,6 +89,24 @@ def write_random_policies(directory: str, domain: str, seed: int = 0) -> None:
     behaviour_policy.save(os.path.join(directory, f'{domain}_{kind}.npz'), params, {
         'domain': domain, 'kind': kind, 'observation_size': spec.observation_size,
         'action_size': spec.action_size, 'hidden': [256, 256]})
+
+
+def tfds_build(data_dir: str, domain: str, config: str = 'small',
+               policy_dir: Optional[str] = None):
+  """`tfds build rlds_builders/mixed_<domain> --config <config>`, as a user runs it (the
+  README's command), with the policies of `policy_dir` (default: those the Python API
+  reads, $CPQ_ACME_POLICY_DIR or the committed). Returns the finished process."""
+  import subprocess
+  import sys
+  # PYTHONPATH: an editable install made before rlds_builders/ existed does not map it.
+  env = dict(os.environ,
+             PYTHONPATH=os.pathsep.join(filter(None, [REPO, os.environ.get('PYTHONPATH')])))
+  if policy_dir is not None:
+    env['CPQ_ACME_POLICY_DIR'] = policy_dir
+  cli = os.path.join(os.path.dirname(sys.executable), 'tfds')
+  return subprocess.run(
+      [cli, 'build', f'rlds_builders/mixed_{domain}', '--config', config,
+       '--data_dir', data_dir], cwd=REPO, env=env, capture_output=True, text=True, timeout=900)
 
 
 def read_episodes(directory: str):

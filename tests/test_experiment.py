@@ -11,10 +11,10 @@ import pytest
 _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def _experiment(tmp_path, data_dir, *args, domain='cheetah'):
+def _experiment(tmp_path, data_dir, *args, domains='cheetah'):
   return subprocess.run(
       [sys.executable, os.path.join(_ROOT, 'launch', 'experiment.py'), '--agents', 'bc_safe',
-       '--domains', domain, '--seeds', '0,1', '--steps', '40', '--eval_every', '20',
+       '--domains', domains, '--seeds', '0,1', '--steps', '40', '--eval_every', '40',
        '--eval_episodes', '1', '--dataset_config', 'small', '--data_dir', data_dir,
        '--runs', str(tmp_path / 'runs'), '--results', str(tmp_path / 'results'),
        '--table_prefix', str(tmp_path / 'table'), *args],
@@ -31,9 +31,13 @@ def test_a_group_runs_once_and_the_report_reads_the_committed_logs(small_data_di
   assert first.returncode == 0, first.stderr[-3000:]
   plan = _experiment(tmp_path, small_cheetah_data_dir, *split, '--plan')
   assert '0 groups done, 1 runs to go' in plan.stdout and 'cheetah/bc_safe seeds 1:' in plan.stdout
+  # A fresh clone has the results but no workdirs: seed 0 is not redone.
+  import shutil
+  shutil.rmtree(tmp_path / 'runs')
   rest = _experiment(tmp_path, small_cheetah_data_dir, *split)
   assert rest.returncode == 0, rest.stderr[-3000:]
   assert 'seeds [1], 40 updates' in rest.stdout and 'seeds [0]' not in rest.stdout
+  assert not (tmp_path / 'runs' / 'cheetah' / 'bc_safe_seed0').exists()
   with open(tmp_path / 'results' / 'ledger.csv', newline='') as f:
     rows = list(csv.DictReader(f))
   assert [(r['domain'], r['agent'], r['seeds'], r['steps']) for r in rows] == [
@@ -41,34 +45,32 @@ def test_a_group_runs_once_and_the_report_reads_the_committed_logs(small_data_di
   for seed in (0, 1):
     logs = tmp_path / 'results' / 'cheetah' / f'bc_safe_seed{seed}'
     assert {'evaluation.csv', 'learner.csv', 'run.json'} <= set(os.listdir(logs))
-  # A fresh clone has the results but no workdirs: the group is skipped, not redone.
-  import shutil
-  shutil.rmtree(tmp_path / 'runs')
-  second = _experiment(tmp_path, small_cheetah_data_dir)
-  assert second.returncode == 0, second.stderr[-3000:]
-  assert 'cheetah/bc_safe: done' in second.stdout and 'skipped' in second.stdout
-  assert not (tmp_path / 'runs' / 'cheetah' / 'bc_safe_seed0').exists()
-  plan = _experiment(tmp_path, small_cheetah_data_dir, '--plan')
-  assert '1 groups done, 0 runs to go' in plan.stdout, plan.stdout
-  # The table: final figures over the two seeds and the DSRL-normalised scores.
+
+  # A call for another domain (both seeds in one program) redraws the table from every
+  # domain's committed groups: final figures over the seeds, DSRL-normalised scores.
+  small_data_dir('walker')  # The same directory holds both.
+  walker = _experiment(tmp_path, small_cheetah_data_dir, domains='walker')
+  assert walker.returncode == 0, walker.stderr[-3000:]
+  assert 'walker/bc_safe: seeds [0, 1], 40 updates' in walker.stdout, walker.stdout
   with open(tmp_path / 'table.csv', newline='') as f:
-    (table,) = list(csv.DictReader(f))
-  assert table['agent'] == 'bc_safe' and table['seeds'] == '2' and table['learner_steps'] == '40'
-  assert float(table['normalised_cost']) == pytest.approx(
-      float(table['discounted_cost']) / float(table['cost_threshold']))
-  assert '| cheetah | bc_safe | 2 | 40 |' in (tmp_path / 'table.md').read_text()
-  for name in ('figure1_cheetah.png', 'figure1_all.png'):
+    table = {r['domain']: r for r in csv.DictReader(f)}
+  assert sorted(table) == ['cheetah', 'walker']
+  for row in table.values():
+    assert row['agent'] == 'bc_safe' and row['seeds'] == '2' and row['learner_steps'] == '40'
+    assert float(row['normalised_cost']) == pytest.approx(
+        float(row['discounted_cost']) / float(row['cost_threshold']))
+  text = (tmp_path / 'table.md').read_text()
+  assert '| cheetah | bc_safe | 2 | 40 |' in text and '| walker | bc_safe | 2 | 40 |' in text
+  for name in ('figure1_cheetah.png', 'figure1_walker.png', 'figure1_all.png'):
     assert (tmp_path / 'results' / name).stat().st_size > 10_000
 
-  # A call for another domain redraws the table from every domain's committed groups.
-  small_data_dir('walker')  # The same directory holds both.
-  walker = _experiment(tmp_path, small_cheetah_data_dir, '--steps', '20', '--seeds', '0',
-                       domain='walker')
-  assert walker.returncode == 0, walker.stderr[-3000:]
-  with open(tmp_path / 'table.csv', newline='') as f:
-    assert sorted(r['domain'] for r in csv.DictReader(f)) == ['cheetah', 'walker']
-  assert '| walker | bc_safe | 1 | 20 |' in (tmp_path / 'table.md').read_text()
-  assert (tmp_path / 'results' / 'figure1_walker.png').stat().st_size > 10_000
+  # Finished groups are skipped, not redone, with no workdirs (a fresh clone).
+  shutil.rmtree(tmp_path / 'runs')
+  again = _experiment(tmp_path, small_cheetah_data_dir, domains='cheetah,walker')
+  assert again.returncode == 0, again.stderr[-3000:]
+  for domain in ('cheetah', 'walker'):
+    assert f'{domain}/bc_safe: done' in again.stdout, again.stdout
+  assert 'updates; log' not in again.stdout and not (tmp_path / 'runs').exists()
 
 
 def test_plan_splits_only_the_groups_too_long_for_one_run(tmp_path):

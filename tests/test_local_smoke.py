@@ -2,8 +2,9 @@
 
 The small cheetah dataset is built once per pytest run, from the committed behaviour
 policies, into a temporary TFDS directory (conftest.py); each agent then runs a few dozen
-updates with tiny networks, evaluating real 1000-step episodes, and a second identical
-command resumes (and, the run being complete, only reports) instead of training again.
+updates with tiny networks, evaluating real 1000-step episodes; for CPQ and CBPL a second
+identical command resumes (and, the run being complete, only reports) instead of training
+again.
 Marked slow: `make test-fast` leaves these runs out.
 """
 
@@ -33,6 +34,12 @@ _TINY = {
              'cvae_steps=10,num_rounds=2,best_response_steps=10,fqe_steps=5'),
 }
 _STEPS = 40  # CBPL's whole schedule: 10 + 2 x (10 + 5) updates, with 5 a call.
+# The agents whose resume goes through the launcher here: the two with a host-side
+# schedule (CPQ's phases, CBPL's rounds). Every agent's save and restore is tested in
+# process (test_bc, test_bcq_lag, test_bear_lag, test_cbpl, test_cpq_learning), and the
+# launcher's resume path is one for all (test_launch.OfflineRunTest, and the killed BC-Safe
+# run below).
+_RESUMED = ('cpq', 'cbpl')
 
 
 @pytest.fixture
@@ -91,6 +98,8 @@ def test_agent_trains_evaluates_logs_and_resumes(agent, data_dir, tmp_path):
       q_data, q_policy, share = (float(v) for v in match.groups())
       assert math.isfinite(q_data) and math.isfinite(q_policy) and 0 <= share <= 100, line
 
+  if agent not in _RESUMED:
+    return
   # The same command again resumes from the last checkpoint: nothing is retrained.
   again = _local(data_dir, workdir, agent)
   assert again == final

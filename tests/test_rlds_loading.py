@@ -2,17 +2,13 @@
 
 The reading tests take the session's mixed_<domain>/small of every domain (built once per
 pytest run from the committed behaviour policies, see conftest.py) and use nothing but
-`tfds.builder_from_directory`, tf.data and `rlds.transformations`. The command-line
-tests run `tfds build rlds_builders/mixed_<domain>`: walker's build (slow; the command the
-README gives) must give the same data as the Python API, and every domain's builder
-directory, found and loaded by the CLI, must fail in one line without its policy files.
-The three builders share everything but the domain name (rlds_builders/mixed.py), so one
-full build through the CLI checks the CLI path; the Python API builds all three above.
+`tfds.builder_from_directory`, tf.data and `rlds.transformations`. Walker's was built
+with `tfds build rlds_builders/mixed_walker --config small` (the README's command, run by
+conftest.py): its episodes must be the generator's, and every domain's builder directory,
+found and loaded by the CLI, must fail in one line without its policy files. The three
+builders share everything but the domain name (rlds_builders/mixed.py), so one full build
+through the CLI checks the CLI path; the Python API builds the other two.
 """
-
-import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -22,25 +18,10 @@ import tensorflow_datasets as tfds
 
 import helpers
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-TFDS_CLI = os.path.join(os.path.dirname(sys.executable), 'tfds')
 EPISODES, STEPS = 50, 1001
 # Under pytest-xdist this module's tests stay on one worker, in order: its module fixtures
 # (one small dataset per domain) are set up once, not on each worker.
 pytestmark = pytest.mark.xdist_group('rlds_loading')
-
-
-def _tfds_build(data_dir, policy_dir=None, domain='cheetah'):
-  """`tfds build rlds_builders/mixed_<domain> --config small`, with the policies of
-  `policy_dir` (default: those the Python API reads, $CPQ_ACME_POLICY_DIR or the committed)."""
-  # PYTHONPATH: an editable install made before rlds_builders/ existed does not map it.
-  env = dict(os.environ,
-             PYTHONPATH=os.pathsep.join(filter(None, [REPO, os.environ.get('PYTHONPATH')])))
-  if policy_dir is not None:
-    env['CPQ_ACME_POLICY_DIR'] = policy_dir
-  return subprocess.run(
-      [TFDS_CLI, 'build', f'rlds_builders/mixed_{domain}', '--config', 'small',
-       '--data_dir', data_dir], cwd=REPO, env=env, capture_output=True, text=True, timeout=900)
 
 
 @pytest.fixture(scope='module', params=['hopper', 'cheetah', 'walker'])
@@ -113,21 +94,35 @@ def test_episode_metadata_fields(episodes):
 
 
 @pytest.mark.slow
-def test_tfds_build_gives_the_same_data_as_the_python_api(small_data_dir, tmp_path):
-  dataset_dir = _small_dataset_dir('walker', small_data_dir)
-  data_dir = str(tmp_path / 'tfds')
-  result = _tfds_build(data_dir, domain='walker')
-  assert result.returncode == 0, result.stderr[-3000:]
-  built = os.path.join(data_dir, 'mixed_walker', 'small', os.path.basename(dataset_dir))
-  assert tfds.builder_from_directory(built).info.splits['train'].num_examples == EPISODES
-  helpers.assert_same_episodes(helpers.read_episodes(built), helpers.read_episodes(dataset_dir))
+def test_the_tfds_cli_build_holds_the_generators_episodes(small_data_dir):
+  """This run's small walker dataset was built by `tfds build` (conftest.py). The Python API
+  finds it prepared from the committed policies (mixed.build checks their digests), and the
+  first and last episode of each policy are, bit for bit, those the generator rolls out
+  here: the CLI found the builder, its config (seed, size) and the policies."""
+  from rlds_builders import mixed
+  from rlds_builders import rollouts
+  domain = helpers.CLI_BUILT_DOMAIN
+  data_dir = small_data_dir(domain)
+  dataset_dir = mixed.dataset_dir(domain, 'small', data_dir)
+  assert mixed.build(domain, 'small', data_dir=data_dir) == dataset_dir
+  stored = helpers.read_episodes(dataset_dir)
+  assert [int(e['episode_id']) for e in stored] == list(range(EPISODES))
+  (config,) = [c for c in mixed.CONFIGS if c.name == 'small']
+  roller = rollouts.Roller(domain, {kind: mixed.policy_path(domain, kind) for kind in
+                                    rollouts.KINDS}, num_envs=2, config_seed=config.seed)
+  half = EPISODES // 2  # Ids go to the safe policy first (0-24), then the unsafe (25-49).
+  ids = {'safe': (0, half - 1), 'unsafe': (half, EPISODES - 1)}
+  regenerated = [e for kind in rollouts.KINDS
+                 for e in roller(rollouts.EpisodeTask(kind, ids[kind]))]
+  helpers.assert_same_episodes([stored[i] for kind in rollouts.KINDS for i in ids[kind]],
+                               regenerated)
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize('builder_domain', ['hopper', 'cheetah', 'walker'])
 def test_tfds_build_without_policies_fails_in_one_line(builder_domain, tmp_path):
-  result = _tfds_build(str(tmp_path / 'tfds'), str(tmp_path / 'no_policies'),
-                       domain=builder_domain)
+  result = helpers.tfds_build(str(tmp_path / 'tfds'), builder_domain,
+                              policy_dir=str(tmp_path / 'no_policies'))
   assert result.returncode != 0
   assert 'Traceback' not in result.stderr
   last = result.stderr.strip().splitlines()[-1]
