@@ -13,6 +13,7 @@
 #
 #   nohup launch/grid_cpq.sh walker > runs/grid_walker.log 2>&1 &
 #   SEEDS=0,1,2 STEPS=100000 launch/grid_cpq.sh cheetah --num_cpus 4
+#   GRID='cpq:actor_bc_weight=0.03,ood_quantile=0.99' launch/grid_cpq.sh hopper   # fewer variants
 set -eu
 cd "$(dirname "$0")/.."
 export MUJOCO_GL=${MUJOCO_GL:-egl} TF_CPP_MIN_LOG_LEVEL=${TF_CPP_MIN_LOG_LEVEL:-2}
@@ -21,5 +22,5 @@ shift || true
 exec "${PY:-.venv/bin/python}" launch/sweep.py --agents cpq,bc_safe --domains "$domain" \
   --seeds "${SEEDS:-0,1}" --steps "${STEPS:-50000}" --eval_every 5000 --eval_episodes 10 \
   --log_every 1000 --config cpq:cvae_steps=10000 --grid_design axes \
-  --grid 'cpq:ood_quantile=0.9|0.99,ood_cost_target=1.5,actor_bc_weight=0.03|0.3,pretrain_critics=true' \
+  --grid "${GRID:-cpq:ood_quantile=0.9|0.99,ood_cost_target=1.5,actor_bc_weight=0.03|0.3,pretrain_critics=true}" \
   --root runs/grid --results results/grid "$@"

@@ -113,16 +113,18 @@ def test_the_grid_script_names_real_cpq_fields_and_values():
   with open(os.path.join(_ROOT, 'launch', 'grid_cpq.sh')) as f:
     script = f.read()
   assert subprocess.run(['bash', '-n', '-c', script]).returncode == 0
-  (grid_text,) = re.findall(r"--grid '([^']+)'", script)
+  (grid_text,) = re.findall(r'--grid "\$\{GRID:-([^}]+)\}"', script)
+  (example,) = re.findall(r"GRID='([^']+)' launch/grid_cpq.sh", script)  # Its usage line.
   (base,) = re.findall(r'--config (cpq:\S+)', script)
   assert '--grid_design axes' in script
-  grid = sweep.parse_grid([grid_text], ['cpq', 'bc_safe'], design='axes')
   configs = sweep.parse_configs([base], ['cpq', 'bc_safe'])
-  points = sweep.variants(['cpq'], configs, grid)
-  assert len(points) == 7  # The base and six one-field variants.
-  for _, label, agent, overrides in points:
-    config = registry.make_config(agent, config_utils.parse_overrides([overrides]))
-    assert config.cvae_steps == 10_000, label
+  for text, num_points in ((grid_text, 7), (example, 3)):  # The base and one-field variants.
+    grid = sweep.parse_grid([text], ['cpq', 'bc_safe'], design='axes')
+    points = sweep.variants(['cpq'], configs, grid)
+    assert len(points) == num_points, text
+    for _, label, agent, overrides in points:
+      config = registry.make_config(agent, config_utils.parse_overrides([overrides]))
+      assert config.cvae_steps == 10_000, label
 
 
 def test_bad_flags_are_one_line_errors(tmp_path):
