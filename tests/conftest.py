@@ -18,6 +18,7 @@ os.environ.setdefault('MUJOCO_GL', 'egl')
 os.environ.setdefault('TF_CPP_MIN_LOG_LEVEL', '2')
 os.environ.setdefault('JAX_PLATFORMS', 'cpu')
 
+
 def _run_dir(tmp_path_factory):
   """The pytest run's temporary directory, the same for all its pytest-xdist workers."""
   base = tmp_path_factory.getbasetemp()
