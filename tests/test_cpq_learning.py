@@ -50,6 +50,15 @@ def _score(builder, learner):
 
 @pytest.mark.slow
 def test_cpq_finds_the_safe_optimum_inside_the_support_without_the_anchor():
+  """Seed 0 only, and a fragile result, which is why the default carries the anchor.
+
+  Measured in session 15 (`_trained` with data, iterator and learner seed s): without the
+  anchor seeds 1-3 end at reward 0.67-0.71 and cost 0.31-0.36 (seed 2 above this test's
+  l + 0.05), and seed 0 compiled with LLVM's optimisation off
+  (`XLA_FLAGS=--xla_backend_optimization_level=0`, the same program up to rounding) ends
+  at reward 0.40 and cost 0.18, below the safe behaviour. With the default anchor (0.1) the
+  same seeds end at 0.52-0.55, cost 0.25-0.27, every one inside l and off-support 0.
+  """
   score = _score(*_trained(anchor=0.0)[:2])
   assert score['off_support'] == 0.0, score          # The rare high-reward actions avoided.
   # The unsafe region too, up to the critic's error at the boundary (the actor finds the
