@@ -51,18 +51,21 @@ def jax_compilation_cache(tmp_path_factory):
 @pytest.fixture(scope='session', autouse=True)
 def quick_compiles_for_launched_programs(jax_compilation_cache):
   """The programs a test starts (the launchers' end-to-end runs, a few dozen tiny updates
-  each) compile with LLVM's optimisation off: their time is mostly XLA compiling, and a
-  CPQ smoke run takes 23 s of CPU instead of 37 s with the same printed figures. This test
-  process keeps XLA's default: its learning tests run many updates (at level 0 the CPQ
-  learning tests take 40% longer) and are pinned to the default's numerics. XLA reads its
-  flags once a process, at its first compilation, which happens here before the variable
-  is set; the children inherit it.
+  each) compile with LLVM's optimisation off (helpers.QUICK_COMPILE_FLAG): their time is
+  mostly XLA compiling, and a CPQ smoke run takes 23 s of CPU instead of 37 s with the same
+  printed figures. This test process keeps XLA's default: its learning tests run many
+  updates (at level 0 the CPQ learning tests take 40% longer) and are pinned to the
+  default's numerics. So do the benchmarks (`helpers.default_xla_environment`): the
+  online one's SAC loop runs at half speed at level 0. XLA reads its flags once a process,
+  at its first compilation, which happens here before the variable is set; the children
+  inherit it.
   """
   import jax
+  import helpers
   jax.jit(lambda x: x + 1)(0).block_until_ready()
   flags = os.environ.get('XLA_FLAGS', '')
   if 'xla_backend_optimization_level' not in flags:
-    os.environ['XLA_FLAGS'] = f'{flags} --xla_backend_optimization_level=0'.strip()
+    os.environ['XLA_FLAGS'] = f'{flags} {helpers.QUICK_COMPILE_FLAG}'.strip()
 
 
 @pytest.fixture(scope='session')

@@ -18,6 +18,21 @@ from environments import wrapper
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # The domain whose small dataset the suite builds with the `tfds build` CLI (conftest.py).
 CLI_BUILT_DOMAIN = 'walker'
+# The XLA flag of the programs the suite launches (conftest.py): compiling dominates their
+# few dozen updates. Benchmarks run without it (`default_xla_environment`).
+QUICK_COMPILE_FLAG = '--xla_backend_optimization_level=0'
+
+
+def default_xla_environment() -> dict:
+  """This process's environment for a child, less QUICK_COMPILE_FLAG: for a program whose
+  run time, not its compilation, is what the test exercises (the benchmarks)."""
+  environment = dict(os.environ)
+  flags = environment.get('XLA_FLAGS', '').replace(QUICK_COMPILE_FLAG, '').strip()
+  if flags:
+    environment['XLA_FLAGS'] = flags
+  else:
+    environment.pop('XLA_FLAGS', None)
+  return environment
 
 
 # ---------------------------------------------------------------------------- environments

@@ -6,12 +6,15 @@ import sys
 
 import pytest
 
+import helpers
+
 _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def _run(script, *flags):
   result = subprocess.run([sys.executable, os.path.join(_ROOT, 'launch', script), *flags],
-                          capture_output=True, text=True, timeout=600, cwd=_ROOT)
+                          capture_output=True, text=True, timeout=600, cwd=_ROOT,
+                          env=helpers.default_xla_environment())  # Timed as users run them.
   assert result.returncode == 0, result.stderr[-2000:]
   return result.stdout.strip().splitlines()
 
