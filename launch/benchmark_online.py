@@ -63,8 +63,16 @@ def _update_only(builder, layout, seed=0):
     server.stop()
 
 
+_EPISODE_STEPS = 1000  # dm_control's episodes: the loop logs a learner row at episode ends.
+
+
 def main(argv):
   del argv
+  if _WARMUP.value + _MEASURE.value < _EPISODE_STEPS * _NUM_ENVS.value:
+    raise SystemExit(
+        f'error: --warmup_steps + --measure_steps ({_WARMUP.value + _MEASURE.value}) must '
+        f'reach the end of an episode, {_EPISODE_STEPS} steps an environment: at least '
+        f'{_EPISODE_STEPS * _NUM_ENVS.value} with --num_envs {_NUM_ENVS.value}')
   if _THREADS.value == 'one':
     os.environ['XLA_FLAGS'] = (os.environ.get('XLA_FLAGS', '') +
                                ' --xla_cpu_multi_thread_eigen=false').strip()

@@ -33,3 +33,12 @@ def test_online_benchmark_prints_env_steps_per_second():
                '--update_calls', '2', '--warmup_steps', '1000', '--measure_steps', '1000')
   assert any(line.startswith('update_only_updates_per_second: ') for line in lines)
   assert lines[-1].startswith('env_steps_per_second: ') and float(lines[-1].split()[-1]) > 0
+
+
+def test_an_online_benchmark_too_short_for_a_log_row_is_one_line():
+  result = subprocess.run([sys.executable, os.path.join(_ROOT, 'launch', 'benchmark_online.py'),
+                           '--num_envs', '2', '--warmup_steps', '400', '--measure_steps', '400'],
+                          capture_output=True, text=True, timeout=300, cwd=_ROOT)
+  assert result.returncode != 0 and 'Traceback' not in result.stderr
+  assert result.stderr.strip().splitlines()[-1].startswith(
+      'error: --warmup_steps + --measure_steps (800) must reach the end of an episode'), result.stderr
