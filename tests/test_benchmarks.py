@@ -29,8 +29,11 @@ def test_learner_benchmark_prints_updates_per_second():
 
 @pytest.mark.slow
 def test_online_benchmark_prints_env_steps_per_second():
-  lines = _run('benchmark_online.py', '--domain', 'cheetah', '--num_envs', '2',
-               '--update_calls', '2', '--warmup_steps', '1000', '--measure_steps', '1000')
+  # One environment and one episode (the shortest run with a learner row): 47 s of CPU here
+  # against 79 s for two environments' episodes. The lock-step of several environments is
+  # tested in test_online_training.
+  lines = _run('benchmark_online.py', '--domain', 'cheetah', '--num_envs', '1',
+               '--update_calls', '2', '--warmup_steps', '500', '--measure_steps', '500')
   assert any(line.startswith('update_only_updates_per_second: ') for line in lines)
   assert lines[-1].startswith('env_steps_per_second: ') and float(lines[-1].split()[-1]) > 0
 
