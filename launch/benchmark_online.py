@@ -63,25 +63,23 @@ def _update_only(builder, layout, seed=0):
     server.stop()
 
 
-_EPISODE_STEPS = 1000  # dm_control's episodes: the loop logs a learner row at episode ends.
-
-
 def main(argv):
   del argv
-  if _WARMUP.value + _MEASURE.value < _EPISODE_STEPS * _NUM_ENVS.value:
-    raise SystemExit(
-        f'error: --warmup_steps + --measure_steps ({_WARMUP.value + _MEASURE.value}) must '
-        f'reach the end of an episode, {_EPISODE_STEPS} steps an environment: at least '
-        f'{_EPISODE_STEPS * _NUM_ENVS.value} with --num_envs {_NUM_ENVS.value}')
   if _THREADS.value == 'one':
     os.environ['XLA_FLAGS'] = (os.environ.get('XLA_FLAGS', '') +
                                ' --xla_cpu_multi_thread_eigen=false').strip()
   import environments
+  domain = environments.check_domain(_DOMAIN.value)
+  spec = environments.domain_spec(domain)
+  # The loop logs a learner row (the figure read below) at episode ends.
+  if _WARMUP.value + _MEASURE.value < spec.episode_length * _NUM_ENVS.value:
+    raise SystemExit(
+        f'error: --warmup_steps + --measure_steps ({_WARMUP.value + _MEASURE.value}) must '
+        f'reach the end of an episode, {spec.episode_length} steps an environment: at least '
+        f'{spec.episode_length * _NUM_ENVS.value} with --num_envs {_NUM_ENVS.value}')
   from cpq_acme import online_training, replay
   from cpq_acme.agents import sac
 
-  domain = environments.check_domain(_DOMAIN.value)
-  spec = environments.domain_spec(domain)
   config = sac.SACConfig(cost_limit=_COST_LIMIT.value, updates_per_call=_NUM_ENVS.value)
   builder = sac.builder.SACBuilder(config, spec.observation_size, spec.action_size)
   layout = replay.TransitionLayout(spec.observation_size, spec.action_size)

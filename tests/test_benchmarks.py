@@ -11,10 +11,14 @@ import helpers
 _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
+def _launch(script, *flags):
+  return subprocess.run([sys.executable, os.path.join(_ROOT, 'launch', script), *flags],
+                        capture_output=True, text=True, timeout=600, cwd=_ROOT,
+                        env=helpers.default_xla_environment())  # Timed as users run them.
+
+
 def _run(script, *flags):
-  result = subprocess.run([sys.executable, os.path.join(_ROOT, 'launch', script), *flags],
-                          capture_output=True, text=True, timeout=600, cwd=_ROOT,
-                          env=helpers.default_xla_environment())  # Timed as users run them.
+  result = _launch(script, *flags)
   assert result.returncode == 0, result.stderr[-2000:]
   return result.stdout.strip().splitlines()
 
@@ -39,9 +43,8 @@ def test_online_benchmark_prints_env_steps_per_second():
 
 
 def test_an_online_benchmark_too_short_for_a_log_row_is_one_line():
-  result = subprocess.run([sys.executable, os.path.join(_ROOT, 'launch', 'benchmark_online.py'),
-                           '--num_envs', '2', '--warmup_steps', '400', '--measure_steps', '400'],
-                          capture_output=True, text=True, timeout=300, cwd=_ROOT)
+  result = _launch('benchmark_online.py', '--num_envs', '2', '--warmup_steps', '400',
+                   '--measure_steps', '400')
   assert result.returncode != 0 and 'Traceback' not in result.stderr
   assert result.stderr.strip().splitlines()[-1].startswith(
       'error: --warmup_steps + --measure_steps (800) must reach the end of an episode'), result.stderr
