@@ -77,7 +77,9 @@ class _SeedRun:
     self.extra_state = extra_state or {}
     self.ckpt = checkpointing.Checkpointer(os.path.join(workdir, 'checkpoints'))
     self.restored = self.ckpt.restore_latest()
-    self.counters = {'learner_steps': 0, 'evaluations': 0}
+    # learner_walltime (Acme's name): wall seconds of the training loop, evaluations and
+    # checkpoints included, summed over resumes; logged so a run's speed can be read back.
+    self.counters = {'learner_steps': 0, 'evaluations': 0, 'learner_walltime': 0.0}
     self.last_evaluation = None
     self.resubmit_requests = []
     if self.restored is not None:
@@ -258,11 +260,15 @@ def run_group(group, evaluations: Sequence, config: OfflineConfig, workdirs: Seq
       if runs[i].steps == 0 and runs[i].restored is None:
         runs[i].evaluate(group.member(pos), reporter(i))  # The untrained policy: step 0.
     step = start
+    clock = time.time()
     while active and step < config.num_steps:
       metrics = group.step()
       step += updates_per_call
+      now = time.time()
       for i in active:
         runs[i].counters['learner_steps'] = step
+        runs[i].counters['learner_walltime'] += now - clock
+      clock = now
       bar.update(updates_per_call)
       if step % log_every == 0 or step >= config.num_steps:
         host = jax.device_get(metrics)  # The only host sync of the loop.
@@ -273,7 +279,8 @@ def run_group(group, evaluations: Sequence, config: OfflineConfig, workdirs: Seq
             runs[i].record(runs[i].evaluations.drain(), reporter(i))
             leave(pos)
             continue
-          runs[i].learner_log.write({**row, 'learner_steps': step})
+          runs[i].learner_log.write({**row, 'learner_steps': step,
+                                     'learner_walltime': runs[i].counters['learner_walltime']})
           runs[i].record(runs[i].evaluations.poll(), reporter(i))
       if step % eval_every == 0 or step >= config.num_steps:
         for pos, i in enumerate(active):

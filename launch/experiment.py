@@ -19,6 +19,11 @@ call, on this machine or a fresh clone, skips every seed the ledger holds and ru
 rest: a run done is never done again. `--hours` starts a run only if its estimate ends
 within that many hours, so a call can be fitted to the time a session has left.
 
+The estimates start from a speed table measured on one machine (`run_hours`). Each seed's
+learner.csv logs `learner_walltime`, so `--plan` and `--hours` read the speed of the runs
+under --runs (those under way and those finished on this machine): a run under way is
+timed by its own speed, and the runs not started by the table scaled to the measured speed.
+
 `--report` draws, from the committed logs only, one figure per domain in the style of
 the paper's Figure 1 (return and discounted cost against learner steps, mean +- 1 std
 over seeds; BC-Safe dashed magenta, l dashed black) and one with all domains side by
@@ -40,8 +45,8 @@ from absl import flags
 _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 AGENTS = ('cpq', 'bc_safe', 'bc_all', 'bcq_lag', 'bear_lag', 'cbpl')
 DOMAINS = ('hopper', 'cheetah', 'walker')
-# Updates/s of one seed alone and of three seeds grouped (summed), from
-# results/benchmark_learners.md on this 2-core machine; only for --plan's estimate.
+# Updates/s of one seed alone, from results/benchmark_learners.md on the 2-core machine of
+# sessions 7-10; --plan and --hours scale it to the speed measured on the machine at hand.
 _UPDATES_PER_SECOND = {'cpq': 45.0, 'bc_safe': 600.0, 'bc_all': 600.0, 'bcq_lag': 25.0,
                        'bear_lag': 22.0, 'cbpl': 40.0}
 LEDGER_FIELDS = ('domain', 'agent', 'seeds', 'steps', 'dataset', 'finished', 'wall_seconds')
@@ -135,6 +140,52 @@ def run_hours(agent, num_seeds, steps):
   return (learning + evaluation) / 3600.0
 
 
+def measured_progress(workdir, window=10):
+  """(learner steps, updates/s of the seed) from `workdir/learner.csv`, the rate over its
+  last `window` rows that carry learner_walltime (a run's speed where it trained, evaluations
+  and checkpoints included); None if the run has no such log or fewer than two rows."""
+  path = os.path.join(workdir, 'learner.csv')
+  if not os.path.exists(path):
+    return None
+  with open(path, newline='') as f:
+    rows = [(float(r['learner_steps']), float(r['learner_walltime']))
+            for r in csv.DictReader(f) if r.get('learner_walltime')]
+  rows = rows[-window:]
+  if len(rows) < 2 or rows[-1][1] <= rows[0][1]:
+    return None
+  (first_step, first_time), (last_step, last_time) = rows[0], rows[-1]
+  return int(last_step), (last_step - first_step) / (last_time - first_time)
+
+
+def program_progress(agent, seeds, pattern):
+  """(learner steps, updates/s of each seed) of one program of `seeds` from their workdirs
+  (`pattern` with {seed}); the seeds train in lock-step, so the slowest seed's figures."""
+  measured = [measured_progress(pattern.format(seed=seed)) for seed in seeds]
+  if not measured or None in measured:
+    return None
+  return min(m[0] for m in measured), min(m[1] for m in measured)
+
+
+def speed_factor(programs, steps):
+  """This machine's speed as a multiple of `run_hours`' speed table: the median, over the
+  programs of this machine's workdirs that log learner_walltime, of their measured speed over
+  the table's (1.0 where none does). `programs` are (agent, seeds, progress) triples."""
+  ratios = sorted(progress[1] * run_hours(agent, len(seeds), steps) * 3600 / steps
+                  for agent, seeds, progress in programs if progress is not None)
+  if not ratios:
+    return 1.0
+  middle = len(ratios) // 2
+  return ratios[middle] if len(ratios) % 2 else (ratios[middle - 1] + ratios[middle]) / 2
+
+
+def hours_to_go(agent, seeds, steps, progress, factor):
+  """Hours left of one program: from its measured speed where it has one, else the speed
+  table's estimate scaled by `factor`."""
+  if progress is not None:
+    return max(steps - progress[0], 0) / progress[1] / 3600
+  return run_hours(agent, len(seeds), steps) / factor
+
+
 def plan_runs(agent, seeds, steps, max_hours):
   """The seeds in programs of the most seeds whose estimate is within `max_hours` (one at
   least): [[0, 1, 2]] for CPQ, [[0, 1], [2]] for BCQ-L at 100k updates."""
@@ -164,7 +215,9 @@ def run_grid(agents, domains, seeds, configs):
       for run in plan_runs(agent, todo, _STEPS.value, _MAX_HOURS.value):
         if _MAX_GROUPS.value is not None and done >= _MAX_GROUPS.value:
           return
-        hours = run_hours(agent, len(run), _STEPS.value)
+        progress = program_progress(agent, run, _pattern(domain, agent))
+        hours = hours_to_go(agent, run, _STEPS.value, progress,
+                            speed_factor(_machine_programs(domains, agents, ledger), _STEPS.value))
         if _HOURS.value is not None and (time.time() - call_start) / 3600 + hours > _HOURS.value:
           print(f'{domain}/{agent}: seeds {run} (~{hours:.1f} h) would not end within '
                 f'--hours {_HOURS.value:g}; stopping here', flush=True)
@@ -173,10 +226,31 @@ def run_grid(agents, domains, seeds, configs):
         done += 1
 
 
+def _pattern(domain, agent):
+  """The workdir of each seed of a group, with {seed}."""
+  return os.path.join(_RUNS.value, domain, f'{agent}_seed{{seed}}')
+
+
+def _machine_programs(domains, agents, ledger):
+  """(agent, seeds, progress) of every program with workdirs under --runs: the ledger's
+  finished programs and the first program still to run of each group."""
+  programs = []
+  for domain in domains:
+    for agent in agents:
+      done = ledger.get((domain, agent), {})
+      finished = {row['seeds'] for row in done.values()}
+      seeds_of = [[int(s) for s in seeds.split()] for seeds in sorted(finished)]
+      todo = seeds_to_run(ledger, domain, agent, [int(s) for s in _SEEDS.value])
+      seeds_of += plan_runs(agent, todo, _STEPS.value, _MAX_HOURS.value)[:1] if todo else []
+      programs += [(agent, seeds, program_progress(agent, seeds, _pattern(domain, agent)))
+                   for seeds in seeds_of]
+  return programs
+
+
 def _run(domain, agent, seeds, configs, ledger_path):
   """Trains one program of the group's seeds, keeps their logs and writes them to the ledger."""
   from cpq_acme import loggers
-  pattern = os.path.join(_RUNS.value, domain, f'{agent}_seed{{seed}}')
+  pattern = _pattern(domain, agent)
   name = f'{agent}_seeds{"_".join(map(str, seeds))}'
   log = os.path.join(_RUNS.value, domain, f'{name}.log')
   os.makedirs(os.path.dirname(log), exist_ok=True)
@@ -269,13 +343,27 @@ def main(argv):
                         for d in domains for a in _AGENTS.value)
       hours = estimate_hours(_AGENTS.value, domains, seeds, _STEPS.value)
       left = sum(run_hours(a, len(run), _STEPS.value) for _, a, run in runs)
+      factor = speed_factor(_machine_programs(domains, _AGENTS.value, ledger), _STEPS.value)
+      progress = {(d, a, tuple(run)): program_progress(a, run, _pattern(d, a))
+                  for d, a, run in runs}
+      to_go = sum(hours_to_go(a, run, _STEPS.value, progress[d, a, tuple(run)], factor)
+                  for d, a, run in runs)
       print(f'grid: {len(_AGENTS.value)} agents x {len(domains)} domains x {len(seeds)} seeds '
-            f'at {_STEPS.value} updates: ~{hours:.1f} h on this machine (0.5M updates: '
+            f'at {_STEPS.value} updates: ~{hours:.1f} h by the speed table (0.5M updates: '
             f'~{hours * 500_000 / _STEPS.value:.0f} h); {groups_done} groups done, '
-            f'{len(runs)} runs to go (~{left:.1f} h):')
+            f'{len(runs)} runs to go (~{left:.1f} h by the table)')
+      if factor != 1.0:
+        print(f'measured here: {factor:.2f}x the table\'s speed (the workdirs under '
+              f'{_RUNS.value}); the runs to go: ~{to_go:.1f} h')
       for d, a, run in runs:
-        print(f'  {d}/{a} seeds {",".join(map(str, run))}: '
-              f'~{run_hours(a, len(run), _STEPS.value):.1f} h')
+        line = f'  {d}/{a} seeds {",".join(map(str, run))}: ~{run_hours(a, len(run), _STEPS.value):.1f} h'
+        measured = progress[d, a, tuple(run)]
+        if measured is not None:
+          line += (f'; at {measured[0]} updates, {measured[1]:.1f} updates/s a seed measured: '
+                   f'~{hours_to_go(a, run, _STEPS.value, measured, factor):.1f} h to go')
+        elif factor != 1.0:
+          line += f' (~{hours_to_go(a, run, _STEPS.value, None, factor):.1f} h at the measured speed)'
+        print(line)
       return
     if _REPORT.value:
       report(domains, data_dir)

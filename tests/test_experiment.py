@@ -85,6 +85,48 @@ def test_plan_splits_only_the_groups_too_long_for_one_run(tmp_path):
   assert '0 groups done, 3 runs to go' in proc.stdout
 
 
+def _learner_log(workdir, rows):
+  os.makedirs(workdir)
+  with open(os.path.join(workdir, 'learner.csv'), 'w', newline='') as f:
+    writer = csv.writer(f)
+    writer.writerow(['actor_loss', 'learner_steps', 'learner_walltime'])
+    writer.writerows(rows)
+
+
+def test_plan_reads_the_speed_of_the_runs_on_this_machine(tmp_path):
+  runs = tmp_path / 'runs' / 'walker'
+  # BCQ-L seeds 0,1 under way at 10 updates/s a seed (an older log row without walltime
+  # and an earlier, slower stretch outside the window of the last 10 rows are ignored).
+  rows = [[0.1, 1000, '']] + [[0.1, 1000 * k, 500 * k] for k in range(2, 5)]
+  rows += [[0.1, 1000 * k, 2000 + 100 * (k - 4)] for k in range(5, 15)]
+  for seed in (0, 1):
+    _learner_log(runs / f'bcq_lag_seed{seed}', rows)
+  plan = lambda *args: subprocess.run(
+      [sys.executable, os.path.join(_ROOT, 'launch', 'experiment.py'), '--agents', 'cpq,bcq_lag',
+       '--domains', 'walker', '--plan', '--runs', str(tmp_path / 'runs'),
+       '--results', str(tmp_path / 'results'), *args], capture_output=True, text=True, timeout=300)
+  proc = plan()
+  assert proc.returncode == 0, proc.stderr[-2000:]
+  lines = {line.split(':')[0].strip(): line for line in proc.stdout.splitlines()}
+  # 86000 updates left at 10 a second.
+  assert 'at 14000 updates, 10.0 updates/s a seed measured: ~2.4 h to go' in lines[
+      'walker/bcq_lag seeds 0,1'], proc.stdout
+  # The table says ~1.83 h for that program (2 x 1e5 / (1.3 x 25) s of updates and 420 s of
+  # evaluation), i.e. 15.2 updates/s a seed: this machine runs at 0.66x, and the programs
+  # not started are scaled by it.
+  assert 'measured here: 0.66x the table' in proc.stdout, proc.stdout
+  cpq_table = float(lines['walker/cpq seeds 0,1,2'].split('~')[1].split(' h')[0])
+  cpq_scaled = float(lines['walker/cpq seeds 0,1,2'].split('~')[2].split(' h')[0])
+  assert cpq_scaled == pytest.approx(cpq_table / 0.657, abs=0.1)
+  assert 'walker/bcq_lag seeds 2: ~1.2 h (~1.8 h at the measured speed)' in proc.stdout
+  # Without walltime in the logs (runs of older versions) the table alone is used.
+  for seed in (0, 1):
+    _learner_log(tmp_path / 'old' / 'walker' / f'bcq_lag_seed{seed}',
+                 [[0.1, 1000 * k, ''] for k in range(1, 5)])
+  proc = plan('--runs', str(tmp_path / 'old'))
+  assert proc.returncode == 0 and 'measured' not in proc.stdout, proc.stdout
+
+
 def test_bad_flags_are_one_line(tmp_path):
   proc = subprocess.run([sys.executable, os.path.join(_ROOT, 'launch', 'experiment.py'),
                          '--agents', 'dqn', '--plan'], capture_output=True, text=True, timeout=300)

@@ -107,6 +107,11 @@ class OfflineRunTest(absltest.TestCase):
     self.assertEqual([int(float(r['learner_steps'])) for r in evals], [0, 100, 200, 300])
     # Evaluations after the resume use fresh episode seeds (evaluation index 3).
     self.assertEqual(int(float(evals[-1]['evaluation'])), 3)
+    # learner_walltime carries on from the checkpoint: it rises over the resume, not from 0.
+    walltime = [float(r['learner_walltime']) for r in _rows(os.path.join(workdir, 'learner.csv'))]
+    self.assertLen(walltime, 6)
+    self.assertTrue(all(b > a for a, b in zip(walltime, walltime[1:])), walltime)
+    self.assertEqual(ckpt.restore_latest()[2]['counters']['learner_walltime'], walltime[-1])
     # The finished run again: nothing trained or evaluated, the same figures reported.
     again = _make_run(workdir, 300)
     self.assertEqual(again, summary)
