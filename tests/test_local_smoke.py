@@ -169,7 +169,8 @@ def test_seeds_train_as_a_group_each_with_the_layout_of_a_single_run(data_dir, t
 
   for grouped, single in zip(rows(tmp_path / 'group' / 'seed_0'), rows(tmp_path / 'alone')):
     assert grouped.keys() == single.keys()
-    for key in grouped:
+    assert grouped['learner_walltime'] > 0  # Wall seconds: the one figure that may differ.
+    for key in grouped.keys() - {'learner_walltime'}:
       assert abs(grouped[key] - single[key]) <= 1e-3 * (1 + abs(single[key])), key
   with open(tmp_path / 'group' / 'seed_1' / 'run.json') as f:
     assert json.load(f)['seed'] == 1
