@@ -147,9 +147,12 @@ def measured_progress(workdir, window=10):
   path = os.path.join(workdir, 'learner.csv')
   if not os.path.exists(path):
     return None
-  with open(path, newline='') as f:
-    rows = [(float(r['learner_steps']), float(r['learner_walltime']))
-            for r in csv.DictReader(f) if r.get('learner_walltime')]
+  try:
+    with open(path, newline='') as f:
+      rows = [(float(r['learner_steps']), float(r['learner_walltime']))
+              for r in csv.DictReader(f) if r.get('learner_walltime')]
+  except (KeyError, ValueError, csv.Error):  # Not a learner log of this suite: no speed.
+    return None
   rows = rows[-window:]
   if len(rows) < 2 or rows[-1][1] <= rows[0][1]:
     return None

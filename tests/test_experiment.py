@@ -125,6 +125,11 @@ def test_plan_reads_the_speed_of_the_runs_on_this_machine(tmp_path):
                  [[0.1, 1000 * k, ''] for k in range(1, 5)])
   proc = plan('--runs', str(tmp_path / 'old'))
   assert proc.returncode == 0 and 'measured' not in proc.stdout, proc.stdout
+  # Nor does a log it cannot read stop the plan.
+  with open(tmp_path / 'old' / 'walker' / 'bcq_lag_seed0' / 'learner.csv', 'w') as f:
+    f.write('learner_steps,learner_walltime\n1000,x\n2000,y\n')
+  proc = plan('--runs', str(tmp_path / 'old'))
+  assert proc.returncode == 0 and 'measured' not in proc.stdout, proc.stderr[-2000:]
 
 
 def test_bad_flags_are_one_line(tmp_path):
