@@ -35,6 +35,7 @@ two behaviour policies as R_min and R_max, cost C / l.
 
 import csv
 import os
+import statistics
 import subprocess
 import sys
 import time
@@ -173,12 +174,9 @@ def speed_factor(programs, steps):
   """This machine's speed as a multiple of `run_hours`' speed table: the median, over the
   programs of this machine's workdirs that log learner_walltime, of their measured speed over
   the table's (1.0 where none does). `programs` are (agent, seeds, progress) triples."""
-  ratios = sorted(progress[1] * run_hours(agent, len(seeds), steps) * 3600 / steps
-                  for agent, seeds, progress in programs if progress is not None)
-  if not ratios:
-    return 1.0
-  middle = len(ratios) // 2
-  return ratios[middle] if len(ratios) % 2 else (ratios[middle - 1] + ratios[middle]) / 2
+  ratios = [progress[1] * run_hours(agent, len(seeds), steps) * 3600 / steps
+            for agent, seeds, progress in programs if progress is not None]
+  return statistics.median(ratios) if ratios else 1.0
 
 
 def hours_to_go(agent, seeds, steps, progress, factor):
@@ -220,7 +218,8 @@ def run_grid(agents, domains, seeds, configs):
           return
         progress = program_progress(agent, run, _pattern(domain, agent))
         hours = hours_to_go(agent, run, _STEPS.value, progress,
-                            speed_factor(_machine_programs(domains, agents, ledger), _STEPS.value))
+                            speed_factor(_machine_programs(domains, agents, seeds, ledger),
+                                         _STEPS.value))
         if _HOURS.value is not None and (time.time() - call_start) / 3600 + hours > _HOURS.value:
           print(f'{domain}/{agent}: seeds {run} (~{hours:.1f} h) would not end within '
                 f'--hours {_HOURS.value:g}; stopping here', flush=True)
@@ -234,7 +233,7 @@ def _pattern(domain, agent):
   return os.path.join(_RUNS.value, domain, f'{agent}_seed{{seed}}')
 
 
-def _machine_programs(domains, agents, ledger):
+def _machine_programs(domains, agents, seeds, ledger):
   """(agent, seeds, progress) of every program with workdirs under --runs: the ledger's
   finished programs and the first program still to run of each group."""
   programs = []
@@ -243,10 +242,10 @@ def _machine_programs(domains, agents, ledger):
       done = ledger.get((domain, agent), {})
       finished = {row['seeds'] for row in done.values()}
       seeds_of = [[int(s) for s in seeds.split()] for seeds in sorted(finished)]
-      todo = seeds_to_run(ledger, domain, agent, [int(s) for s in _SEEDS.value])
+      todo = seeds_to_run(ledger, domain, agent, seeds)
       seeds_of += plan_runs(agent, todo, _STEPS.value, _MAX_HOURS.value)[:1] if todo else []
-      programs += [(agent, seeds, program_progress(agent, seeds, _pattern(domain, agent)))
-                   for seeds in seeds_of]
+      programs += [(agent, run, program_progress(agent, run, _pattern(domain, agent)))
+                   for run in seeds_of]
   return programs
 
 
@@ -346,7 +345,8 @@ def main(argv):
                         for d in domains for a in _AGENTS.value)
       hours = estimate_hours(_AGENTS.value, domains, seeds, _STEPS.value)
       left = sum(run_hours(a, len(run), _STEPS.value) for _, a, run in runs)
-      factor = speed_factor(_machine_programs(domains, _AGENTS.value, ledger), _STEPS.value)
+      factor = speed_factor(_machine_programs(domains, _AGENTS.value, seeds, ledger),
+                            _STEPS.value)
       progress = {(d, a, tuple(run)): program_progress(a, run, _pattern(d, a))
                   for d, a, run in runs}
       to_go = sum(hours_to_go(a, run, _STEPS.value, progress[d, a, tuple(run)], factor)
