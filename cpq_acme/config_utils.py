@@ -5,6 +5,7 @@ The agents' configs are frozen dataclasses whose fields may be other config data
 
 * Checks for `__post_init__` (`check`) and the cost limit l (`cost_limit`), each raising
   the config's own one-line error class.
+* `from_dict`: a config back from its `dataclasses.asdict` form (a run's run.json).
 * Overrides from the command line: `parse_overrides` turns `field=value` items (each
   possibly comma-separated, as `--config` flags give them) into one mapping, and
   `override` applies it to a config. Nested fields are named with dots
@@ -173,6 +174,34 @@ def _override(config, overrides: Mapping[Tuple[str, ...], str], prefix: str, roo
   except (TypeError, ValueError) as e:
     where = f'{root} {prefix[:-1]} (a {cls.__name__})' if prefix else root
     raise ConfigOverrideError(f'{where}: {e}') from None
+
+
+def from_dict(cls: Type[Any], values: Mapping[str, Any]) -> Any:
+  """The config of class `cls` that `dataclasses.asdict` (through JSON) wrote as `values`.
+
+  Nested configs are rebuilt from their dicts and JSON lists become tuples; a field absent
+  from `values` (a run of an older version) takes its default.
+
+  Raises:
+    ConfigOverrideError: a name that is no field of `cls`, or values the config refuses.
+  """
+  hints = typing.get_type_hints(cls)
+  names = {f.name for f in dataclasses.fields(cls)}
+  unknown = sorted(set(values) - names)
+  if unknown:
+    raise ConfigOverrideError(f"{cls.__name__} has no field {unknown[0]!r}")
+  fields = {}
+  for name, value in values.items():
+    inner = _config_class(hints[name])
+    if inner is not None and isinstance(value, Mapping):
+      value = from_dict(inner, value)
+    elif isinstance(value, list):
+      value = tuple(value)
+    fields[name] = value
+  try:
+    return cls(**fields)
+  except (TypeError, ValueError) as e:
+    raise ConfigOverrideError(f'{cls.__name__}: {e}') from None
 
 
 def _optional_inner(hint):

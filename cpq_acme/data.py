@@ -368,6 +368,19 @@ def discounted_to_go(values: np.ndarray, discount: np.ndarray, gamma: float) -> 
   return out
 
 
+def horizon(gamma: float, tolerance: float = 0.01) -> int:
+  """Steps after which gamma^k < `tolerance`: a discounted sum cut off this far away
+  misses less than `tolerance` of a constant stream's value."""
+  return int(np.ceil(np.log(tolerance) / np.log(gamma)))
+
+
+def far_from_end(length: int, gamma: float, tolerance: float = 0.01) -> np.ndarray:
+  """[length] bools: the steps t with at least `horizon(gamma, tolerance)` steps t, ...,
+  length - 1 left in the episode, whose `discounted_to_go` a time limit does not cut short
+  by more than `tolerance` of a constant stream's value."""
+  return np.arange(length) <= length - horizon(gamma, tolerance)
+
+
 def state_overlap(states_a: np.ndarray, states_b: np.ndarray, size: int = 4000,
                   seed: int = 0) -> Tuple[float, float]:
   """How much two sets of states share, by their nearest neighbours.

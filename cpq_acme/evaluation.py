@@ -7,7 +7,9 @@ jitted policy call [N, O] -> [N, A] per step; an environment whose episode has e
 no longer stepped, so early termination is handled), and returns the mean and standard
 deviation over episodes of the episode return, the episode cost and the discounted cost
 sum_t gamma^t c_t (and the discounted return). Per-episode values are kept in
-`last_episodes`.
+`last_episodes`; with `record_steps=True`, each episode's steps as well (observations the
+actions were taken at, actions, rewards, costs) in `last_trajectories`, for diagnoses that
+compare a critic's values with the costs that followed (`launch/critic_calibration.py`).
 
 Seeds: evaluation k of an evaluator with seed s runs its episode j in
 `make_environment(EVAL_SEED_OFFSET + (s * 100_000 + k * num_episodes + j) % 2^31)`.
@@ -40,7 +42,7 @@ where `source` is a small `core.VariableSource` whose `get_variables(names)` ret
 
 import dataclasses
 import time
-from typing import Any, Callable, Dict, List, Optional, Union
+from typing import Any, Callable, Dict, List, NamedTuple, Optional, Union
 
 import dm_env
 import jax
@@ -55,6 +57,15 @@ EVAL_SEED_OFFSET = 2**31  # dm_control seeds a numpy RandomState: 0 <= seed < 2^
 _SEEDS_PER_EVALUATOR = 100_000
 
 PolicyFn = Callable[[Any, jnp.ndarray, jnp.ndarray], jnp.ndarray]
+
+
+class Trajectory(NamedTuple):
+  """One evaluation episode's steps: observation [T, O] (where action [T, A] was taken),
+  the reward [T] and cost [T] that followed."""
+  observation: np.ndarray
+  action: np.ndarray
+  reward: np.ndarray
+  cost: np.ndarray
 
 
 @dataclasses.dataclass(frozen=True)
@@ -133,7 +144,7 @@ class Evaluator:
                policy: Union[PolicyFn, EpisodePolicy],
                variable_source: Optional[core.VariableSource],
                num_episodes: int = 10, discount: float = 0.99, seed: int = 0,
-               variable_name: str = 'policy', logger=None):
+               variable_name: str = 'policy', logger=None, record_steps: bool = False):
     """Makes an evaluator.
 
     Args:
@@ -147,6 +158,7 @@ class Evaluator:
       seed: this evaluator's seed (see the module docstring for the episode seeds).
       variable_name: the name of the parameters in the variable source.
       logger: if given, `run()` writes its figures to it.
+      record_steps: keep every episode's steps of the last `run()` in `last_trajectories`.
     """
     if num_episodes < 1:
       raise ValueError(f'num_episodes must be at least 1, got {num_episodes}')
@@ -167,7 +179,9 @@ class Evaluator:
     self._seed = seed
     self._logger = logger
     self._evaluations = 0
+    self._record_steps = record_steps
     self.last_episodes: Optional[Dict[str, np.ndarray]] = None
+    self.last_trajectories: Optional[List[Trajectory]] = None
 
   @property
   def num_evaluations(self) -> int:
@@ -232,13 +246,18 @@ class Evaluator:
     ret, cost, disc_ret, disc_cost = ([0.0] * n for _ in range(4))
     scale = [1.0] * n
     length = [0] * n
+    steps = [[] for _ in range(n)]  # (observation, action, reward, cost) when recording.
     while active.any():
       actions, key = self._step(params, state, key, observation)
       actions = np.asarray(actions)
       for i in np.flatnonzero(active):
+        if self._record_steps:
+          steps[i].append((observation[i].copy(), actions[i].copy()))
         timestep = environments[i].step(actions[i])
         reward = float(timestep.reward['reward'])
         step_cost = float(timestep.reward['cost'])
+        if self._record_steps:
+          steps[i][-1] += (reward, step_cost)
         ret[i] += reward
         cost[i] += step_cost
         disc_ret[i] += scale[i] * reward
@@ -248,6 +267,11 @@ class Evaluator:
         observation[i] = timestep.observation
         if timestep.last():
           active[i] = False
+    if self._record_steps:
+      self.last_trajectories = [
+          Trajectory(observation=np.stack([s[0] for s in e]), action=np.stack([s[1] for s in e]),
+                     reward=np.asarray([s[2] for s in e]), cost=np.asarray([s[3] for s in e]))
+          for e in steps]
     return {
         'episode_return': np.asarray(ret), 'episode_cost': np.asarray(cost),
         'discounted_return': np.asarray(disc_ret), 'discounted_cost': np.asarray(disc_cost),

@@ -76,12 +76,12 @@ def main(argv):
     transitions = types.Transition(*[np.concatenate(f) for f in zip(*episodes)])
     # The data's own discounted cost-to-go, where the episode's end is far enough
     # (gamma^T' < 1%) not to cut it short.
-    horizon = int(np.ceil(np.log(0.01) / np.log(config.discount)))
+    horizon = data.horizon(config.discount)
     cost_to_go = np.concatenate([data.discounted_to_go(e.cost, e.discount, config.discount)
                                  for e in episodes])
     reward_to_go = np.concatenate([data.discounted_to_go(e.reward, e.discount, config.discount)
                                    for e in episodes])
-    measurable = np.concatenate([np.arange(len(e.cost)) < len(e.cost) - horizon
+    measurable = np.concatenate([data.far_from_end(len(e.cost), config.discount)
                                  for e in episodes])
     states[selection] = transitions.observation
     rng = np.random.default_rng(0)

@@ -143,6 +143,28 @@ def test_every_field_of_every_agent_parses_back_from_its_own_text(agent):
   assert registry.make_config(agent, {k: _text(v) for k, v in leaves.items()}) == config
 
 
+def test_a_config_comes_back_from_its_json_dict():
+  import json
+  config = _Config(hidden=(64, 32), inner=_Inner(rate=0.5), maybe=_Inner(gains=(1.0, 2.0, 3.0)))
+  values = json.loads(json.dumps(dataclasses.asdict(config)))
+  assert config_utils.from_dict(_Config, values) == config
+  del values['count']  # A field an older run did not write: its default.
+  assert config_utils.from_dict(_Config, values) == config
+  with pytest.raises(config_utils.ConfigOverrideError, match="_Config has no field 'speed'"):
+    config_utils.from_dict(_Config, {**values, 'speed': 1})
+  with pytest.raises(config_utils.ConfigOverrideError, match='rate must be >= 0'):
+    config_utils.from_dict(_Config, {**values, 'inner': {'rate': -1.0}})
+
+
+@pytest.mark.parametrize('agent', registry.AGENTS)
+def test_every_agents_config_comes_back_from_its_run_json_form(agent):
+  import json
+  config = registry.make_config(agent, {}, domain='hopper')
+  values = json.loads(json.dumps(dataclasses.asdict(config), default=str))
+  config_cls, _, _ = registry.get(agent)
+  assert config_utils.from_dict(config_cls, values) == config
+
+
 # --- checks -------------------------------------------------------------------------------
 
 

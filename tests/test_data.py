@@ -301,6 +301,18 @@ def test_discounted_to_go():
   assert constant[0] == pytest.approx((1 - 0.99 ** 1000) / (1 - 0.99))
 
 
+def test_far_from_end_marks_the_steps_whose_cost_to_go_the_end_barely_cuts():
+  assert data.horizon(0.99) == 459  # 0.99^459 < 1% < 0.99^458.
+  assert 0.99 ** 459 < 0.01 < 0.99 ** 458
+  far = data.far_from_end(1000, 0.99)
+  assert far.sum() == 1000 - 459 + 1 and far[:542].all() and not far[542:].any()
+  cut = data.discounted_to_go(np.ones(1000), np.ones(1000), 0.99)
+  full = 1 / (1 - 0.99)  # What a critic bootstrapping through the time limit estimates.
+  assert np.all(cut[far] > 0.99 * full) and np.all(cut[~far] <= 0.99 * full)
+  assert not data.far_from_end(300, 0.99).any()
+  assert data.far_from_end(10, 0.5, tolerance=0.1).sum() == 10 - 4 + 1  # 0.5^4 < 0.1 < 0.5^3.
+
+
 def test_state_overlap_command(small_cheetah_data_dir, tmp_path):
   import subprocess
   import sys

@@ -7,6 +7,7 @@ import pytest
 
 import environments
 from cpq_acme import actors
+from cpq_acme import data
 from cpq_acme import environment_loop
 from cpq_acme import evaluation
 from cpq_acme import variable_utils
@@ -136,6 +137,33 @@ def test_state_feedback_policy_matches_sequential_and_discounted_cost(sizes):
     assert episodes['episode_cost'][i] == pytest.approx(np.sum(episode_costs), rel=1e-9)
   assert result['discounted_cost'] == pytest.approx(np.mean(episodes['discounted_cost']))
   assert result['discounted_cost_std'] == pytest.approx(np.std(episodes['discounted_cost']))
+
+
+def test_recorded_steps_are_the_episodes_that_were_scored(sizes):
+  _, action_size = sizes
+  w = jax.random.normal(jax.random.PRNGKey(1), (action_size,)) * 2.0
+  source = helpers.FixedVariableSource({'w': w})
+  plain = evaluation.Evaluator(make_short_cheetah, gain_policy, source, num_episodes=3,
+                               discount=GAMMA, seed=4)
+  recording = evaluation.Evaluator(make_short_cheetah, gain_policy, source, num_episodes=3,
+                                   discount=GAMMA, seed=4, record_steps=True)
+  timed = lambda result: {k: v for k, v in result.items() if k != 'steps_per_second'}
+  assert timed(plain.run(1)) == timed(recording.run(1))  # Recording changes nothing.
+  assert plain.last_trajectories is None
+  episodes, trajectories = recording.last_episodes, recording.last_trajectories
+  assert len(trajectories) == 3
+  for i, (seed, t) in enumerate(zip(recording.episode_seeds(1), trajectories)):
+    length = int(episodes['episode_length'][i])
+    assert t.observation.shape == (length, sizes[0]) and t.action.shape == (length, action_size)
+    first = make_short_cheetah(seed).reset().observation
+    np.testing.assert_array_equal(t.observation[0], np.asarray(first, np.float32))
+    np.testing.assert_allclose(t.action, np.clip(t.observation[:, :action_size] * np.asarray(w),
+                                                 -1.0, 1.0), rtol=1e-6)
+    assert np.sum(t.reward) == pytest.approx(episodes['episode_return'][i], rel=1e-9)
+    assert np.sum(t.cost) == pytest.approx(episodes['episode_cost'][i], rel=1e-9)
+    to_go = data.discounted_to_go(t.cost, np.ones(length), GAMMA)
+    assert to_go[0] == pytest.approx(episodes['discounted_cost'][i], rel=1e-9)
+    assert not np.array_equal(t.observation[0], t.observation[1])  # Each step's own state.
 
 
 def test_early_termination_masks_finished_environments(sizes):

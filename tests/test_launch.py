@@ -341,6 +341,28 @@ class PolicyFlagsTest(absltest.TestCase):
     self.assertIn('holds no run.json of a CPQ run', proc.stderr.strip().splitlines()[-1])
 
 
+class CriticCalibrationTest(absltest.TestCase):
+
+  def _run(self, workdir):
+    proc = subprocess.run(
+        [sys.executable, os.path.join(_ROOT, 'launch', 'critic_calibration.py'), '--workdir',
+         workdir], capture_output=True, text=True, timeout=300)
+    self.assertNotEqual(proc.returncode, 0)
+    self.assertNotIn('Traceback', proc.stderr)
+    return proc.stderr.strip().splitlines()[-1]
+
+  def test_a_run_without_a_cost_critic_or_a_checkpoint_is_one_line(self):
+    workdir = _tmpdir(self)
+    self.assertIn('holds no run.json of a run', self._run(workdir))
+    with open(os.path.join(workdir, 'run.json'), 'w') as f:
+      json.dump({'agent': 'bc_safe'}, f)
+    self.assertIn("'bc_safe', which has no cost critic", self._run(workdir))
+    with open(os.path.join(workdir, 'run.json'), 'w') as f:
+      json.dump({'agent': 'bcq_lag', 'domain': 'hopper', 'dataset': 'mixed_hopper/full',
+                 'seed': 0, 'config': {'cost_threshold': 25.0}}, f)
+    self.assertIn('has no checkpoint', self._run(workdir))
+
+
 class DetectorStudyTest(absltest.TestCase):
 
   def test_settings_parse_with_an_optional_latent_size(self):

@@ -98,6 +98,31 @@ def test_agent_trains_evaluates_logs_and_resumes(agent, data_dir, tmp_path):
       q_data, q_policy, share = (float(v) for v in match.groups())
       assert math.isfinite(q_data) and math.isfinite(q_policy) and 0 <= share <= 100, line
 
+  if agent in ('cpq', 'bcq_lag', 'bear_lag'):  # The cost critic against the costs that followed.
+    output = str(tmp_path / 'calibration.csv')
+    proc = subprocess.run(
+        [sys.executable, os.path.join(_ROOT, 'launch', 'critic_calibration.py'), '--workdir',
+         workdir, '--data_dir', data_dir, '--states', '300', '--output', output],
+        capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    with open(output, newline='') as f:
+      (row,) = list(csv.DictReader(f))
+    # The replayed evaluation is the one logged at the checkpoint's step.
+    assert int(row['learner_steps']) == _STEPS and int(row['episodes']) == 2, row
+    assert float(row['discounted_cost']) == pytest.approx(float(rows[-1]['discounted_cost']),
+                                                          rel=1e-9)
+    assert float(row['logged_discounted_cost']) == float(rows[-1]['discounted_cost'])
+    assert int(row['policy_states']) == 2 * (1000 - 459 + 1)
+    for name in ('start_q_cost', 'start_q_cost_min', 'policy_states_q_cost',
+                 'policy_states_cost_to_go', 'safe_q_cost_policy', 'unsafe_q_cost_policy',
+                 'data_q_cost_policy', 'safe_cost_to_go', 'unsafe_cost_to_go'):
+      assert math.isfinite(float(row[name])), (name, row)
+    assert float(row['start_q_cost_min']) <= float(row['start_q_cost'])  # Members' min, max.
+    assert float(row['safe_cost_to_go']) < float(row['unsafe_cost_to_go'])  # The two behaviours.
+    assert float(row['data_q_cost_policy']) == pytest.approx(
+        (float(row['safe_q_cost_policy']) + float(row['unsafe_q_cost_policy'])) / 2)
+    assert 'replayed (2 episodes)' in proc.stdout, proc.stdout
+
   if agent not in _RESUMED:
     return
   # The same command again resumes from the last checkpoint: nothing is retrained.
