@@ -115,10 +115,14 @@ def test_constant_actions_match_sequential_loop_exactly(sizes, value):
   assert all(isinstance(v, (int, float)) for v in result.values())
 
 
-def test_state_feedback_policy_matches_sequential_and_discounted_cost(sizes):
-  _, action_size = sizes
-  w = jax.random.normal(jax.random.PRNGKey(1), (action_size,)) * 2.0
-  source = helpers.FixedVariableSource({'w': w})
+@pytest.fixture
+def gains(sizes):
+  """gain_policy's per-actuator gains."""
+  return jax.random.normal(jax.random.PRNGKey(1), (sizes[1],)) * 2.0
+
+
+def test_state_feedback_policy_matches_sequential_and_discounted_cost(gains):
+  source = helpers.FixedVariableSource({'w': gains})
   evaluator = evaluation.Evaluator(make_cheetah, gain_policy, source, num_episodes=2,
                                    discount=GAMMA, seed=4)
   result = evaluator.run(evaluation=2)
@@ -139,10 +143,9 @@ def test_state_feedback_policy_matches_sequential_and_discounted_cost(sizes):
   assert result['discounted_cost_std'] == pytest.approx(np.std(episodes['discounted_cost']))
 
 
-def test_recorded_steps_are_the_episodes_that_were_scored(sizes):
-  _, action_size = sizes
-  w = jax.random.normal(jax.random.PRNGKey(1), (action_size,)) * 2.0
-  source = helpers.FixedVariableSource({'w': w})
+def test_recorded_steps_are_the_episodes_that_were_scored(sizes, gains):
+  observation_size, action_size = sizes
+  source = helpers.FixedVariableSource({'w': gains})
   plain = evaluation.Evaluator(make_short_cheetah, gain_policy, source, num_episodes=3,
                                discount=GAMMA, seed=4)
   recording = evaluation.Evaluator(make_short_cheetah, gain_policy, source, num_episodes=3,
@@ -154,11 +157,12 @@ def test_recorded_steps_are_the_episodes_that_were_scored(sizes):
   assert len(trajectories) == 3
   for i, (seed, t) in enumerate(zip(recording.episode_seeds(1), trajectories)):
     length = int(episodes['episode_length'][i])
-    assert t.observation.shape == (length, sizes[0]) and t.action.shape == (length, action_size)
+    assert t.observation.shape == (length, observation_size)
+    assert t.action.shape == (length, action_size)
     first = make_short_cheetah(seed).reset().observation
     np.testing.assert_array_equal(t.observation[0], np.asarray(first, np.float32))
-    np.testing.assert_allclose(t.action, np.clip(t.observation[:, :action_size] * np.asarray(w),
-                                                 -1.0, 1.0), rtol=1e-6)
+    expected = np.clip(t.observation[:, :action_size] * np.asarray(gains), -1.0, 1.0)
+    np.testing.assert_allclose(t.action, expected, rtol=1e-6)
     assert np.sum(t.reward) == pytest.approx(episodes['episode_return'][i], rel=1e-9)
     assert np.sum(t.cost) == pytest.approx(episodes['episode_cost'][i], rel=1e-9)
     to_go = data.discounted_to_go(t.cost, np.ones(length), GAMMA)
