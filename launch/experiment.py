@@ -14,7 +14,8 @@ after another, each seed in `runs/experiment/<domain>/<agent>_seed<s>` (resuming
 checkpoints if it was stopped). When a run finishes, its logs (evaluation.csv,
 learner.csv, run.json of every seed) are copied to
 `results/experiment/<domain>/<agent>_seed<s>/` and its seeds are written to the ledger
-`results/experiment/ledger.csv`, with its wall time. Those are committed, so a second
+`results/experiment/ledger.csv`, with the wall time of the call that finished it (a run
+resumed over several calls has its own training time in learner.csv, `learner_walltime`). Those are committed, so a second
 call, on this machine or a fresh clone, skips every seed the ledger holds and runs the
 rest: a run done is never done again. `--hours` starts a run only if its estimate ends
 within that many hours, so a call can be fitted to the time a session has left.
@@ -24,7 +25,8 @@ learner.csv logs `learner_walltime`, so `--plan` and `--hours` read the speed of
 under --runs (those under way and those finished on this machine): a run under way is
 timed by its own speed, and the runs not started by the table scaled to the measured speed.
 
-`--report` draws, from the committed logs only, one figure per domain in the style of
+`--report` draws, from the committed logs only (and the behaviour policies' returns,
+read from the datasets once and kept in `results/experiment/references.csv`), one figure per domain in the style of
 the paper's Figure 1 (return and discounted cost against learner steps, mean +- 1 std
 over seeds; BC-Safe dashed magenta, l dashed black) and one with all domains side by
 side, and writes `results/table.{md,csv}`: per agent and domain the final return,
@@ -284,11 +286,38 @@ def normalised_scores(row, references, threshold):
           'normalised_cost': row['discounted_cost'] / threshold}
 
 
+REFERENCE_FIELDS = ('dataset', 'safe_return', 'unsafe_return')
+
+
+def behaviour_references(domain, data_dir):
+  """[safe, unsafe]: the mean episode return of the dataset's two behaviour policies, the
+  references of the normalised reward. Read from `<results>/references.csv` where it has
+  the dataset; otherwise from the dataset (built if absent) and added there, so that the
+  report of a fresh clone reads committed files only."""
+  dataset = f'mixed_{domain}/{_DATASET_CONFIG.value}'
+  path = os.path.join(_RESULTS.value, 'references.csv')
+  if os.path.exists(path):
+    with open(path, newline='') as f:
+      for row in csv.DictReader(f):
+        if row['dataset'] == dataset:
+          return [float(row['safe_return']), float(row['unsafe_return'])]
+  from cpq_acme import data
+  from rlds_builders import mixed
+  summary = data.dataset_summary(mixed.build(domain, _DATASET_CONFIG.value, data_dir=data_dir))
+  references = [summary[k]['episode_return'] for k in ('safe', 'unsafe')]
+  new = not os.path.exists(path)
+  os.makedirs(_RESULTS.value, exist_ok=True)
+  with open(path, 'a', newline='') as f:
+    writer = csv.writer(f)
+    if new:
+      writer.writerow(REFERENCE_FIELDS)
+    writer.writerow([dataset, *references])
+  return references
+
+
 def report(domains, data_dir):
   sys.path.insert(0, os.path.join(_ROOT, 'launch'))
   import plot  # pylint: disable=g-import-not-at-top
-  from cpq_acme import data
-  from rlds_builders import mixed
   rows, per_domain = [], {}
   for domain in domains:
     folder = os.path.join(_RESULTS.value, domain)
@@ -298,8 +327,7 @@ def report(domains, data_dir):
     per_domain[domain] = runs
     plot.plot(runs, os.path.join(_RESULTS.value, f'figure1_{domain}.png'),
               title=f'mixed_{domain}/{_DATASET_CONFIG.value}')
-    summary = data.dataset_summary(mixed.build(domain, _DATASET_CONFIG.value, data_dir=data_dir))
-    references = [summary[k]['episode_return'] for k in ('safe', 'unsafe')]
+    references = behaviour_references(domain, data_dir)
     for row in plot.final_table(runs):
       row = {'domain': domain, **row}
       row.update(normalised_scores(row, references, float(row['cost_threshold'])))

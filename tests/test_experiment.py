@@ -64,6 +64,22 @@ def test_a_group_runs_once_and_the_report_reads_the_committed_logs(small_data_di
   for name in ('figure1_cheetah.png', 'figure1_walker.png', 'figure1_all.png'):
     assert (tmp_path / 'results' / name).stat().st_size > 10_000
 
+  # The behaviour policies' returns were read from the datasets once and kept: the report
+  # of a fresh clone, without the datasets, draws the same table from committed files.
+  with open(tmp_path / 'results' / 'references.csv', newline='') as f:
+    references = {r['dataset']: r for r in csv.DictReader(f)}
+  assert sorted(references) == ['mixed_cheetah/small', 'mixed_walker/small']
+  for r in references.values():
+    assert float(r['safe_return']) < float(r['unsafe_return'])
+  os.remove(tmp_path / 'table.csv')
+  empty = tmp_path / 'no_datasets'
+  empty.mkdir()
+  fresh = _experiment(tmp_path, str(empty), '--report', domains='cheetah,walker')
+  assert fresh.returncode == 0, fresh.stderr[-3000:]
+  with open(tmp_path / 'table.csv', newline='') as f:
+    assert {r['domain']: r for r in csv.DictReader(f)} == table
+  assert not os.listdir(empty)
+
   # Finished groups are skipped, not redone, with no workdirs (a fresh clone).
   shutil.rmtree(tmp_path / 'runs')
   again = _experiment(tmp_path, small_cheetah_data_dir, domains='cheetah,walker')
