@@ -106,6 +106,10 @@ def main(argv):
 
   workdir, agent = _WORKDIR.value, settings['agent']
   domain, dataset, seed = settings['domain'], settings['dataset'], int(settings['seed'])
+  builder_name, _, builder_config = dataset.partition('/')
+  if builder_name.startswith('dsrl:'):
+    raise SystemExit(f'error: {workdir} trained on {dataset}: this diagnosis reads the data of '
+                     'an RLDS dataset of this suite')
   config_cls, builder_cls, _ = registry.get(agent)
   try:
     config = config_utils.from_dict(config_cls, settings['config'])
@@ -166,9 +170,6 @@ def main(argv):
         f'Q_c(s_t, a_t) {_mean(policy_q):.1f} against the discounted cost that followed '
         f'{_mean(to_go):.1f} (correlation {correlation:.2f})')
 
-  builder_name, _, builder_config = dataset.partition('/')
-  if builder_name.startswith('dsrl:'):
-    raise SystemExit(f'error: {workdir} trained on {dataset}: the data part reads RLDS datasets')
   try:
     dataset_dir = mixed.build(domain, builder_config or 'full',
                               data_dir=_DATA_DIR.value or mixed.default_data_dir())
