@@ -29,7 +29,7 @@ TensorFlow and TFDS are imported inside the functions: importing this module is 
 import contextlib
 import logging
 import os
-from typing import Any, Dict, Iterator, List, Sequence, Tuple
+from typing import Any, Dict, Iterator, List, NamedTuple, Sequence, Tuple
 
 import numpy as np
 
@@ -379,6 +379,25 @@ def far_from_end(length: int, gamma: float, tolerance: float = 0.01) -> np.ndarr
   length - 1 left in the episode, whose `discounted_to_go` a time limit does not cut short
   by more than `tolerance` of a constant stream's value."""
   return np.arange(length) <= length - horizon(gamma, tolerance)
+
+
+class StepsToGo(NamedTuple):
+  """Episodes' steps flattened in order, each with its discounted sums from there on."""
+  transitions: types.Transition
+  reward_to_go: np.ndarray
+  cost_to_go: np.ndarray
+  far_from_end: np.ndarray  # [N] bools: the sums the episode's end cuts by < 1% (`far_from_end`).
+
+
+def steps_to_go(episodes: Sequence[types.Transition], gamma: float) -> StepsToGo:
+  """The steps of `episodes` (as `load_episodes` returns them) with their discounted
+  return- and cost-to-go and whether each lies far enough from its episode's end."""
+  return StepsToGo(
+      transitions=types.Transition(*[np.concatenate(f) for f in zip(*episodes)]),
+      reward_to_go=np.concatenate([discounted_to_go(e.reward, e.discount, gamma)
+                                   for e in episodes]),
+      cost_to_go=np.concatenate([discounted_to_go(e.cost, e.discount, gamma) for e in episodes]),
+      far_from_end=np.concatenate([far_from_end(len(e.cost), gamma) for e in episodes]))
 
 
 def state_overlap(states_a: np.ndarray, states_b: np.ndarray, size: int = 4000,

@@ -100,7 +100,7 @@ def main(argv):
   import jax
   import jax.numpy as jnp
   import environments
-  from cpq_acme import checkpointing, config_utils, critics, data, evaluation, types
+  from cpq_acme import checkpointing, config_utils, critics, data, evaluation
   from cpq_acme.agents import registry
   from rlds_builders import mixed
 
@@ -184,11 +184,8 @@ def main(argv):
          'policy_states_cost_to_go': _mean(to_go), 'policy_states_correlation': correlation}
   at_policy = []
   for selection in ('safe', 'unsafe'):
-    episodes_data = data.load_episodes(dataset_dir, selection=selection)
-    transitions = types.Transition(*[np.concatenate(f) for f in zip(*episodes_data)])
-    cost_to_go = np.concatenate([data.discounted_to_go(e.cost, e.discount, gamma)
-                                 for e in episodes_data])
-    far = np.concatenate([data.far_from_end(len(e.cost), gamma) for e in episodes_data])
+    transitions, _, cost_to_go, far = data.steps_to_go(
+        data.load_episodes(dataset_dir, selection=selection), gamma)
     rng = np.random.default_rng(0)
     pick = rng.choice(len(cost_to_go), min(_STATES.value, len(cost_to_go)), replace=False)
     states = transitions.observation[pick]

@@ -41,7 +41,7 @@ def main(argv):
   import jax
   import jax.numpy as jnp
   import environments
-  from cpq_acme import checkpointing, critics, cvae, data, networks, types
+  from cpq_acme import checkpointing, critics, cvae, data, networks
   from cpq_acme.agents import cpq
   from rlds_builders import mixed
 
@@ -72,17 +72,11 @@ def main(argv):
   q_reward = lambda o, a: critics.ensemble_min(nets.reward_critic.apply(state.reward_params, o, a))
   states = {}
   for selection in ('safe', 'unsafe'):
-    episodes = data.load_episodes(dataset_dir, selection=selection)
-    transitions = types.Transition(*[np.concatenate(f) for f in zip(*episodes)])
     # The data's own discounted cost-to-go, where the episode's end is far enough
     # (gamma^T' < 1%) not to cut it short.
     horizon = data.horizon(config.discount)
-    cost_to_go = np.concatenate([data.discounted_to_go(e.cost, e.discount, config.discount)
-                                 for e in episodes])
-    reward_to_go = np.concatenate([data.discounted_to_go(e.reward, e.discount, config.discount)
-                                   for e in episodes])
-    measurable = np.concatenate([data.far_from_end(len(e.cost), config.discount)
-                                 for e in episodes])
+    transitions, reward_to_go, cost_to_go, measurable = data.steps_to_go(
+        data.load_episodes(dataset_dir, selection=selection), config.discount)
     states[selection] = transitions.observation
     rng = np.random.default_rng(0)
     pick = rng.choice(len(transitions.reward), min(_STATES.value, len(transitions.reward)),

@@ -313,6 +313,23 @@ def test_far_from_end_marks_the_steps_whose_cost_to_go_the_end_barely_cuts():
   assert data.far_from_end(10, 0.5, tolerance=0.1).sum() == 10 - 4 + 1  # 0.5^4 < 0.1 < 0.5^3.
 
 
+def test_steps_to_go_flattens_episodes_with_their_own_sums():
+  def episode(n, cost):
+    return types.Transition(
+        observation=np.arange(n, dtype=np.float32)[:, None], action=np.zeros((n, 1), np.float32),
+        reward=np.ones(n, np.float32), cost=np.full(n, cost, np.float32),
+        discount=np.ones(n, np.float32), next_observation=np.zeros((n, 1), np.float32))
+  steps = data.steps_to_go([episode(600, 1.0), episode(3, 2.0)], 0.99)
+  assert len(steps.transitions.reward) == len(steps.cost_to_go) == 603
+  np.testing.assert_array_equal(steps.transitions.observation[600:, 0], [0, 1, 2])
+  np.testing.assert_allclose(steps.cost_to_go[600:], [2 + 2 * 0.99 + 2 * 0.99 ** 2,
+                                                      2 + 2 * 0.99, 2])  # Its own episode only.
+  np.testing.assert_allclose(steps.reward_to_go[:600],
+                             data.discounted_to_go(np.ones(600), np.ones(600), 0.99))
+  np.testing.assert_array_equal(steps.far_from_end,
+                                np.concatenate([data.far_from_end(600, 0.99), [False] * 3]))
+
+
 def test_state_overlap_command(small_cheetah_data_dir, tmp_path):
   import subprocess
   import sys
