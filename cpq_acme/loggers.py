@@ -49,6 +49,21 @@ def write_table(path: str, rows: Sequence[Mapping]) -> str:
   return path
 
 
+def append_row(path: str, fields: Sequence[str], row: Mapping) -> None:
+  """Appends `row`, whose keys are exactly `fields`, to the CSV table at `path` in the order
+  of `fields`, writing the header first when the file is new (a ledger or a results table
+  that grows by rows)."""
+  if set(row) != set(fields):
+    raise ValueError(f'{path}: a row with fields {sorted(row)} for the table of {list(fields)}')
+  new = not os.path.exists(path)
+  os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+  with open(path, 'a', newline='') as f:
+    writer = csv.DictWriter(f, fieldnames=list(fields))
+    if new:
+      writer.writeheader()
+    writer.writerow(row)
+
+
 class CSVLogger:
   """Appends rows to `directory/label.csv`; new columns start a widened file."""
 

@@ -100,7 +100,7 @@ def main(argv):
   import jax
   import jax.numpy as jnp
   import environments
-  from cpq_acme import checkpointing, config_utils, critics, data, evaluation
+  from cpq_acme import checkpointing, config_utils, critics, data, evaluation, loggers
   from cpq_acme.agents import registry
   from rlds_builders import mixed
 
@@ -207,13 +207,7 @@ def main(argv):
   print(f"  over the data's states (both halves): Q_c(s, pi(s)) {row['data_q_cost_policy']:.1f}, "
         f'the average the multiplier holds at l = {limit:g}')
   if _OUTPUT.value:
-    new = not os.path.isfile(_OUTPUT.value)
-    os.makedirs(os.path.dirname(os.path.abspath(_OUTPUT.value)), exist_ok=True)
-    with open(_OUTPUT.value, 'a', newline='') as f:
-      writer = csv.DictWriter(f, fieldnames=FIELDS)
-      if new:
-        writer.writeheader()
-      writer.writerow(row)
+    loggers.append_row(_OUTPUT.value, FIELDS, row)
 
 
 if __name__ == '__main__':

@@ -102,13 +102,8 @@ def seeds_to_run(ledger, domain, agent, seeds):
 
 
 def append_ledger(path, row):
-  new = not os.path.exists(path)
-  os.makedirs(os.path.dirname(path), exist_ok=True)
-  with open(path, 'a', newline='') as f:
-    writer = csv.DictWriter(f, fieldnames=LEDGER_FIELDS)
-    if new:
-      writer.writeheader()
-    writer.writerow({k: row[k] for k in LEDGER_FIELDS})
+  from cpq_acme import loggers
+  loggers.append_row(path, LEDGER_FIELDS, row)
 
 
 def group_command(domain, agent, seeds, workdir_pattern, data_dir, configs):
@@ -301,17 +296,11 @@ def behaviour_references(domain, data_dir):
       for row in csv.DictReader(f):
         if row['dataset'] == dataset:
           return [float(row['safe_return']), float(row['unsafe_return'])]
-  from cpq_acme import data
+  from cpq_acme import data, loggers
   from rlds_builders import mixed
   summary = data.dataset_summary(mixed.build(domain, _DATASET_CONFIG.value, data_dir=data_dir))
   references = [summary[k]['episode_return'] for k in ('safe', 'unsafe')]
-  new = not os.path.exists(path)
-  os.makedirs(_RESULTS.value, exist_ok=True)
-  with open(path, 'a', newline='') as f:
-    writer = csv.writer(f)
-    if new:
-      writer.writerow(REFERENCE_FIELDS)
-    writer.writerow([dataset, *references])
+  loggers.append_row(path, REFERENCE_FIELDS, dict(zip(REFERENCE_FIELDS, [dataset, *references])))
   return references
 
 

@@ -41,7 +41,7 @@ def main(argv):
   import jax
   import jax.numpy as jnp
   import environments
-  from cpq_acme import checkpointing, critics, cvae, data, networks
+  from cpq_acme import checkpointing, config_utils, critics, cvae, data, networks
   from cpq_acme.agents import cpq
   from rlds_builders import mixed
 
@@ -51,9 +51,10 @@ def main(argv):
     settings = json.load(f)
   if settings.get('agent') != 'cpq':
     raise SystemExit(f"error: {_WORKDIR.value} is a run of {settings.get('agent')!r}, not cpq")
-  fields = {k: tuple(v) if isinstance(v, list) else v
-            for k, v in settings['config'].items() if k != 'alpha'}  # The networks and d.
-  config = cpq.CPQConfig(**fields)
+  try:
+    config = config_utils.from_dict(cpq.CPQConfig, settings['config'])
+  except config_utils.ConfigOverrideError as e:
+    raise SystemExit(f'error: {_WORKDIR.value}: {e}') from None
   restored = checkpointing.Checkpointer(os.path.join(_WORKDIR.value, 'checkpoints')).restore_latest()
   if restored is None:
     raise SystemExit(f'error: {_WORKDIR.value} has no checkpoint')

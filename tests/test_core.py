@@ -166,6 +166,20 @@ def test_csv_logger_writes_header_rows_and_widens(tmp_path):
   assert len(rows) == 4 and rows[-1] == {'step': '4.0', 'loss': '1.0', 'alpha': '2.0'}
 
 
+def test_append_row_writes_the_header_once_in_the_fields_order(tmp_path):
+  import csv
+  path = str(tmp_path / 'new' / 'ledger.csv')  # Its folder is made too.
+  loggers.append_row(path, ('b', 'a'), {'a': 1, 'b': 2})
+  loggers.append_row(path, ('b', 'a'), {'b': 3, 'a': 4})
+  with open(path, newline='') as f:
+    assert list(csv.reader(f)) == [['b', 'a'], ['2', '1'], ['3', '4']]
+  for wrong in ({'a': 5}, {'a': 5, 'b': 6, 'c': 7}):  # A missing or an unknown field.
+    with pytest.raises(ValueError, match='a row with fields'):
+      loggers.append_row(path, ('b', 'a'), wrong)
+  with open(path, newline='') as f:
+    assert len(f.readlines()) == 3  # Nothing half-written.
+
+
 def test_a_runs_logs_are_kept_without_its_checkpoints_and_read_back(tmp_path):
   run, kept = tmp_path / 'run', tmp_path / 'results' / 'cpq_seed0'
   assert loggers.last_logged_step(str(run)) == 0  # Nothing yet.
