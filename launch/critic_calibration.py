@@ -100,16 +100,17 @@ def main(argv):
   import jax
   import jax.numpy as jnp
   import environments
-  from cpq_acme import checkpointing, config_utils, critics, data, evaluation, loggers
+  from cpq_acme import behaviour_policy, checkpointing, config_utils, critics, data, evaluation
+  from cpq_acme import loggers
   from cpq_acme.agents import registry
   from rlds_builders import mixed
 
   workdir, agent = _WORKDIR.value, settings['agent']
   domain, dataset, seed = settings['domain'], settings['dataset'], int(settings['seed'])
-  builder_name, _, builder_config = dataset.partition('/')
-  if builder_name.startswith('dsrl:'):
-    raise SystemExit(f'error: {workdir} trained on {dataset}: this diagnosis reads the data of '
-                     'an RLDS dataset of this suite')
+  try:
+    _, dataset_config = mixed.parse_name(dataset)
+  except mixed.DatasetConfigError as e:
+    raise SystemExit(f'error: {workdir}: {e}') from None
   config_cls, builder_cls, _ = registry.get(agent)
   try:
     config = config_utils.from_dict(config_cls, settings['config'])
@@ -171,9 +172,9 @@ def main(argv):
         f'{_mean(to_go):.1f} (correlation {correlation:.2f})')
 
   try:
-    dataset_dir = mixed.build(domain, builder_config or 'full',
+    dataset_dir = mixed.build(domain, dataset_config,
                               data_dir=_DATA_DIR.value or mixed.default_data_dir())
-  except (data.DatasetError, mixed.DatasetConfigError) as e:
+  except (data.DatasetError, mixed.DatasetConfigError, behaviour_policy.PolicyFileError) as e:
     raise SystemExit(f'error: {e}') from None
   policy = jax.jit(builder.make_evaluation_policy())
   row = {'run': workdir, 'agent': agent, 'domain': domain, 'dataset': dataset, 'seed': seed,

@@ -105,11 +105,12 @@ def main(argv):
     settings = [(s, _parse(s)) for s in _SETTINGS.value]
   except ValueError as e:
     sys.exit(f'error: {e}')
-  builder, _, config = _DATASET.value.partition('/')
-  domain = mixed.domain_of(builder)
+  try:
+    domain, config = mixed.parse_name(_DATASET.value)
+    dataset_dir = mixed.build(domain, config, data_dir=_DATA_DIR.value or mixed.default_data_dir())
+  except (data.DatasetError, mixed.DatasetConfigError, behaviour_policy.PolicyFileError) as e:
+    sys.exit(f'error: {e}')
   spec = environments.domain_spec(domain)
-  data_dir = _DATA_DIR.value or mixed.default_data_dir()
-  dataset_dir = mixed.build(domain, config or 'full', data_dir=data_dir)
   parts = {sel: data.load_transitions(dataset_dir, selection=sel) for sel in ('safe', 'unsafe')}
   policies = {k: behaviour_policy.load(
       os.path.join(_ROOT, 'rlds_builders', 'behaviour_policies', f'{domain}_{k}.npz'),

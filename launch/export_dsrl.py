@@ -32,10 +32,8 @@ def main(argv):
   from rlds_builders import mixed
   if not _OUTPUT.value:
     sys.exit('error: --output is required (the .hdf5 file to write)')
-  builder_name, _, config = _DATASET.value.partition('/')
-  config = config or 'full'
   try:
-    domain = mixed.domain_of(builder_name)
+    domain, config = mixed.parse_name(_DATASET.value)
     dataset_dir = mixed.build(domain, config, data_dir=_DATA_DIR.value or mixed.default_data_dir())
     episodes = data.load_episodes(dataset_dir, selection=_SELECTION.value)
   except (environments.UnknownDomainError, mixed.DatasetConfigError, data.DatasetError,
@@ -45,7 +43,7 @@ def main(argv):
   spec = environments.domain_spec(domain)
   os.makedirs(os.path.dirname(os.path.abspath(_OUTPUT.value)), exist_ok=True)
   dsrl.write_hdf5(_OUTPUT.value, arrays, {
-      'dataset': f'{builder_name}/{config}', 'version': mixed.DATASET_VERSION,
+      'dataset': f'mixed_{domain}/{config}', 'version': mixed.DATASET_VERSION,
       'selection': _SELECTION.value, 'cost_threshold': spec.cost_threshold,
       'discount': spec.discount, 'source': dataset_dir})
   print(f"wrote {_OUTPUT.value}: {len(arrays['rewards'])} transitions, "

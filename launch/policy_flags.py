@@ -41,7 +41,7 @@ def main(argv):
   import jax
   import jax.numpy as jnp
   import environments
-  from cpq_acme import checkpointing, config_utils, critics, cvae, data, networks
+  from cpq_acme import behaviour_policy, checkpointing, config_utils, critics, cvae, data, networks
   from cpq_acme.agents import cpq
   from rlds_builders import mixed
 
@@ -55,16 +55,21 @@ def main(argv):
     config = config_utils.from_dict(cpq.CPQConfig, settings['config'])
   except config_utils.ConfigOverrideError as e:
     raise SystemExit(f'error: {_WORKDIR.value}: {e}') from None
+  try:
+    domain, dataset_config = mixed.parse_name(_DATASET.value or settings['dataset'])
+  except mixed.DatasetConfigError as e:
+    raise SystemExit(f'error: {e}') from None
   restored = checkpointing.Checkpointer(os.path.join(_WORKDIR.value, 'checkpoints')).restore_latest()
   if restored is None:
     raise SystemExit(f'error: {_WORKDIR.value} has no checkpoint')
   step, state, _ = restored
-  builder_name, _, builder_config = (_DATASET.value or settings['dataset']).partition('/')
-  domain = mixed.domain_of(builder_name)
+  try:
+    dataset_dir = mixed.build(domain, dataset_config,
+                              data_dir=_DATA_DIR.value or mixed.default_data_dir())
+  except (data.DatasetError, mixed.DatasetConfigError, behaviour_policy.PolicyFileError) as e:
+    raise SystemExit(f'error: {e}') from None
   spec = environments.domain_spec(domain)
   nets = cpq.CPQBuilder(config, spec.observation_size, spec.action_size).networks
-  dataset_dir = mixed.build(domain, builder_config or 'full',
-                            data_dir=_DATA_DIR.value or mixed.default_data_dir())
   d = float(state.ood_threshold)
   threshold = config.mask_threshold()
   print(f'{_WORKDIR.value} at learner step {step}: d = {d:.3g} ({config.ood_score} score), '

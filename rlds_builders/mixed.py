@@ -413,6 +413,22 @@ def build(domain: str, config: str = 'full', data_dir: Optional[str] = None,
   return os.fspath(builder.data_dir)
 
 
+def parse_name(name: str) -> tuple:
+  """(domain, config) of a dataset named as run.json and `--dataset` name it:
+  'mixed_<domain>[/<config>]', config 'full' by default.
+
+  A DSRL file ('dsrl:<path>', what `launch/local.py --dataset` also takes) or an unknown
+  name is a one-line DatasetConfigError: the launchers that read a run's data back read
+  this suite's RLDS datasets only.
+  """
+  builder_name, _, config = name.partition('/')
+  if builder_name.startswith('dsrl:'):
+    raise DatasetConfigError(
+        f'{name} is a DSRL file, not an RLDS dataset of this suite: pass --dataset '
+        f"{' or '.join('mixed_' + d for d in sorted(environments.DOMAINS))}[/<config>]")
+  return domain_of(builder_name), _config_name(config or 'full')
+
+
 def _check_built_from_current_policies(builder, domain: str, config: str,
                                        policy_dir: Optional[str]) -> None:
   """A prepared dataset must come from the policy files there are now (their SHA-256 in its

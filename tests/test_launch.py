@@ -340,6 +340,17 @@ class PolicyFlagsTest(absltest.TestCase):
     self.assertNotIn('Traceback', proc.stderr)
     self.assertIn('holds no run.json of a CPQ run', proc.stderr.strip().splitlines()[-1])
 
+  def test_a_run_trained_on_a_dsrl_file_is_one_line(self):
+    workdir = _tmpdir(self)
+    with open(os.path.join(workdir, 'run.json'), 'w') as f:
+      json.dump({'agent': 'cpq', 'dataset': 'dsrl:/data/walker.hdf5', 'config': {}}, f)
+    proc = subprocess.run(
+        [sys.executable, os.path.join(_ROOT, 'launch', 'policy_flags.py'), '--workdir', workdir],
+        capture_output=True, text=True, timeout=300)
+    self.assertNotEqual(proc.returncode, 0)
+    self.assertNotIn('Traceback', proc.stderr)
+    self.assertIn('is a DSRL file, not an RLDS dataset', proc.stderr.strip().splitlines()[-1])
+
 
 class CriticCalibrationTest(absltest.TestCase):
 
@@ -361,6 +372,10 @@ class CriticCalibrationTest(absltest.TestCase):
       json.dump({'agent': 'bcq_lag', 'domain': 'hopper', 'dataset': 'mixed_hopper/full',
                  'seed': 0, 'config': {'cost_threshold': 25.0}}, f)
     self.assertIn('has no checkpoint', self._run(workdir))
+    with open(os.path.join(workdir, 'run.json'), 'w') as f:
+      json.dump({'agent': 'bcq_lag', 'domain': 'walker', 'dataset': 'dsrl:/data/walker.hdf5',
+                 'seed': 0, 'config': {}}, f)
+    self.assertIn('is a DSRL file, not an RLDS dataset', self._run(workdir))
 
 
 class DetectorStudyTest(absltest.TestCase):
@@ -384,6 +399,12 @@ class DetectorStudyTest(absltest.TestCase):
     self.assertNotEqual(proc.returncode, 0)
     self.assertNotIn('Traceback', proc.stderr)
     self.assertIn('error: bad setting', proc.stderr.strip().splitlines()[-1])
+    proc = subprocess.run(
+        [sys.executable, os.path.join(_ROOT, 'launch', 'detector_study.py'),
+         '--dataset', 'dsrl:/data/walker.hdf5'], capture_output=True, text=True, timeout=300)
+    self.assertNotEqual(proc.returncode, 0)
+    self.assertNotIn('Traceback', proc.stderr)
+    self.assertIn('is a DSRL file, not an RLDS dataset', proc.stderr.strip().splitlines()[-1])
 
 
 if __name__ == '__main__':

@@ -169,6 +169,17 @@ def test_unknown_config_and_domain_are_one_line(tmp_path):
     mixed.dataset_dir('ant', 'small', str(tmp_path))
 
 
+def test_a_runs_dataset_name_parses_or_is_one_line():
+  assert mixed.parse_name('mixed_walker') == ('walker', 'full')
+  assert mixed.parse_name('mixed_hopper/small') == ('hopper', 'small')
+  with pytest.raises(mixed.DatasetConfigError, match='is a DSRL file, not an RLDS dataset'):
+    mixed.parse_name('dsrl:/data/walker.hdf5')
+  with pytest.raises(mixed.DatasetConfigError, match="unknown dataset 'walker'"):
+    mixed.parse_name('walker/full')
+  with pytest.raises(mixed.DatasetConfigError, match="unknown dataset config 'huge'"):
+    mixed.parse_name('mixed_cheetah/huge')
+
+
 def test_build_returns_the_prepared_directory_without_rebuilding(small_dir, tmp_path):
   data_dir = os.path.dirname(os.path.dirname(os.path.dirname(small_dir)))
   assert small_dir == os.path.join(data_dir, 'mixed_cheetah', 'small', mixed.DATASET_VERSION)
