@@ -69,11 +69,13 @@ def _tmpdir(test):
   return path
 
 
-def _one_line_error(test, script, args, env=None):
-  """Runs launch/<script> --noprogress ARGS; asserts a non-zero exit whose stderr ends in
-  one `error: ...` line without a traceback, and returns that line."""
+def _one_line_error(test, script, args, env=None, noprogress=True):
+  """Runs launch/<script> [--noprogress] ARGS; asserts a non-zero exit whose stderr ends in
+  one `error: ...` line without a traceback, and returns that line. `noprogress=False`
+  for the diagnosis scripts, which draw no progress bar."""
   proc = subprocess.run(
-      [sys.executable, os.path.join(_ROOT, 'launch', script), '--noprogress', *args],
+      [sys.executable, os.path.join(_ROOT, 'launch', script),
+       *(['--noprogress'] if noprogress else []), *args],
       capture_output=True, text=True, env=dict(os.environ, **(env or {})), timeout=300)
   test.assertNotEqual(proc.returncode, 0)
   test.assertNotIn('Traceback', proc.stderr)
@@ -331,36 +333,24 @@ class LocalConfigTest(absltest.TestCase):
 
 class PolicyFlagsTest(absltest.TestCase):
 
+  def _run(self, workdir):
+    return _one_line_error(self, 'policy_flags.py', ['--workdir', workdir], noprogress=False)
+
   def test_a_directory_without_a_cpq_run_is_one_line(self):
-    workdir = _tmpdir(self)
-    proc = subprocess.run(
-        [sys.executable, os.path.join(_ROOT, 'launch', 'policy_flags.py'), '--workdir', workdir],
-        capture_output=True, text=True, timeout=300)
-    self.assertNotEqual(proc.returncode, 0)
-    self.assertNotIn('Traceback', proc.stderr)
-    self.assertIn('holds no run.json of a CPQ run', proc.stderr.strip().splitlines()[-1])
+    self.assertIn('holds no run.json of a CPQ run', self._run(_tmpdir(self)))
 
   def test_a_run_trained_on_a_dsrl_file_is_one_line(self):
     workdir = _tmpdir(self)
     with open(os.path.join(workdir, 'run.json'), 'w') as f:
       json.dump({'agent': 'cpq', 'dataset': 'dsrl:/data/walker.hdf5', 'config': {}}, f)
-    proc = subprocess.run(
-        [sys.executable, os.path.join(_ROOT, 'launch', 'policy_flags.py'), '--workdir', workdir],
-        capture_output=True, text=True, timeout=300)
-    self.assertNotEqual(proc.returncode, 0)
-    self.assertNotIn('Traceback', proc.stderr)
-    self.assertIn('is a DSRL file, not an RLDS dataset', proc.stderr.strip().splitlines()[-1])
+    self.assertIn('is a DSRL file, not an RLDS dataset', self._run(workdir))
 
 
 class CriticCalibrationTest(absltest.TestCase):
 
   def _run(self, workdir):
-    proc = subprocess.run(
-        [sys.executable, os.path.join(_ROOT, 'launch', 'critic_calibration.py'), '--workdir',
-         workdir], capture_output=True, text=True, timeout=300)
-    self.assertNotEqual(proc.returncode, 0)
-    self.assertNotIn('Traceback', proc.stderr)
-    return proc.stderr.strip().splitlines()[-1]
+    return _one_line_error(self, 'critic_calibration.py', ['--workdir', workdir],
+                           noprogress=False)
 
   def test_a_run_without_a_cost_critic_or_a_checkpoint_is_one_line(self):
     workdir = _tmpdir(self)
@@ -393,18 +383,9 @@ class DetectorStudyTest(absltest.TestCase):
                                'free_bits': 0.0, 'latent_size': None})
     self.assertEqual((small['beta'], small['latent_size']), (2.0, 4))
     self.assertEqual(mse['decoder_std'], 1.0)
-    proc = subprocess.run(
-        [sys.executable, os.path.join(_ROOT, 'launch', 'detector_study.py'),
-         '--settings', 'gaussian:1:0.1:0:4:9'], capture_output=True, text=True, timeout=300)
-    self.assertNotEqual(proc.returncode, 0)
-    self.assertNotIn('Traceback', proc.stderr)
-    self.assertIn('error: bad setting', proc.stderr.strip().splitlines()[-1])
-    proc = subprocess.run(
-        [sys.executable, os.path.join(_ROOT, 'launch', 'detector_study.py'),
-         '--dataset', 'dsrl:/data/walker.hdf5'], capture_output=True, text=True, timeout=300)
-    self.assertNotEqual(proc.returncode, 0)
-    self.assertNotIn('Traceback', proc.stderr)
-    self.assertIn('is a DSRL file, not an RLDS dataset', proc.stderr.strip().splitlines()[-1])
+    for args, error in ((['--settings', 'gaussian:1:0.1:0:4:9'], 'error: bad setting'),
+                        (['--dataset', 'dsrl:/data/walker.hdf5'], 'is a DSRL file, not an RLDS')):
+      self.assertIn(error, _one_line_error(self, 'detector_study.py', args, noprogress=False))
 
 
 if __name__ == '__main__':
