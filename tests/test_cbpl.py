@@ -212,3 +212,18 @@ def test_restore_resumes_the_same_phase_and_update(tmp_path):
   finally:
     learner.restore(final)  # The other tests share this learner.
   assert learner.phase() == 'done'
+
+
+def test_the_schedule_scaled_to_a_budget_keeps_its_rounds_and_fills_it():
+  from cpq_acme import config_utils
+  from cpq_acme.agents.cbpl import config as cbpl_config
+  defaults = cbpl.CBPLConfig(cost_threshold=25.0)
+  assert defaults.total_updates() == 500_000
+  for steps in (100_000, 500_000, 30_000):
+    overrides = config_utils.parse_overrides([cbpl_config.scaled_schedule(steps)])
+    scaled = config_utils.override(defaults, overrides)
+    assert scaled.num_rounds == defaults.num_rounds
+    assert scaled.total_updates() == steps, (steps, scaled)
+  scaled = config_utils.override(
+      defaults, config_utils.parse_overrides([cbpl_config.scaled_schedule(100_000)]))
+  assert (scaled.cvae_steps, scaled.best_response_steps, scaled.fqe_steps) == (10_000, 7_000, 2_000)

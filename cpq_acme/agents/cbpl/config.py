@@ -144,3 +144,18 @@ class CBPLConfig:
     """Updates of the whole schedule (CVAE phase and all rounds, rounded to whole calls)."""
     per_round = self.calls(self.best_response_steps) + self.calls(self.fqe_steps)
     return (self.calls(self.cvae_steps) + self.num_rounds * per_round) * self.updates_per_call
+
+
+def scaled_schedule(total_steps: int, config: CBPLConfig = CBPLConfig()) -> str:
+  """`--config` overrides that fit `config`'s schedule to `total_steps` updates.
+
+  The defaults fill 500k updates (CVAE 50k, 10 rounds of 35k + 10k); a run of 100k with
+  them would be the CVAE, one round and part of a second, a mixture of one iterate. Each
+  phase is scaled by total_steps / config.total_updates() (at least one jitted call) and
+  the number of rounds kept: at 100k, CVAE 10k and 10 rounds of 7k + 2k.
+  """
+  factor = total_steps / config.total_updates()
+  scale = lambda steps: max(config.updates_per_call, round(steps * factor))
+  return (f'cvae_steps={scale(config.cvae_steps)},'
+          f'best_response_steps={scale(config.best_response_steps)},'
+          f'fqe_steps={scale(config.fqe_steps)}')
