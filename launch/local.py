@@ -111,10 +111,8 @@ def _data_source(domain: str):
     stem = os.path.splitext(os.path.basename(name))[0]
     return f'dsrl:{os.path.normpath(name)}', f'dsrl_{stem}', load_dsrl
 
-  builder_name, _, builder_config = name.partition('/')
-  builder_config = builder_config or 'full'
-  dataset = f'{builder_name}/{builder_config}'
-  data_domain = mixed.domain_of(builder_name)
+  data_domain, builder_config = mixed.parse_name(name)
+  dataset = f'mixed_{data_domain}/{builder_config}'
   if data_domain != domain:
     raise data.DatasetError(f'dataset {dataset} is of domain {data_domain}, not {domain}')
 

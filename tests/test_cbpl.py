@@ -220,10 +220,12 @@ def test_the_schedule_scaled_to_a_budget_keeps_its_rounds_and_fills_it():
   defaults = cbpl.CBPLConfig(cost_threshold=25.0)
   assert defaults.total_updates() == 500_000
   for steps in (100_000, 500_000, 30_000):
-    overrides = config_utils.parse_overrides([cbpl_config.scaled_schedule(steps)])
-    scaled = config_utils.override(defaults, overrides)
+    scaled = config_utils.override(defaults, cbpl_config.scaled_schedule(steps))
     assert scaled.num_rounds == defaults.num_rounds
     assert scaled.total_updates() == steps, (steps, scaled)
-  scaled = config_utils.override(
-      defaults, config_utils.parse_overrides([cbpl_config.scaled_schedule(100_000)]))
-  assert (scaled.cvae_steps, scaled.best_response_steps, scaled.fqe_steps) == (10_000, 7_000, 2_000)
+    if steps == 100_000:
+      assert (scaled.cvae_steps, scaled.best_response_steps, scaled.fqe_steps) == (
+          10_000, 7_000, 2_000)
+  # What launch/experiment.py passes to local.py reads back as the same overrides.
+  overrides = cbpl_config.scaled_schedule(100_000)
+  assert config_utils.parse_overrides([config_utils.format_overrides(overrides)]) == overrides

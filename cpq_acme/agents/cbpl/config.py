@@ -8,7 +8,7 @@ Meger, Precup 2019; `cpq_acme.bcq`), whose defaults follow BCQ and this suite's 
 
 import dataclasses
 import math
-from typing import Optional, Tuple
+from typing import Dict, Optional, Tuple
 
 from cpq_acme import config_utils
 
@@ -146,8 +146,9 @@ class CBPLConfig:
     return (self.calls(self.cvae_steps) + self.num_rounds * per_round) * self.updates_per_call
 
 
-def scaled_schedule(total_steps: int, config: CBPLConfig = CBPLConfig()) -> str:
-  """`--config` overrides that fit `config`'s schedule to `total_steps` updates.
+def scaled_schedule(total_steps: int, config: CBPLConfig = CBPLConfig()) -> Dict[str, str]:
+  """Overrides (field -> text, as `config_utils.override` takes them) that fit `config`'s
+  schedule to `total_steps` updates.
 
   The defaults fill 500k updates (CVAE 50k, 10 rounds of 35k + 10k); a run of 100k with
   them would be the CVAE, one round and part of a second, a mixture of one iterate. Each
@@ -155,7 +156,5 @@ def scaled_schedule(total_steps: int, config: CBPLConfig = CBPLConfig()) -> str:
   the number of rounds kept: at 100k, CVAE 10k and 10 rounds of 7k + 2k.
   """
   factor = total_steps / config.total_updates()
-  scale = lambda steps: max(config.updates_per_call, round(steps * factor))
-  return (f'cvae_steps={scale(config.cvae_steps)},'
-          f'best_response_steps={scale(config.best_response_steps)},'
-          f'fqe_steps={scale(config.fqe_steps)}')
+  return {field: str(max(config.updates_per_call, round(getattr(config, field) * factor)))
+          for field in ('cvae_steps', 'best_response_steps', 'fqe_steps')}
