@@ -114,10 +114,6 @@ def group_command(domain, agent, seeds, workdir_pattern, data_dir, configs):
              '--eval_episodes', str(_EVAL_EPISODES.value), '--noprogress']
   if data_dir:
     command += ['--data_dir', data_dir]
-  if agent == 'cbpl':  # Its rounds fitted to the budget; a user's --config cbpl:... wins.
-    from cpq_acme import config_utils
-    from cpq_acme.agents.cbpl import config as cbpl_config
-    command += ['--config', config_utils.format_overrides(cbpl_config.scaled_schedule(_STEPS.value))]
   if configs.get(agent):
     command += ['--config', configs[agent]]
   return command

@@ -185,7 +185,7 @@ def train(agent_name: str, domain: str) -> list:
   dataset, dataset_folder, load = _data_source(domain)
   spec = environments.domain_spec(domain)
 
-  config = make_config(agent_name, domain)
+  config = make_config(agent_name, domain, report=print)
   _, builder_cls, _ = registry.get(agent_name)
   workdirs = [_workdir(agent_name, dataset_folder, seed, len(seeds)) for seed in seeds]
   if len(set(workdirs)) != len(workdirs):
@@ -283,9 +283,13 @@ def _evaluator_factory(agent_name, config, domain, num_episodes, seed):
   return make_evaluator
 
 
-def make_config(agent_name: str, domain: str):
+def make_config(agent_name: str, domain: str, report=None):
   """The agent's config: its defaults (the domain's among them), the domain's cost
-  threshold, then the --config flags."""
+  threshold, the --config flags, then (for an agent with a schedule of fixed length, CBPL,
+  whose --config sets none of its lengths) that schedule fitted to --steps.
+
+  `report(line)`, when given, is told of the fitting, or warned when a schedule the user
+  set does not fill --steps."""
   import environments
   from cpq_acme import config_utils
   from cpq_acme.agents import registry
@@ -297,7 +301,19 @@ def make_config(agent_name: str, domain: str):
   fixed = {}
   if 'cost_threshold' in {f.name for f in dataclasses.fields(config_cls)}:
     fixed['cost_threshold'] = environments.domain_spec(domain).cost_threshold
-  return registry.make_config(agent_name, overrides, domain=domain, **fixed)
+  config = registry.make_config(agent_name, overrides, domain=domain, **fixed)
+  fitted = registry.fitted_schedule(agent_name, config, _STEPS.value, overrides)
+  if fitted:
+    config = config_utils.override(config, fitted)
+    if report:
+      report(f'{agent_name} schedule fitted to --steps {_STEPS.value}: '
+             f'{config_utils.format_overrides(fitted)} ({config.num_rounds} rounds)')
+  elif report and hasattr(config, 'total_updates') and config.total_updates() != _STEPS.value:
+    report(f'warning: the {agent_name} schedule set by --config is {config.total_updates()} '
+           f'updates but --steps is {_STEPS.value}: '
+           + ('the run stops inside it' if config.total_updates() > _STEPS.value else
+              'the updates after it leave the learner unchanged'))
+  return config
 
 
 def _user_errors():
@@ -329,7 +345,8 @@ def main(argv):
     logging.set_verbosity(logging.WARNING)
   try:
     if _PRINT_CONFIG.value:
-      config = make_config(_AGENT.value, _DOMAIN.value)
+      config = make_config(_AGENT.value, _DOMAIN.value,
+                           report=lambda line: print(line, file=sys.stderr))
       print(json.dumps(dataclasses.asdict(config), indent=2, sort_keys=True, default=str))
       return
     seeds = _seeds()

@@ -226,6 +226,6 @@ def test_the_schedule_scaled_to_a_budget_keeps_its_rounds_and_fills_it():
     if steps == 100_000:
       assert (scaled.cvae_steps, scaled.best_response_steps, scaled.fqe_steps) == (
           10_000, 7_000, 2_000)
-  # What launch/experiment.py passes to local.py reads back as the same overrides.
+  # The overrides as launch/local.py reports them read back as the same overrides.
   overrides = cbpl_config.scaled_schedule(100_000)
   assert config_utils.parse_overrides([config_utils.format_overrides(overrides)]) == overrides

@@ -304,12 +304,37 @@ class TrainBehaviorErrorsTest(absltest.TestCase):
 class LocalConfigTest(absltest.TestCase):
   """launch/local.py --print_config: the config a command would train with."""
 
-  def _config(self, *args):
+  def _config(self, *args, stderr=None):
     proc = subprocess.run(
         [sys.executable, os.path.join(_ROOT, 'launch', 'local.py'), '--print_config', *args],
         capture_output=True, text=True, timeout=300)
     self.assertEqual(proc.returncode, 0, proc.stderr[-2000:])
+    if stderr is not None:
+      stderr.append(proc.stderr)
     return json.loads(proc.stdout)
+
+  def test_cbpl_schedule_is_fitted_to_steps_unless_the_user_sets_it(self):
+    from cpq_acme.agents import cbpl
+    said = []
+    config = self._config('--agent', 'cbpl', '--steps', '100000', stderr=said)
+    self.assertEqual((config['cvae_steps'], config['num_rounds'], config['best_response_steps'],
+                      config['fqe_steps']), (10_000, 10, 7_000, 2_000))
+    self.assertIn('cbpl schedule fitted to --steps 100000', said[-1])
+    self.assertEqual(cbpl.CBPLConfig(**{k: v for k, v in config.items() if k in (
+        'cvae_steps', 'num_rounds', 'best_response_steps', 'fqe_steps')}).total_updates(), 100_000)
+    # Fewer rounds: the phases are scaled to fill --steps with those rounds.
+    config = self._config('--agent', 'cbpl', '--steps', '30000', '--config', 'num_rounds=2')
+    self.assertEqual(config['num_rounds'], 2)
+    self.assertEqual(config['cvae_steps'] + 2 * (config['best_response_steps'] +
+                                                 config['fqe_steps']), 30_000)
+    # A length the user sets is kept, with a warning that it does not fill --steps.
+    config = self._config('--agent', 'cbpl', '--steps', '100000', '--config', 'fqe_steps=5000',
+                          stderr=said)
+    self.assertEqual((config['cvae_steps'], config['fqe_steps']), (50_000, 5_000))
+    self.assertIn('warning: the cbpl schedule set by --config is 450000 updates but --steps '
+                  'is 100000: the run stops inside it', said[-1])
+    # Agents without a schedule of fixed length are not touched.
+    self.assertEqual(self._config('--agent', 'cpq', '--steps', '20000')['cvae_steps'], 50_000)
 
   def test_repeated_config_flags_add_up_with_dotted_and_typed_fields(self):
     config = self._config('--agent', 'cpq', '--domain', 'cheetah',

@@ -71,3 +71,18 @@ def make_config(name: str, overrides: Mapping[str, str], domain: Optional[str] =
   except (TypeError, ValueError) as e:
     raise ConfigOverrideError(f'{config_cls.__name__}: {e}') from None
   return config_utils.override(config, overrides)
+
+
+def fitted_schedule(name: str, config, num_steps: int,
+                    overrides: Mapping[str, str]) -> Dict[str, str]:
+  """Overrides that fit the agent's phase schedule to a run of `num_steps` updates.
+
+  Only agents whose config has a schedule of fixed length (CBPL: its CVAE phase and its
+  rounds; the package's `scaled_schedule` and `SCHEDULE_FIELDS`) have any. A user who set
+  one of those fields in `overrides` keeps their schedule: {} then, as for every other agent.
+  """
+  module = importlib.import_module(_AGENTS[check_agent(name)][0])
+  scale = getattr(module, 'scaled_schedule', None)
+  if scale is None or set(getattr(module, 'SCHEDULE_FIELDS', ())) & set(overrides):
+    return {}
+  return scale(num_steps, config)

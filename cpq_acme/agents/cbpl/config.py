@@ -146,6 +146,11 @@ class CBPLConfig:
     return (self.calls(self.cvae_steps) + self.num_rounds * per_round) * self.updates_per_call
 
 
+# The fields of the schedule's length: what `scaled_schedule` sets, and what a user who
+# sets any of them has chosen for themselves.
+SCHEDULE_FIELDS = ('cvae_steps', 'best_response_steps', 'fqe_steps')
+
+
 def scaled_schedule(total_steps: int, config: CBPLConfig = CBPLConfig()) -> Dict[str, str]:
   """Overrides (field -> text, as `config_utils.override` takes them) that fit `config`'s
   schedule to `total_steps` updates.
@@ -157,4 +162,4 @@ def scaled_schedule(total_steps: int, config: CBPLConfig = CBPLConfig()) -> Dict
   """
   factor = total_steps / config.total_updates()
   return {field: str(max(config.updates_per_call, round(getattr(config, field) * factor)))
-          for field in ('cvae_steps', 'best_response_steps', 'fqe_steps')}
+          for field in SCHEDULE_FIELDS}
