@@ -22,12 +22,12 @@ V_COST = (0.64 / 3) / (1 - 0.8 * GAMMA)
 CALLS = 12
 
 
-def _iterator(batch, seed=0):
+def _iterator(batch, seed=0, terminal=0.2):
   rng = np.random.default_rng(seed)
   while True:
     obs = rng.uniform(-1, 1, (batch, 1)).astype(np.float32)
     act = rng.uniform(-1, 1, (batch, 1)).astype(np.float32)
-    disc = (rng.uniform(size=batch) > 0.2).astype(np.float32)
+    disc = (rng.uniform(size=batch) >= terminal).astype(np.float32)
     yield types.Transition(obs, act, act[:, 0] + 0.5, act[:, 0]**2, disc,
                            rng.uniform(-1, 1, (batch, 1)).astype(np.float32))
 
@@ -53,12 +53,14 @@ def test_loss_is_zero_at_the_target_and_has_no_target_gradient():
   np.testing.assert_allclose(fqe.dataset_value(jnp.array([[1.0, 3.0], [2.0, 2.0]])), [2.0, 2.0])
 
 
-def _evaluate(gain: float, seed: int, calls: int = CALLS, updates_per_call: int = 50):
+def _evaluate(gain: float, seed: int, calls: int = CALLS, updates_per_call: int = 50,
+              gamma: float = GAMMA, tau: float = 0.05, learning_rate: float = 3e-3,
+              hidden=(32, 32), estimate_rate: float = 0.05, terminal: float = 0.2):
   """FQE of pi(s) = gain * s: `calls` jitted scans of `make_update_step`; the final state."""
-  network = fqe.make_network((32, 32))
-  optimizer = optax.adam(3e-3)
-  update = fqe.make_update_step(network, _policy, optimizer, GAMMA, tau=0.05,
-                                estimate_rate=0.05)
+  network = fqe.make_network(hidden)
+  optimizer = optax.adam(learning_rate)
+  update = fqe.make_update_step(network, _policy, optimizer, gamma, tau=tau,
+                                estimate_rate=estimate_rate)
   params = {'gain': jnp.asarray(gain)}
 
   @jax.jit
@@ -72,7 +74,7 @@ def _evaluate(gain: float, seed: int, calls: int = CALLS, updates_per_call: int 
 
   key, k_init = jax.random.split(jax.random.PRNGKey(seed))
   carry = (fqe.init(network, optimizer, 1, 1, k_init), key)
-  iterator = _iterator(256 * updates_per_call, seed)
+  iterator = _iterator(256 * updates_per_call, seed, terminal)
   for _ in range(calls):
     batch = jax.tree_util.tree_map(lambda x: x.reshape((updates_per_call, 256) + x.shape[1:]),
                                    next(iterator))
@@ -96,3 +98,21 @@ def test_fqe_evaluates_the_given_policy_not_the_data():
   reward, cost = (float(v) for v in state.estimate)
   assert cost == pytest.approx(0.0, abs=0.03), (reward, cost)
   assert reward == pytest.approx(V_REWARD, abs=0.03), (reward, cost)
+
+
+def test_cbpl_fqe_settles_within_its_phase_at_the_cmdp_discount():
+  """CBPL's FQE (its default rates, gamma = 0.99, no terminals: values 100x the per-step
+  mean) reaches its fixed point within one round's FQE phase of the grid's 100k schedule,
+  from scratch. A soft target approaches it with a time constant of ~1 / (tau (1 - gamma))
+  updates: at the earlier tau = 0.005 that is 20k, and the phase read ~10% of the value."""
+  from cpq_acme.agents.cbpl import config as cbpl_config
+  config = cbpl_config.CBPLConfig(cost_threshold=25.0)
+  steps = int(cbpl_config.scaled_schedule(100_000)['fqe_steps'])
+  settings = dict(seed=0, calls=steps // 50, gamma=config.discount,
+                  learning_rate=config.fqe_learning_rate, hidden=config.fqe_hidden,
+                  estimate_rate=config.fqe_estimate_rate, terminal=0.0)
+  want = np.array([0.5, 0.64 / 3]) / (1 - config.discount)  # [50, 21.3]
+  state, _ = _evaluate(gain=0.8, tau=config.fqe_tau, **settings)
+  np.testing.assert_allclose(np.asarray(state.estimate), want, rtol=0.05)
+  slow, _ = _evaluate(gain=0.8, tau=0.005, **settings)
+  assert np.all(np.asarray(slow.estimate) < 0.25 * want), slow.estimate

@@ -371,6 +371,15 @@ class PolicyFlagsTest(absltest.TestCase):
     self.assertIn('is a DSRL file, not an RLDS dataset', self._run(workdir))
 
 
+class FQEConvergenceTest(absltest.TestCase):
+
+  def test_bad_flags_are_one_line(self):
+    run = lambda *args: _one_line_error(self, 'fqe_convergence.py', list(args), noprogress=False)
+    self.assertIn("unknown domain 'nope'", run('--domain', 'nope'))
+    self.assertIn("bad --taus '0.1,2': numbers in (0, 1]", run('--taus', '0.1,2'))
+    self.assertIn('bad --taus', run('--taus', 'fast'))
+
+
 class CriticCalibrationTest(absltest.TestCase):
 
   def _run(self, workdir):

@@ -57,12 +57,18 @@ class CBPLConfig:
     best_response_steps: BCQ updates per round (35k, so the default schedule fills 500k).
       Each best response continues from the previous round's (networks, targets and
       optimiser states), and FQE from the previous round's fit (its estimate restarts).
-    fqe_steps: FQE updates per round (10k: the FQE value of a fixed policy settles within a
-      few thousand updates at these rates, tests/test_fqe.py).
+    fqe_steps: FQE updates per round (10k: at `fqe_tau` = 0.2 the FQE value of a fixed
+      policy settles within about 2k updates, `fqe_tau` below and tests/test_fqe.py).
     fqe_hidden: widths of each FQE member (2x256, the suite's critics).
     fqe_learning_rate: Adam step size of FQE (3e-4, as the suite's critics; Voloshin et
       al.'s FQE study and Paine et al. 2020 use Adam at 1e-4 to 3e-4).
-    fqe_tau: Polyak rate of FQE's target network (0.005).
+    fqe_tau: Polyak rate of FQE's target network (0.2, our choice, measured). A soft-target
+      FQE nears its fixed point with a time constant of about 1 / (tau (1 - gamma)) updates:
+      20k at the critics' usual 0.005, so a 2k-update phase (the grid's 100k schedule)
+      read ~10% of the unsafe behaviour's cost value on hopper (`launch/fqe_convergence.py`,
+      results/fqe_convergence.csv). At 0.2 (500 updates) FQE from scratch reads 95% of it
+      after 1k updates and 99-102% from 2k on; 0.1 reads 92% at 2k, 0.05 66%
+      (tests/test_fqe.py checks the default on a known problem).
     fqe_estimate_rate: averaging rate of FQE's dataset-state value estimate (0.01).
     cost_threshold: l, the limit on the FQE cost value E_s[Q_c(s, pi_k(s))] (the
       dataset-state estimate of the discounted cost, `cpq_acme.fqe`); None means the
@@ -109,7 +115,7 @@ class CBPLConfig:
   fqe_steps: int = 10_000
   fqe_hidden: Tuple[int, ...] = (256, 256)
   fqe_learning_rate: float = 3e-4
-  fqe_tau: float = 0.005
+  fqe_tau: float = 0.2
   fqe_estimate_rate: float = 0.01
   cost_threshold: Optional[float] = None
   multiplier_bound: float = 10.0
