@@ -47,7 +47,7 @@ def main(argv):
   import jax.numpy as jnp
   import optax
   import environments
-  from cpq_acme import behaviour_policy, data, fqe, loggers, types
+  from cpq_acme import behaviour_policy, data, fqe, learning_utils, loggers
   from rlds_builders import mixed
 
   try:
@@ -78,28 +78,24 @@ def main(argv):
   for tau in taus:
     update = fqe.make_update_step(network, act, optimizer, _GAMMA, tau, estimate_rate=0.01)
 
-    @jax.jit
-    def call(state, batches, key):
-      def body(state, x):
-        batch, k = x
-        return update(state, policy.params, batch, k)
-      state, metrics = jax.lax.scan(body, state, (batches, jax.random.split(key, _PER_CALL)))
-      return state, metrics['fqe_cost_value'][-1]
-
-    q_cost = jax.jit(lambda p: jnp.mean(network.apply(p, obs, actions)[1]))
-    state = fqe.init(network, optimizer, obs.shape[-1], actions.shape[-1], jax.random.PRNGKey(0))
-    iterator = data.make_iterator(transitions, _BATCH * _PER_CALL, seed=0)
-    key, start = jax.random.PRNGKey(1), time.time()
-    for i in range(1, _STEPS.value // _PER_CALL + 1):
-      batch = next(iterator)
-      batches = types.Transition(*[np.reshape(x, (_PER_CALL, _BATCH) + x.shape[1:])
-                                   for x in batch])
+    def step(carry, batch):  # The carry holds the FQE state and the key of the next update.
+      state, key = carry
       key, k = jax.random.split(key)
-      state, estimate = call(state, batches, k)
+      state, metrics = update(state, policy.params, batch, k)
+      return (state, key), metrics
+
+    call = learning_utils.make_scanned_update(step)
+    q_cost = jax.jit(lambda p: jnp.mean(network.apply(p, obs, actions)[1]))
+    carry = (fqe.init(network, optimizer, obs.shape[-1], actions.shape[-1],
+                      jax.random.PRNGKey(0)), jax.random.PRNGKey(1))
+    iterator = data.make_iterator(transitions, _BATCH * _PER_CALL, seed=0)
+    start = time.time()
+    for i in range(1, _STEPS.value // _PER_CALL + 1):
+      carry, metrics = call(carry, learning_utils.stack_batches(next(iterator), _PER_CALL))
       if (i * _PER_CALL) % _EVERY.value == 0:
         row = {'domain': _DOMAIN.value, 'tau': tau, 'learning_rate': _LEARNING_RATE.value,
-               'updates': i * _PER_CALL, 'q_cost_data': float(q_cost(state.params)),
-               'cost_to_go': cost_to_go, 'estimate_cost': float(estimate),
+               'updates': i * _PER_CALL, 'q_cost_data': float(q_cost(carry[0].params)),
+               'cost_to_go': cost_to_go, 'estimate_cost': float(metrics['fqe_cost_value']),
                'seconds': round(time.time() - start, 1)}
         print(f"tau {tau:g}: {row['updates']} updates, Q_c at the unsafe data "
               f"{row['q_cost_data']:.1f} vs cost-to-go {cost_to_go:.1f}; dataset-state "
