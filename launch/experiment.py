@@ -50,8 +50,10 @@ AGENTS = ('cpq', 'bc_safe', 'bc_all', 'bcq_lag', 'bear_lag', 'cbpl')
 DOMAINS = ('hopper', 'cheetah', 'walker')
 # Updates/s of one seed alone, from results/benchmark_learners.md on the 2-core machine of
 # sessions 7-10; --plan and --hours scale it to the speed measured on the machine at hand.
+# CBPL's is its ledger group's (hopper, 3 x 100k in 7039 s, session 21): its CVAE phase runs
+# at ~40 updates/s a seed, its best-response and FQE phases at 14-16 a seed in the group.
 _UPDATES_PER_SECOND = {'cpq': 45.0, 'bc_safe': 600.0, 'bc_all': 600.0, 'bcq_lag': 25.0,
-                       'bear_lag': 22.0, 'cbpl': 40.0}
+                       'bear_lag': 22.0, 'cbpl': 36.0}
 LEDGER_FIELDS = ('domain', 'agent', 'seeds', 'steps', 'dataset', 'finished', 'wall_seconds')
 
 _AGENTS = flags.DEFINE_list('agents', list(AGENTS), 'Agents of the grid.')

@@ -308,11 +308,10 @@ def make_config(agent_name: str, domain: str, report=None):
     if report:
       report(f'{agent_name} schedule fitted to --steps {_STEPS.value}: '
              f'{config_utils.format_overrides(fitted)} ({config.num_rounds} rounds)')
-  elif report and hasattr(config, 'total_updates') and config.total_updates() != _STEPS.value:
-    report(f'warning: the {agent_name} schedule set by --config is {config.total_updates()} '
-           f'updates but --steps is {_STEPS.value}: '
-           + ('the run stops inside it' if config.total_updates() > _STEPS.value else
-              'the updates after it leave the learner unchanged'))
+  elif report:
+    warning = registry.schedule_warning(agent_name, config, _STEPS.value)
+    if warning:
+      report(f'warning: {warning} (--config set it; --steps {_STEPS.value})')
   return config
 
 

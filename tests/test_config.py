@@ -165,6 +165,23 @@ def test_every_agents_config_comes_back_from_its_run_json_form(agent):
   assert config_utils.from_dict(config_cls, values) == config
 
 
+
+@pytest.mark.parametrize('agent', registry.AGENTS)
+def test_a_schedule_is_fitted_to_the_run_or_warned_about(agent):
+  config = registry.make_config(agent, {}, domain='hopper')
+  fitted = registry.fitted_schedule(agent, config, 30_000, {})
+  if not hasattr(config, 'total_updates'):  # No schedule of fixed length: nothing to fit.
+    assert fitted == {} and registry.schedule_warning(agent, config, 30_000) is None
+    return
+  assert config_utils.override(config, fitted).total_updates() == 30_000
+  assert registry.schedule_warning(agent, config_utils.override(config, fitted), 30_000) is None
+  # The default schedule (500k) in a shorter run stops inside it; in a longer one, idles after.
+  assert registry.schedule_warning(agent, config, 30_000).endswith('the run stops inside it')
+  assert 'leave the learner unchanged' in registry.schedule_warning(
+      agent, config, 2 * config.total_updates())
+  # A phase length the user set keeps the user's schedule.
+  assert registry.fitted_schedule(agent, config, 30_000, {'fqe_steps': '10'}) == {}
+
 # --- checks -------------------------------------------------------------------------------
 
 

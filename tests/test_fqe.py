@@ -14,6 +14,7 @@ import optax
 import pytest
 
 from cpq_acme import fqe
+from cpq_acme import learning_utils
 from cpq_acme import types
 
 GAMMA = 0.5
@@ -63,23 +64,19 @@ def _evaluate(gain: float, seed: int, calls: int = CALLS, updates_per_call: int 
                                 estimate_rate=estimate_rate)
   params = {'gain': jnp.asarray(gain)}
 
-  @jax.jit
-  def scan(carry, batches):
-    def body(carry, batch):
-      state, key = carry
-      key, k = jax.random.split(key)
-      state, metrics = update(state, params, batch, k)
-      return (state, key), metrics
-    return jax.lax.scan(body, carry, batches)
+  def step(carry, batch):
+    state, key = carry
+    key, k = jax.random.split(key)
+    state, metrics = update(state, params, batch, k)
+    return (state, key), metrics
 
+  scan = learning_utils.make_scanned_update(step)
   key, k_init = jax.random.split(jax.random.PRNGKey(seed))
   carry = (fqe.init(network, optimizer, 1, 1, k_init), key)
   iterator = _iterator(256 * updates_per_call, seed, terminal)
   for _ in range(calls):
-    batch = jax.tree_util.tree_map(lambda x: x.reshape((updates_per_call, 256) + x.shape[1:]),
-                                   next(iterator))
-    carry, metrics = scan(carry, batch)
-  return carry[0], jax.tree_util.tree_map(lambda m: m[-1], metrics)
+    carry, metrics = scan(carry, learning_utils.stack_batches(next(iterator), updates_per_call))
+  return carry[0], metrics
 
 
 def test_fqe_recovers_known_values():

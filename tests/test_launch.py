@@ -331,8 +331,8 @@ class LocalConfigTest(absltest.TestCase):
     config = self._config('--agent', 'cbpl', '--steps', '100000', '--config', 'fqe_steps=5000',
                           stderr=said)
     self.assertEqual((config['cvae_steps'], config['fqe_steps']), (50_000, 5_000))
-    self.assertIn('warning: the cbpl schedule set by --config is 450000 updates but --steps '
-                  'is 100000: the run stops inside it', said[-1])
+    self.assertIn('warning: the cbpl schedule is 450000 updates but the run is 100000: the run '
+                  'stops inside it (--config set it; --steps 100000)', said[-1])
     # Agents without a schedule of fixed length are not touched.
     self.assertEqual(self._config('--agent', 'cpq', '--steps', '20000')['cvae_steps'], 50_000)
 

@@ -86,3 +86,15 @@ def fitted_schedule(name: str, config, num_steps: int,
   if scale is None or set(getattr(module, 'SCHEDULE_FIELDS', ())) & set(overrides):
     return {}
   return scale(num_steps, config)
+
+
+def schedule_warning(name: str, config, num_steps: int) -> Optional[str]:
+  """Why `config`'s fixed schedule (an agent with `total_updates()`, CBPL) does not fit a run
+  of `num_steps` updates, or None where it fits or the agent has none."""
+  check_agent(name)
+  total = getattr(config, 'total_updates', None)
+  if total is None or total() == num_steps:
+    return None
+  return (f'the {name} schedule is {total()} updates but the run is {num_steps}: '
+          + ('the run stops inside it' if total() > num_steps else
+             'the updates after it leave the learner unchanged'))
