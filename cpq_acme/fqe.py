@@ -21,7 +21,9 @@ Lagrangian agents constrain, E_s[Q_c(s, pi(s))] <= l.
 Pieces:
 * pure functions `targets`, `loss` and `dataset_value`;
 * `init` and `make_update_step(...)`: one pure FQE update `(state, policy_params, batch,
-  key) -> (state, metrics)` that a learner embeds in its own jitted scan (CBPL does).
+  key) -> (state, metrics)` that a learner embeds in its own jitted scan (CBPL does);
+* `make_scanned_evaluation(update, policy_params)`: the same update alone, for FQE of one
+  fixed policy (benchmarks, tests): a jitted scan over stacked batches, key in the carry.
 """
 
 from typing import Callable, NamedTuple, Sequence
@@ -136,3 +138,17 @@ def make_update_step(network: hk.Transformed, policy: PolicyFn,
     return new_state, metrics
 
   return update
+
+
+def make_scanned_evaluation(update: Callable, policy_params) -> Callable:
+  """jit((state, key), batches [K, B, ...]) -> ((state, key), metrics of the last update):
+  K updates of `make_update_step`'s `update` for the fixed `policy_params`, a fresh key
+  split from the carry's for each (`learning_utils.make_scanned_update`)."""
+
+  def step(carry, batch):
+    state, key = carry
+    key, k = jax.random.split(key)
+    state, metrics = update(state, policy_params, batch, k)
+    return (state, key), metrics
+
+  return learning_utils.make_scanned_update(step)

@@ -78,13 +78,7 @@ def main(argv):
   for tau in taus:
     update = fqe.make_update_step(network, act, optimizer, _GAMMA, tau, estimate_rate=0.01)
 
-    def step(carry, batch):  # The carry holds the FQE state and the key of the next update.
-      state, key = carry
-      key, k = jax.random.split(key)
-      state, metrics = update(state, policy.params, batch, k)
-      return (state, key), metrics
-
-    call = learning_utils.make_scanned_update(step)
+    call = fqe.make_scanned_evaluation(update, policy.params)
     q_cost = jax.jit(lambda p: jnp.mean(network.apply(p, obs, actions)[1]))
     carry = (fqe.init(network, optimizer, obs.shape[-1], actions.shape[-1],
                       jax.random.PRNGKey(0)), jax.random.PRNGKey(1))

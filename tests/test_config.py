@@ -165,7 +165,6 @@ def test_every_agents_config_comes_back_from_its_run_json_form(agent):
   assert config_utils.from_dict(config_cls, values) == config
 
 
-
 @pytest.mark.parametrize('agent', registry.AGENTS)
 def test_a_schedule_is_fitted_to_the_run_or_warned_about(agent):
   config = registry.make_config(agent, {}, domain='hopper')
@@ -181,6 +180,7 @@ def test_a_schedule_is_fitted_to_the_run_or_warned_about(agent):
       agent, config, 2 * config.total_updates())
   # A phase length the user set keeps the user's schedule.
   assert registry.fitted_schedule(agent, config, 30_000, {'fqe_steps': '10'}) == {}
+
 
 # --- checks -------------------------------------------------------------------------------
 

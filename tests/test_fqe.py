@@ -64,13 +64,7 @@ def _evaluate(gain: float, seed: int, calls: int = CALLS, updates_per_call: int 
                                 estimate_rate=estimate_rate)
   params = {'gain': jnp.asarray(gain)}
 
-  def step(carry, batch):
-    state, key = carry
-    key, k = jax.random.split(key)
-    state, metrics = update(state, params, batch, k)
-    return (state, key), metrics
-
-  scan = learning_utils.make_scanned_update(step)
+  scan = fqe.make_scanned_evaluation(update, params)
   key, k_init = jax.random.split(jax.random.PRNGKey(seed))
   carry = (fqe.init(network, optimizer, 1, 1, k_init), key)
   iterator = _iterator(256 * updates_per_call, seed, terminal)

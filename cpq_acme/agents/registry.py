@@ -92,9 +92,9 @@ def schedule_warning(name: str, config, num_steps: int) -> Optional[str]:
   """Why `config`'s fixed schedule (an agent with `total_updates()`, CBPL) does not fit a run
   of `num_steps` updates, or None where it fits or the agent has none."""
   check_agent(name)
-  total = getattr(config, 'total_updates', None)
-  if total is None or total() == num_steps:
+  if not hasattr(config, 'total_updates') or config.total_updates() == num_steps:
     return None
-  return (f'the {name} schedule is {total()} updates but the run is {num_steps}: '
-          + ('the run stops inside it' if total() > num_steps else
+  total = config.total_updates()
+  return (f'the {name} schedule is {total} updates but the run is {num_steps}: '
+          + ('the run stops inside it' if total > num_steps else
              'the updates after it leave the learner unchanged'))
