@@ -182,6 +182,9 @@ class Evaluator:
     self._record_steps = record_steps
     self.last_episodes: Optional[Dict[str, np.ndarray]] = None
     self.last_trajectories: Optional[List[Trajectory]] = None
+    # The policy's per-episode state of the last `run()` as `init` made it (a mixture's:
+    # the member each episode acted with).
+    self.last_policy_state = None
 
   @property
   def num_evaluations(self) -> int:
@@ -242,6 +245,7 @@ class Evaluator:
     active = np.array([not ts.last() for ts in timesteps])
     key, init_key = jax.random.split(key)
     state = self._init(params, init_key, n)
+    self.last_policy_state = state
     # Python floats in the same order as environment_loop.CostObserver: same sums.
     ret, cost, disc_ret, disc_cost = ([0.0] * n for _ in range(4))
     scale = [1.0] * n

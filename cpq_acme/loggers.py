@@ -49,13 +49,25 @@ def write_table(path: str, rows: Sequence[Mapping]) -> str:
   return path
 
 
+def check_table(path: str, fields: Sequence[str]) -> bool:
+  """Whether `path` holds rows already; ValueError if they are of a table other than `fields`'s."""
+  if not os.path.exists(path) or os.path.getsize(path) == 0:
+    return False
+  with open(path, newline='') as f:
+    header = next(csv.reader(f), [])
+  if header != list(fields):
+    raise ValueError(f'{path} holds a table of other columns ({", ".join(header[:4])}, ...), '
+                     f'not of {", ".join(fields[:4])}, ...: append to another file')
+  return True
+
+
 def append_row(path: str, fields: Sequence[str], row: Mapping) -> None:
   """Appends `row`, whose keys are exactly `fields`, to the CSV table at `path` in the order
   of `fields`, writing the header first when the file is new (a ledger or a results table
-  that grows by rows)."""
+  that grows by rows). A file that holds another table is refused (ValueError), not mixed."""
   if set(row) != set(fields):
     raise ValueError(f'{path}: a row with fields {sorted(row)} for the table of {list(fields)}')
-  new = not os.path.exists(path)
+  new = not check_table(path, fields)
   os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
   with open(path, 'a', newline='') as f:
     writer = csv.DictWriter(f, fieldnames=list(fields))

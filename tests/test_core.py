@@ -178,6 +178,10 @@ def test_append_row_writes_the_header_once_in_the_fields_order(tmp_path):
       loggers.append_row(path, ('b', 'a'), wrong)
   with open(path, newline='') as f:
     assert len(f.readlines()) == 3  # Nothing half-written.
+  with pytest.raises(ValueError, match='holds a table of other columns'):
+    loggers.append_row(path, ('b', 'c'), {'b': 5, 'c': 6})  # Another table's rows.
+  with open(path, newline='') as f:
+    assert len(f.readlines()) == 3
 
 
 def test_a_runs_logs_are_kept_without_its_checkpoints_and_read_back(tmp_path):

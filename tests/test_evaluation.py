@@ -280,6 +280,26 @@ def test_evaluator_with_mixture_acts_with_one_member_a_whole_episode(sizes):
   assert np.all(is_one | (episodes['episode_cost'] == 0.0))
 
 
+def test_a_mixtures_episodes_are_its_members_episodes_on_the_same_seeds_and_key(sizes):
+  """`last_policy_state` names each episode's member, and that member alone (a one-hot
+  mixture) replays the episode exactly: what critic_calibration.py reads CBPL's iterates by."""
+  _, action_size = sizes
+  gains = [{'w': jnp.full(action_size, g)} for g in (-1.0, 0.3, 2.0)]
+  source = helpers.FixedVariableSource(_mixture_params(gains, [1.0, 1.0, 1.0]))
+  evaluator = evaluation.Evaluator(make_short_cheetah, evaluation.mixture_policy(gain_policy),
+                                   source, num_episodes=8)
+  evaluator.run(3)
+  mixture, drawn = evaluator.last_episodes, np.asarray(evaluator.last_policy_state)
+  assert drawn.shape == (8,) and len(set(drawn.tolist())) == 3
+  for k in range(3):
+    source.params = _mixture_params(gains, np.eye(3)[k])
+    evaluator.run(3)
+    np.testing.assert_array_equal(evaluator.last_policy_state, k)
+    alone = evaluator.last_episodes
+    for name in ('episode_return', 'episode_cost', 'discounted_cost', 'episode_length'):
+      np.testing.assert_array_equal(alone[name][drawn == k], mixture[name][drawn == k])
+
+
 def test_bad_policy_and_episodes():
   with pytest.raises(TypeError, match='EpisodePolicy'):
     evaluation.as_episode_policy(3)

@@ -123,6 +123,45 @@ def test_agent_trains_evaluates_logs_and_resumes(agent, data_dir, tmp_path):
         (float(row['safe_q_cost_policy']) + float(row['unsafe_q_cost_policy'])) / 2)
     assert 'replayed (2 episodes)' in proc.stdout, proc.stdout
 
+  if agent == 'cbpl':  # Each iterate alone beside its FQE values; the last one's FQE as critic.
+    output = str(tmp_path / 'iterates.csv')
+    proc = subprocess.run(
+        [sys.executable, os.path.join(_ROOT, 'launch', 'critic_calibration.py'), '--workdir',
+         workdir, '--data_dir', data_dir, '--states', '300', '--output', output],
+        capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    with open(output, newline='') as f:
+      iterates = list(csv.DictReader(f))
+    assert [int(r['iterate']) for r in iterates] == [1, 2], iterates  # num_rounds=2.
+    logged = float(rows[-1]['discounted_cost'])
+    for row in iterates:
+      assert int(row['learner_steps']) == _STEPS and int(row['episodes']) == 2, row
+      assert float(row['mixture_discounted_cost']) == pytest.approx(logged, rel=1e-9)
+      assert math.isfinite(float(row['fqe_cost_value'])) and float(row['multiplier']) > 0, row
+    # The mixture's 2 episodes were each drawn from one iterate, which replays them alone.
+    assert sum(int(r['drawn_episodes']) for r in iterates) == 2
+    for row in iterates:
+      if int(row['drawn_episodes']):
+        assert float(row['drawn_replay_difference']) < 1e-3, row
+    first, last = iterates
+    assert math.isnan(float(first['start_q_cost']))  # The critic's figures: the last iterate's.
+    for name in ('start_q_cost', 'policy_states_q_cost', 'safe_q_cost_policy',
+                 'unsafe_q_cost_policy', 'data_q_cost_policy', 'unsafe_cost_to_go'):
+      assert math.isfinite(float(last[name])), (name, last)
+    assert int(last['policy_states']) == 2 * (1000 - 459 + 1)
+    assert "the mixture's evaluation 2 replayed (2 episodes)" in proc.stdout, proc.stdout
+    # A critics' table is not this one: appending to it is refused in one line, at once.
+    critics_table = tmp_path / 'critics.csv'
+    critics_table.write_text('run,agent,domain,dataset,seed,learner_steps\n')
+    again = subprocess.run(
+        [sys.executable, os.path.join(_ROOT, 'launch', 'critic_calibration.py'), '--workdir',
+         workdir, '--data_dir', data_dir, '--output', str(critics_table)],
+        capture_output=True, text=True, timeout=300)
+    assert again.returncode != 0 and 'Traceback' not in again.stderr, again.stderr
+    last_line = again.stderr.strip().splitlines()[-1]
+    assert last_line.startswith('error: ') and 'holds a table of other columns' in last_line
+    assert critics_table.read_text() == 'run,agent,domain,dataset,seed,learner_steps\n'
+
   if agent not in _RESUMED:
     return
   # The same command again resumes from the last checkpoint: nothing is retrained.

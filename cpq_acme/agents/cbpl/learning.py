@@ -322,7 +322,9 @@ class CBPLLearner(learning_utils.ScannedLearner):
   def _variables(self):
     """'policy': the mixture {'members', 'weights'} (`mixture_params`); 'best_response': the
     round in progress as `bcq.PolicyParams`; 'iterate_values': the FQE values
-    {'reward' [K], 'cost' [K], 'multiplier' [K], 'num_iterates', 'duality_gap'}."""
+    {'reward' [K], 'cost' [K], 'multiplier' [K], 'num_iterates', 'duality_gap'}; 'fqe': the
+    FQE network's params, fitted to the policy of the last evaluation phase (members
+    `fqe.SIGNALS`; the last iterate's once its round has ended)."""
     state = self._state
     return {
         'policy': lambda: self._mixture(state),
@@ -332,6 +334,7 @@ class CBPLLearner(learning_utils.ScannedLearner):
             'reward': state.reward_values, 'cost': state.cost_values,
             'multiplier': state.multipliers, 'num_iterates': state.num_iterates,
             'duality_gap': state.duality_gap},
+        'fqe': lambda: state.fqe.params,
     }
 
   @property
