@@ -58,6 +58,19 @@ def _local(data_dir, workdir, agent):
   return proc.stdout.strip().splitlines()[-1]
 
 
+def _calibration(workdir, data_dir, output, check=True):
+  """launch/critic_calibration.py on a smoke run: (the process, the rows of `output`)."""
+  proc = subprocess.run(
+      [sys.executable, os.path.join(_ROOT, 'launch', 'critic_calibration.py'), '--workdir',
+       workdir, '--data_dir', data_dir, '--states', '300', '--output', output],
+      capture_output=True, text=True, timeout=300)
+  if not check:
+    return proc, None
+  assert proc.returncode == 0, proc.stderr[-3000:]
+  with open(output, newline='') as f:
+    return proc, list(csv.DictReader(f))
+
+
 def test_every_agent_has_a_smoke_configuration():
   assert set(_TINY) == set(registry.AGENTS)
 
@@ -99,14 +112,7 @@ def test_agent_trains_evaluates_logs_and_resumes(agent, data_dir, tmp_path):
       assert math.isfinite(q_data) and math.isfinite(q_policy) and 0 <= share <= 100, line
 
   if agent in ('cpq', 'bcq_lag', 'bear_lag'):  # The cost critic against the costs that followed.
-    output = str(tmp_path / 'calibration.csv')
-    proc = subprocess.run(
-        [sys.executable, os.path.join(_ROOT, 'launch', 'critic_calibration.py'), '--workdir',
-         workdir, '--data_dir', data_dir, '--states', '300', '--output', output],
-        capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    with open(output, newline='') as f:
-      (row,) = list(csv.DictReader(f))
+    proc, (row,) = _calibration(workdir, data_dir, str(tmp_path / 'calibration.csv'))
     # The replayed evaluation is the one logged at the checkpoint's step.
     assert int(row['learner_steps']) == _STEPS and int(row['episodes']) == 2, row
     assert float(row['discounted_cost']) == pytest.approx(float(rows[-1]['discounted_cost']),
@@ -124,14 +130,7 @@ def test_agent_trains_evaluates_logs_and_resumes(agent, data_dir, tmp_path):
     assert 'replayed (2 episodes)' in proc.stdout, proc.stdout
 
   if agent == 'cbpl':  # Each iterate alone beside its FQE values; the last one's FQE as critic.
-    output = str(tmp_path / 'iterates.csv')
-    proc = subprocess.run(
-        [sys.executable, os.path.join(_ROOT, 'launch', 'critic_calibration.py'), '--workdir',
-         workdir, '--data_dir', data_dir, '--states', '300', '--output', output],
-        capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    with open(output, newline='') as f:
-      iterates = list(csv.DictReader(f))
+    proc, iterates = _calibration(workdir, data_dir, str(tmp_path / 'iterates.csv'))
     assert [int(r['iterate']) for r in iterates] == [1, 2], iterates  # num_rounds=2.
     logged = float(rows[-1]['discounted_cost'])
     for row in iterates:
@@ -153,10 +152,7 @@ def test_agent_trains_evaluates_logs_and_resumes(agent, data_dir, tmp_path):
     # A critics' table is not this one: appending to it is refused in one line, at once.
     critics_table = tmp_path / 'critics.csv'
     critics_table.write_text('run,agent,domain,dataset,seed,learner_steps\n')
-    again = subprocess.run(
-        [sys.executable, os.path.join(_ROOT, 'launch', 'critic_calibration.py'), '--workdir',
-         workdir, '--data_dir', data_dir, '--output', str(critics_table)],
-        capture_output=True, text=True, timeout=300)
+    again, _ = _calibration(workdir, data_dir, str(critics_table), check=False)
     assert again.returncode != 0 and 'Traceback' not in again.stderr, again.stderr
     last_line = again.stderr.strip().splitlines()[-1]
     assert last_line.startswith('error: ') and 'holds a table of other columns' in last_line
