@@ -273,7 +273,8 @@ def _calibrate_iterates(run, make_evaluator, dataset_dir):
           f"start states: return {row['episode_return']:.1f}, discounted cost "
           f"{row['discounted_cost']:.2f}{replay}")
   print(f"  the mixture: its FQE cost value (the C_k's mean, what the game reads) {mixture_fqe:.2f}; "
-        f"its iterates' discounted costs from the start states, averaged, {np.mean(alone_costs):.2f}")
+        "its iterates' discounted costs from the start states, averaged with its weights, "
+        f'{np.average(alone_costs, weights=weights[:n]):.2f}')
 
   print(f"  iterate {n}'s FQE network (fitted to it) as its cost critic:")
   cost_member = fqe.SIGNALS.index('cost')
