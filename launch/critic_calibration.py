@@ -205,10 +205,7 @@ def _calibrate_critic(run, make_evaluator, dataset_dir):
   print(f'{run.workdir}: {run.agent} on {run.dataset} at learner step {run.step}, '
         f"l = {run.limit:g}; evaluation {run.index} replayed ({run.episodes} episodes): "
         f"discounted cost {result['discounted_cost']:.2f}" + run.logged_note)
-  row = {'run': run.workdir, 'agent': run.agent, 'domain': run.domain, 'dataset': run.dataset,
-         'seed': run.seed, 'learner_steps': run.step, 'cost_threshold': run.limit,
-         'episodes': run.episodes, 'discounted_cost': result['discounted_cost'],
-         'logged_discounted_cost': run.logged_cost}
+  row = dict(run.row(), discounted_cost=result['discounted_cost'])
   row.update(_critic_figures(q_cost, q_cost_min, evaluator.last_trajectories,
                              result['discounted_cost'], jax.jit(run.builder.make_evaluation_policy()),
                              policy_params, dataset_dir(), run.gamma, run.limit))
@@ -232,8 +229,9 @@ def _calibrate_iterates(run, make_evaluator, dataset_dir):
                      f'{run.step}), so its FQE network is between two iterates: calibrate a '
                      'checkpoint of another phase')
   source = remote_evaluation.FixedSource(mixture)
-  policy = run.builder.make_evaluation_policy()
-  evaluator = make_evaluator(policy, source, False)
+  # One evaluator (one compilation) for the mixture and each iterate alone: `source` says
+  # which; it records steps so that the last run, the last iterate's, leaves its episodes.
+  evaluator = make_evaluator(run.builder.make_evaluation_policy(), source, True)
   result = evaluator.run(run.index)
   mixed, drawn = evaluator.last_episodes, np.asarray(evaluator.last_policy_state)
   print(f'{run.workdir}: cbpl on {run.dataset} at learner step {run.step}, l = {run.limit:g}, '
@@ -245,18 +243,13 @@ def _calibrate_iterates(run, make_evaluator, dataset_dir):
   rows, alone_costs = [], []
   for k in range(n):
     source.params = dict(mixture, weights=jnp.asarray(np.eye(len(weights))[k], jnp.float32))
-    alone = make_evaluator(policy, source, k == n - 1)
-    figures = alone.run(run.index)
+    figures = evaluator.run(run.index)
     picked = drawn == k
-    difference = (float(np.max(np.abs(alone.last_episodes['discounted_cost'][picked]
+    difference = (float(np.max(np.abs(evaluator.last_episodes['discounted_cost'][picked]
                                       - mixed['discounted_cost'][picked])))
                   if picked.any() else float('nan'))
     alone_costs.append(figures['discounted_cost'])
-    row = {'run': run.workdir, 'agent': run.agent, 'domain': run.domain,
-           'dataset': run.dataset, 'seed': run.seed, 'learner_steps': run.step,
-           'cost_threshold': run.limit, 'episodes': run.episodes,
-           'logged_discounted_cost': run.logged_cost,
-           'mixture_discounted_cost': result['discounted_cost'],
+    row = {**run.row(), 'mixture_discounted_cost': result['discounted_cost'],
            'mixture_fqe_cost_value': mixture_fqe, 'iterate': k + 1,
            'multiplier': float(values['multiplier'][k]),
            'fqe_reward_value': float(values['reward'][k]),
@@ -282,7 +275,7 @@ def _calibrate_iterates(run, make_evaluator, dataset_dir):
   q = jax.jit(lambda o, a: net.apply(fqe_params, o, a)[cost_member])
   q_cost = lambda o, a: _chunked(lambda x, y: q(jnp.asarray(x), jnp.asarray(y)), o, a)
   last = jax.tree_util.tree_map(lambda x: x[n - 1], mixture['members'])
-  critic = _critic_figures(q_cost, None, alone.last_trajectories, alone_costs[-1],
+  critic = _critic_figures(q_cost, None, evaluator.last_trajectories, alone_costs[-1],
                            jax.jit(run.builder.make_iterate_policy()), last, dataset_dir(),
                            run.gamma, run.limit, average=f'what C_{n} estimates, set against l')
   print(f"  (C_{n}, FQE's own estimate of it over the training batches' states: "
@@ -307,6 +300,13 @@ class _Run(NamedTuple):
   index: int            # The evaluation index of the logged row (its seeds and key).
   logged_cost: float    # Its logged discounted cost (NaN if not logged).
   logged_note: str      # ' (evaluation.csv: ...)' or ' (not in evaluation.csv)'.
+
+  def row(self) -> dict:
+    """The fields that every row of this run's tables starts with."""
+    return {'run': self.workdir, 'agent': self.agent, 'domain': self.domain,
+            'dataset': self.dataset, 'seed': self.seed, 'learner_steps': self.step,
+            'cost_threshold': self.limit, 'episodes': self.episodes,
+            'logged_discounted_cost': self.logged_cost}
 
 
 def main(argv):
