@@ -4,7 +4,7 @@ import glob
 import os
 import pickle
 import re
-from typing import Any, Optional, Tuple
+from typing import Any, List, Optional, Tuple
 
 import jax
 import numpy as np
@@ -44,19 +44,29 @@ class Checkpointer:
       os.remove(old)
     return path
 
-  def latest_step(self) -> Optional[int]:
-    paths = self._paths()
-    return int(_RE.search(paths[-1]).group(1)) if paths else None
+  def steps(self) -> List[int]:
+    """The learner steps of the checkpoints kept, oldest first."""
+    return [int(_RE.search(p).group(1)) for p in self._paths()]
 
-  def restore_latest(self) -> Optional[Tuple[int, Any, dict]]:
-    """(step, state, extra) of the newest checkpoint, or None if there is none."""
-    paths = self._paths()
-    if not paths:
-      return None
+  def latest_step(self) -> Optional[int]:
+    steps = self.steps()
+    return steps[-1] if steps else None
+
+  def restore(self, step: int) -> Tuple[int, Any, dict]:
+    """(step, state, extra) of the checkpoint of `step`, which must be one of `steps()`."""
+    path = os.path.join(self.directory, _PATTERN.format(step))
+    if not os.path.isfile(path):
+      raise CorruptCheckpointError(f'{self.directory} has no checkpoint of step {step}; it has '
+                                   f'{self.steps() or "none"}')
     try:
-      with open(paths[-1], 'rb') as f:
+      with open(path, 'rb') as f:
         blob = pickle.load(f)
     except (OSError, EOFError, pickle.UnpicklingError, AttributeError, ValueError, TypeError) as e:
       # TypeError: a training state of another layout (a checkpoint of an older version).
-      raise CorruptCheckpointError(f'cannot read checkpoint {paths[-1]}: {e}') from None
+      raise CorruptCheckpointError(f'cannot read checkpoint {path}: {e}') from None
     return blob['step'], blob['state'], blob.get('extra', {})
+
+  def restore_latest(self) -> Optional[Tuple[int, Any, dict]]:
+    """(step, state, extra) of the newest checkpoint, or None if there is none."""
+    step = self.latest_step()
+    return None if step is None else self.restore(step)

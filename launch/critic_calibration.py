@@ -42,7 +42,6 @@ and at the data's states (where its average is C_K).
 """
 
 import csv
-import json
 import os
 import sys
 from typing import Any, NamedTuple
@@ -78,22 +77,6 @@ ITERATE_FIELDS = (
     'multiplier', 'fqe_reward_value', 'fqe_cost_value', 'episode_return', 'discounted_cost',
     'drawn_episodes', 'drawn_replay_difference') + tuple(
         f for f in _CRITIC_FIELDS if f != 'start_q_cost_min')
-
-
-class CalibrationError(ValueError):
-  """A run this diagnosis cannot read."""
-
-
-def _settings(workdir):
-  path = os.path.join(workdir or '', 'run.json')
-  if not workdir or not os.path.isfile(path):
-    raise CalibrationError(f'--workdir {workdir!r} holds no run.json of a run')
-  with open(path) as f:
-    settings = json.load(f)
-  if settings.get('agent') not in AGENTS:
-    raise CalibrationError(f"{workdir} is a run of {settings.get('agent')!r}, which has no cost "
-                           f"critic or cost estimate: use one of {', '.join(AGENTS)}")
-  return settings
 
 
 def _logged_evaluation(workdir, step):
@@ -314,42 +297,32 @@ def main(argv):
   if not flags.FLAGS['verbosity'].present:  # TFDS's INFO lines only with --verbosity=0.
     logging.set_verbosity(logging.WARNING)
   sys.path.insert(0, _ROOT)
+  from cpq_acme.agents import saved_runs
+  workdir = _WORKDIR.value
   try:
-    settings = _settings(_WORKDIR.value)
-  except CalibrationError as e:
+    settings = saved_runs.read_settings(workdir, AGENTS, 'a run with a cost critic or estimate')
+  except saved_runs.SavedRunError as e:
     raise SystemExit(f'error: {e}') from None
-  import jax
   import environments
-  from cpq_acme import behaviour_policy, checkpointing, config_utils, data, evaluation, loggers
-  from cpq_acme.agents import registry
+  from cpq_acme import behaviour_policy, data, evaluation, loggers
   from rlds_builders import mixed
 
-  workdir, agent = _WORKDIR.value, settings['agent']
-  domain, dataset, seed = settings['domain'], settings['dataset'], int(settings['seed'])
   try:
-    _, dataset_config = mixed.parse_name(dataset)
+    _, dataset_config = mixed.parse_name(settings['dataset'])
   except mixed.DatasetConfigError as e:
     raise SystemExit(f'error: {workdir}: {e}') from None
-  config_cls, builder_cls, _ = registry.get(agent)
   try:
-    config = config_utils.from_dict(config_cls, settings['config'])
-    restored = checkpointing.Checkpointer(os.path.join(workdir, 'checkpoints')).restore_latest()
-  except (config_utils.ConfigOverrideError, checkpointing.CorruptCheckpointError) as e:
-    raise SystemExit(f'error: {workdir}: {e}') from None
-  if restored is None:
-    raise SystemExit(f'error: {workdir} has no checkpoint')
-  _, state, extra = restored
-  step = int(extra['counters']['learner_steps'])
+    saved = saved_runs.load(workdir, AGENTS)
+  except saved_runs.SavedRunError as e:
+    raise SystemExit(f'error: {e}') from None
+  domain, seed, step = saved.domain, saved.seed, saved.step
   spec = environments.domain_spec(domain)
-  builder = builder_cls(config, spec.observation_size, spec.action_size)
-  learner = builder.make_learner(None, jax.random.PRNGKey(0))
-  learner.restore(state)
   logged = _logged_evaluation(workdir, step)
   episodes = int(settings['eval_episodes'])
   run = _Run(
-      workdir=workdir, agent=agent, domain=domain, dataset=dataset, seed=seed, step=step,
-      builder=builder, learner=learner, limit=float(settings['cost_threshold']),
-      gamma=config.discount, episodes=episodes,
+      workdir=workdir, agent=saved.agent, domain=domain, dataset=saved.dataset, seed=seed,
+      step=step, builder=saved.builder, learner=saved.learner,
+      limit=float(settings['cost_threshold']), gamma=saved.config.discount, episodes=episodes,
       index=int(float(logged['evaluation'])) if logged else step // int(settings['eval_every']),
       logged_cost=float(logged['discounted_cost']) if logged else float('nan'),
       logged_note=(f" (evaluation.csv: {float(logged['discounted_cost']):.2f})" if logged
@@ -368,7 +341,7 @@ def main(argv):
     except (data.DatasetError, mixed.DatasetConfigError, behaviour_policy.PolicyFileError) as e:
       raise SystemExit(f'error: {e}') from None
 
-  calibrate, fields = ((_calibrate_iterates, ITERATE_FIELDS) if agent == 'cbpl'
+  calibrate, fields = ((_calibrate_iterates, ITERATE_FIELDS) if saved.agent == 'cbpl'
                        else (_calibrate_critic, FIELDS))
   try:
     if _OUTPUT.value:  # Refused before the work, not after it.

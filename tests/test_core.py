@@ -118,6 +118,13 @@ def test_checkpoint_round_trip_and_max_to_keep(tmp_path):
     np.testing.assert_array_equal(got, exp)
   # A second Checkpointer over the same directory resumes from the same place.
   assert checkpointing.Checkpointer(ckpt.directory).restore_latest()[0] == 1000
+  # Any kept step restores by number; a step not kept is a one-line error.
+  assert ckpt.steps() == [40, 1000]
+  step, state, _ = ckpt.restore(40)
+  assert step == 40 and int(state['step']) == 40
+  with pytest.raises(checkpointing.CorruptCheckpointError, match=r'no checkpoint of step 30; '
+                     r'it has \[40, 1000\]'):
+    ckpt.restore(30)
 
 
 def test_partial_write_is_never_restored(tmp_path):

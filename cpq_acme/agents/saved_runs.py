@@ -1,0 +1,94 @@
+"""A finished or stopped run read back from its directory, for the analysis launchers.
+
+`load(workdir)` reads `run.json` (the agent, its config, the dataset and the evaluation
+settings, as `launch/local.py` wrote them) and a checkpoint (the newest, or the one of a
+given learner step), and rebuilds the run's builder and learner at that step. Every
+failure is a `SavedRunError` with a one-line message.
+"""
+
+import json
+import os
+from typing import Any, Dict, NamedTuple, Optional, Sequence
+
+from cpq_acme import checkpointing
+from cpq_acme import config_utils
+from cpq_acme.agents import registry
+
+
+class SavedRunError(ValueError):
+  """A directory that does not hold a usable run (one-line message)."""
+
+
+class SavedRun(NamedTuple):
+  workdir: str
+  settings: Dict[str, Any]   # run.json as written.
+  agent: str
+  domain: str
+  dataset: str               # builder/config, e.g. 'mixed_cheetah/full'.
+  seed: int
+  config: Any                # The agent's typed config.
+  step: int                  # The restored checkpoint's learner step.
+  extra: Dict[str, Any]      # The checkpoint's extra (counters, schedule).
+  builder: Any
+  learner: Any               # Restored at `step`.
+
+
+def read_settings(workdir: Optional[str], agents: Optional[Sequence[str]] = None,
+                  what: str = 'a run') -> Dict[str, Any]:
+  """run.json of `workdir`; refused if its agent is not one of `agents` (when given)."""
+  path = os.path.join(workdir or '', 'run.json')
+  if not workdir or not os.path.isfile(path):
+    raise SavedRunError(f'--workdir {workdir!r} holds no run.json of {what}')
+  try:
+    with open(path) as f:
+      settings = json.load(f)
+  except (OSError, ValueError) as e:
+    raise SavedRunError(f'cannot read {path}: {e}') from None
+  if agents is not None and settings.get('agent') not in agents:
+    raise SavedRunError(f"{workdir} is a run of {settings.get('agent')!r}; this reads runs of "
+                        f"{', '.join(agents)}")
+  return settings
+
+
+def _checkpointer(workdir: str, checkpoints: Optional[str]):
+  if checkpoints and not os.path.isdir(checkpoints):
+    raise SavedRunError(f'{checkpoints} is not a directory of checkpoints')
+  directory = checkpoints or os.path.join(workdir, 'checkpoints')
+  if not os.path.isdir(directory):
+    raise SavedRunError(f'{workdir} has no checkpoint')
+  return checkpointing.Checkpointer(directory)
+
+
+def checkpoint_steps(workdir: str, checkpoints: Optional[str] = None):
+  """The learner steps of the checkpoints kept (in `workdir`/checkpoints or `checkpoints`,
+  a copy of them), oldest first."""
+  return _checkpointer(workdir, checkpoints).steps()
+
+
+def load(workdir: Optional[str], agents: Optional[Sequence[str]] = None,
+         step: Optional[int] = None, what: str = 'a run',
+         checkpoints: Optional[str] = None) -> SavedRun:
+  """The run of `workdir` restored at checkpoint `step` (default: the newest) of its
+  checkpoints/ or of `checkpoints`, a directory of copies of them."""
+  import jax
+  import environments
+  settings = read_settings(workdir, agents, what)
+  agent = settings['agent']
+  config_cls, builder_cls, _ = registry.get(agent)
+  ckpt = _checkpointer(workdir, checkpoints)
+  try:
+    config = config_utils.from_dict(config_cls, settings['config'])
+    restored = ckpt.restore_latest() if step is None else ckpt.restore(step)
+  except (config_utils.ConfigOverrideError, checkpointing.CorruptCheckpointError) as e:
+    raise SavedRunError(f'{workdir}: {e}') from None
+  if restored is None:
+    raise SavedRunError(f'{workdir} has no checkpoint')
+  _, state, extra = restored
+  spec = environments.domain_spec(settings['domain'])
+  builder = builder_cls(config, spec.observation_size, spec.action_size)
+  learner = builder.make_learner(None, jax.random.PRNGKey(0))
+  learner.restore(state)
+  return SavedRun(workdir=workdir, settings=settings, agent=agent, domain=settings['domain'],
+                  dataset=settings['dataset'], seed=int(settings['seed']), config=config,
+                  step=int(extra['counters']['learner_steps']), extra=extra, builder=builder,
+                  learner=learner)
