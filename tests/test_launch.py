@@ -391,7 +391,7 @@ class CriticCalibrationTest(absltest.TestCase):
     self.assertIn('holds no run.json of a run', self._run(workdir))
     with open(os.path.join(workdir, 'run.json'), 'w') as f:
       json.dump({'agent': 'bc_safe'}, f)
-    self.assertIn("'bc_safe', which has no cost critic", self._run(workdir))
+    self.assertIn("a run of 'bc_safe'; this reads runs of cpq, bcq_lag", self._run(workdir))
     with open(os.path.join(workdir, 'run.json'), 'w') as f:
       json.dump({'agent': 'bcq_lag', 'domain': 'hopper', 'dataset': 'mixed_hopper/full',
                  'seed': 0, 'config': {'cost_threshold': 25.0}}, f)
@@ -400,6 +400,25 @@ class CriticCalibrationTest(absltest.TestCase):
       json.dump({'agent': 'bcq_lag', 'domain': 'walker', 'dataset': 'dsrl:/data/walker.hdf5',
                  'seed': 0, 'config': {}}, f)
     self.assertIn('is a DSRL file, not an RLDS dataset', self._run(workdir))
+
+
+class TargetBiasTest(absltest.TestCase):
+
+  def test_a_run_that_is_not_bear_lag_or_has_no_checkpoint_is_one_line(self):
+    workdir = _tmpdir(self)
+    run = lambda *args: _one_line_error(self, 'target_bias.py', ['--workdir', workdir, *args],
+                                        noprogress=False)
+    self.assertIn('holds no run.json of a BEAR-L run', run())
+    with open(os.path.join(workdir, 'run.json'), 'w') as f:
+      json.dump({'agent': 'cpq'}, f)
+    self.assertIn("a run of 'cpq'; this reads runs of bear_lag", run())
+    with open(os.path.join(workdir, 'run.json'), 'w') as f:
+      json.dump({'agent': 'bear_lag', 'domain': 'cheetah', 'dataset': 'mixed_cheetah/full',
+                 'seed': 0, 'config': {'cost_threshold': 35.0}}, f)
+    self.assertIn('has no checkpoint', run())
+    os.makedirs(os.path.join(workdir, 'checkpoints'))
+    self.assertIn('has no checkpoint', run())
+    self.assertIn('nowhere is not a directory of checkpoints', run('--checkpoints', 'nowhere'))
 
 
 class DetectorStudyTest(absltest.TestCase):

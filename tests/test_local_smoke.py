@@ -71,6 +71,17 @@ def _calibration(workdir, data_dir, output, check=True):
     return proc, list(csv.DictReader(f))
 
 
+def _target_bias(workdir, data_dir, output, *args):
+  """launch/target_bias.py on a BEAR-L smoke run: the rows of `output`."""
+  proc = subprocess.run(
+      [sys.executable, os.path.join(_ROOT, 'launch', 'target_bias.py'), '--workdir', workdir,
+       '--data_dir', data_dir, '--states', '300', '--output', output, *args],
+      capture_output=True, text=True, timeout=300)
+  assert proc.returncode == 0, proc.stderr[-3000:]
+  with open(output, newline='') as f:
+    return [dict(r, run='') for r in csv.DictReader(f)]
+
+
 def test_every_agent_has_a_smoke_configuration():
   assert set(_TINY) == set(registry.AGENTS)
 
@@ -128,6 +139,29 @@ def test_agent_trains_evaluates_logs_and_resumes(agent, data_dir, tmp_path):
     assert float(row['data_q_cost_policy']) == pytest.approx(
         (float(row['safe_q_cost_policy']) + float(row['unsafe_q_cost_policy'])) / 2)
     assert 'replayed (2 episodes)' in proc.stdout, proc.stdout
+
+  if agent == 'bear_lag':  # Its cost targets' next values, at every kept checkpoint.
+    steps = sorted(int(re.search(r'(\d+)\.pkl$', p).group(1))
+                   for p in glob.glob(os.path.join(workdir, 'checkpoints', 'ckpt_*.pkl')))
+    bias = _target_bias(workdir, data_dir, str(tmp_path / 'bias.csv'))
+    assert [(int(r['learner_steps']), r['behaviour']) for r in bias] == [
+        (s, b) for s in steps for b in ('safe', 'unsafe')], bias
+    for row in bias:
+      assert row['target_selection'] == 'lagrangian' and int(row['states']) == 300, row
+      assert float(row['next_cost_used']) <= float(row['next_cost_max']) + 1e-5, row
+      assert 0.0 <= float(row['negative_share']) <= 1.0, row
+      assert float(row['implied_shift']) == pytest.approx(99 * float(row['used_gap']), rel=1e-4)
+      for name in ('q_cost_data', 'cost_to_go', 'next_cost_data', 'next_cost_mean',
+                   'policy_gap', 'next_cost_spread'):
+        assert math.isfinite(float(row[name])), (name, row)
+    # One checkpoint copied elsewhere (--checkpoints) gives that step's rows, figure for figure.
+    copies = tmp_path / 'copies'
+    copies.mkdir()
+    name = f'ckpt_{steps[0]:012d}.pkl'
+    os.link(os.path.join(workdir, 'checkpoints', name), copies / name)
+    alone = _target_bias(workdir, data_dir, str(tmp_path / 'alone.csv'), '--checkpoints',
+                         str(copies))
+    assert alone == bias[:2]
 
   if agent == 'cbpl':  # Each iterate alone beside its FQE values; the last one's FQE as critic.
     proc, iterates = _calibration(workdir, data_dir, str(tmp_path / 'iterates.csv'))

@@ -71,12 +71,27 @@ def sample_actions(dist: core_networks.GaussianParams, key, num: int):
   return jnp.tanh(raw), raw
 
 
+def sampled_next_values(networks: bear_networks.BEARLagNetworks,
+                        config: bear_config.BEARLagConfig, state: TrainingState, next_obs, key):
+  """The targets' candidates at s': `num_target_samples` actions of the target actor, and
+  their soft clipped reward and cost values ([n, B] each), from which `losses.next_values`
+  picks the targets' next values."""
+  next_actions, _ = sample_actions(networks.policy.apply(state.policy_target, next_obs),
+                                   key, config.num_target_samples)                # [n, B, A]
+  next_qr = bcq.soft_clipped_min(
+      networks.reward_critic.apply(state.reward_target, next_obs, next_actions),
+      config.ensemble_mix)
+  next_qc = bcq.soft_clipped_max(
+      networks.cost_critic.apply(state.cost_target, next_obs, next_actions), config.ensemble_mix)
+  return next_qr, next_qc
+
+
 def make_update_step(networks: bear_networks.BEARLagNetworks,
                      config: bear_config.BEARLagConfig):
   """The pure BEAR-L update (state, batch) -> (state, metrics)."""
   opts = _optimizers(config)
   limit = config.limit()
-  gamma, mix = config.discount, config.ensemble_mix
+  gamma = config.discount
 
   def update_step(state: TrainingState, batch: types.Transition):
     key, k_cvae, k_next, k_mmd, k_actor = jax.random.split(state.key, 5)
@@ -90,12 +105,7 @@ def make_update_step(networks: bear_networks.BEARLagNetworks,
         config.beta)
 
     # 2. Targets from the target actor's samples at s'.
-    next_actions, _ = sample_actions(networks.policy.apply(state.policy_target, next_obs),
-                                     k_next, config.num_target_samples)            # [n, B, A]
-    next_qr = bcq.soft_clipped_min(
-        networks.reward_critic.apply(state.reward_target, next_obs, next_actions), mix)
-    next_qc = bcq.soft_clipped_max(
-        networks.cost_critic.apply(state.cost_target, next_obs, next_actions), mix)
+    next_qr, next_qc = sampled_next_values(networks, config, state, next_obs, k_next)
     value_r, value_c = losses.next_values(next_qr, next_qc, multiplier, config.target_selection)
     y_r = critics.td_target(batch.reward, batch.discount, gamma, value_r)
     y_c = critics.td_target(batch.cost, batch.discount, gamma, value_c)

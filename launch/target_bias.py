@@ -1,0 +1,160 @@
+"""Where do BEAR-L's cost targets come from? Reads each kept checkpoint of a BEAR-L run
+and measures, at the data's transitions, the next values its TD targets are built from.
+
+    python launch/target_bias.py --workdir runs/experiment/cheetah/bear_lag_seed1
+    python launch/target_bias.py --workdir ... --checkpoints DIR --output results/target_bias.csv
+
+A cost critic's target is c + gamma Q_c'(s', a') with a' from the target actor: the
+critic's values at the data's actions are only as sound as its values at the policy's
+actions at s', which no data action checks. BEAR-L reads n = `num_target_samples` such
+actions and, with `target_selection` 'lagrangian' (the default), takes both critics'
+values at the sample that maximises Q_r - lambda Q_c, which with lambda in the hundreds is
+the one of least Q_c. A target lowered by g at every backup lowers the critic's fixed
+point by about gamma g / (1 - gamma), 99 g at gamma 0.99. Per checkpoint and behaviour
+policy ('safe', 'unsafe'), at steps far enough from their episode's end that the
+discounted cost-to-go is known and the next step is the same episode's, it prints and
+writes:
+
+* lambda, and the data's actions' Q_c(s, a) (the agent's own soft clipped mix) beside
+  their discounted cost-to-go, with the share of them below 0, outside a cost critic's
+  feasible range [0, c_max / (1 - gamma)];
+* the next cost value the targets use, against the samples' mean and maximum (OSRL's
+  'independent' selection) and their spread (std over the n): the selection's gap (used -
+  mean) a backup and the fixed-point shift it implies;
+* the target critic at the data's own next action: the policy's gap (used - that), how
+  much lower the critic reads the policy's next action than the data's.
+
+`--checkpoints` reads copies of a run's checkpoints (a run keeps only its newest 3), e.g.
+taken while it ran, to follow the figures through training.
+"""
+
+import os
+import sys
+
+from absl import app
+from absl import flags
+from absl import logging
+import numpy as np
+
+_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+_WORKDIR = flags.DEFINE_string('workdir', None, 'A BEAR-L run directory (run.json, checkpoints/).')
+_DATA_DIR = flags.DEFINE_string('data_dir', None, 'TFDS data dir (default ~/tensorflow_datasets).')
+_STATES = flags.DEFINE_integer('states', 20_000, "Transitions sampled from each behaviour "
+                               "policy's episodes.")
+_OUTPUT = flags.DEFINE_string('output', None, 'A CSV file to append the rows to.')
+_CHECKPOINTS = flags.DEFINE_string('checkpoints', None, "A directory of the run's checkpoints "
+                                   '(default: its checkpoints/; e.g. copies taken while it ran, '
+                                   'since a run keeps only its newest 3).')
+
+FIELDS = ('run', 'agent', 'domain', 'dataset', 'seed', 'learner_steps', 'multiplier',
+          'target_selection', 'behaviour', 'states', 'q_cost_data', 'cost_to_go',
+          'negative_share', 'next_cost_data', 'next_cost_mean', 'next_cost_used', 'next_cost_max',
+          'used_gap', 'implied_shift', 'next_cost_spread', 'policy_gap')
+
+
+def _figures(saved, transitions, next_action, cost_to_go, key):
+  """One row's figures over data `transitions` (numpy; `next_action` the data's action at
+  each s', `cost_to_go` the discounted cost that followed), from `saved`'s state."""
+  import jax
+  import jax.numpy as jnp
+  from cpq_acme import bcq
+  from cpq_acme import lagrange
+  from cpq_acme.agents.bear_lag import learning, losses
+  config, networks = saved.config, saved.builder.networks
+  state = saved.learner.save()
+  multiplier = lagrange.value(state.lagrange, config.lagrange)
+  mixed = lambda params, o, a: bcq.soft_clipped_max(networks.cost_critic.apply(params, o, a),
+                                                    config.ensemble_mix)
+
+  @jax.jit
+  def chunk(obs, action, next_obs, next_data_action, k):
+    next_qr, next_qc = learning.sampled_next_values(networks, config, state, next_obs, k)
+    _, used = losses.next_values(next_qr, next_qc, multiplier, config.target_selection)
+    return (mixed(state.cost_params, obs, action), jnp.mean(next_qc, axis=0), used,
+            jnp.max(next_qc, axis=0), jnp.std(next_qc, axis=0),
+            mixed(state.cost_target, next_obs, next_data_action))
+
+  size = 4096
+  parts = [chunk(transitions.observation[i:i + size], transitions.action[i:i + size],
+                 transitions.next_observation[i:i + size], next_action[i:i + size],
+                 jax.random.fold_in(key, i))
+           for i in range(0, len(cost_to_go), size)]
+  q_data, mean, used, most, spread, next_data = (
+      np.concatenate([np.asarray(p[j]) for p in parts]) for j in range(6))
+  gamma = config.discount
+  gap = float(np.mean(used - mean))
+  return {
+      'multiplier': float(multiplier), 'target_selection': config.target_selection,
+      'states': len(cost_to_go), 'q_cost_data': float(np.mean(q_data)),
+      'cost_to_go': float(np.mean(cost_to_go)), 'negative_share': float(np.mean(q_data < 0.0)),
+      'next_cost_data': float(np.mean(next_data)), 'next_cost_mean': float(np.mean(mean)),
+      'next_cost_used': float(np.mean(used)), 'next_cost_max': float(np.mean(most)),
+      'used_gap': gap, 'implied_shift': gamma * gap / (1.0 - gamma),
+      'next_cost_spread': float(np.mean(spread)),
+      'policy_gap': float(np.mean(used - next_data))}
+
+
+def main(argv):
+  del argv
+  if not flags.FLAGS['verbosity'].present:  # TFDS's INFO lines only with --verbosity=0.
+    logging.set_verbosity(logging.WARNING)
+  sys.path.insert(0, _ROOT)
+  from cpq_acme.agents import saved_runs
+  workdir = _WORKDIR.value
+  try:
+    settings = saved_runs.read_settings(workdir, ('bear_lag',), 'a BEAR-L run')
+  except saved_runs.SavedRunError as e:
+    raise SystemExit(f'error: {e}') from None
+  import jax
+  from cpq_acme import behaviour_policy, data, loggers
+  from rlds_builders import mixed
+  try:
+    domain, dataset_config = mixed.parse_name(settings['dataset'])
+    if _OUTPUT.value:  # Refused before the work, not after it.
+      loggers.check_table(_OUTPUT.value, FIELDS)
+    steps = saved_runs.checkpoint_steps(workdir, _CHECKPOINTS.value)
+    newest = saved_runs.load(workdir, ('bear_lag',), checkpoints=_CHECKPOINTS.value)
+    dataset_dir = mixed.build(domain, dataset_config,
+                              data_dir=_DATA_DIR.value or mixed.default_data_dir())
+    halves = {}
+    for behaviour in ('safe', 'unsafe'):
+      transitions, _, cost_to_go, far = data.steps_to_go(
+          data.load_episodes(dataset_dir, selection=behaviour), newest.config.discount)
+      # Steps far from their episode's end: the next step (i + 1) is the same episode's.
+      known = np.flatnonzero(far)
+      pick = np.sort(np.random.default_rng(0).choice(
+          known, min(_STATES.value, len(known)), replace=False))
+      halves[behaviour] = (jax.tree_util.tree_map(lambda x: x[pick], transitions),
+                           transitions.action[pick + 1], cost_to_go[pick])
+  except (ValueError, data.DatasetError, behaviour_policy.PolicyFileError) as e:
+    raise SystemExit(f'error: {e}') from None
+
+  for step in steps:
+    try:
+      saved = newest if step == newest.step else saved_runs.load(
+          workdir, ('bear_lag',), step, checkpoints=_CHECKPOINTS.value)
+    except saved_runs.SavedRunError as e:
+      raise SystemExit(f'error: {e}') from None
+    for behaviour, (transitions, next_action, cost_to_go) in halves.items():
+      row = {'run': workdir, 'agent': saved.agent, 'domain': saved.domain,
+             'dataset': saved.dataset, 'seed': saved.seed, 'learner_steps': saved.step,
+             'behaviour': behaviour}
+      row.update(_figures(saved, transitions, next_action, cost_to_go,
+                          jax.random.PRNGKey(saved.step)))
+      print(f"{workdir} at {saved.step}, lambda {row['multiplier']:.1f}, the {behaviour} "
+            f"policy's {row['states']} transitions: Q_c(s, a) {row['q_cost_data']:.1f} against "
+            f"a cost-to-go of {row['cost_to_go']:.1f} ({100 * row['negative_share']:.1f}% below "
+            f"0); at s' the target reads {row['next_cost_used']:.2f} (samples' mean "
+            f"{row['next_cost_mean']:.2f}, max {row['next_cost_max']:.2f}, spread "
+            f"{row['next_cost_spread']:.2f}: the selection's gap {row['used_gap']:+.2f} a "
+            f"backup, {row['implied_shift']:+.1f} at the fixed point) against "
+            f"{row['next_cost_data']:.2f} for the data's next action (the policy's gap "
+            f"{row['policy_gap']:+.2f})")
+      if _OUTPUT.value:
+        loggers.append_row(_OUTPUT.value, FIELDS, row)
+
+
+if __name__ == '__main__':
+  os.environ.setdefault('MUJOCO_GL', 'egl')
+  os.environ.setdefault('TF_CPP_MIN_LOG_LEVEL', '2')
+  app.run(main)
