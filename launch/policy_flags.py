@@ -17,7 +17,6 @@ policy's states, where the data hold only the unsafe policy's actions (issue 11'
 write-up in WORKSPACE.md).
 """
 
-import json
 import os
 import sys
 
@@ -40,36 +39,21 @@ def main(argv):
   sys.path.insert(0, _ROOT)
   import jax
   import jax.numpy as jnp
-  import environments
-  from cpq_acme import behaviour_policy, checkpointing, config_utils, critics, cvae, data, networks
-  from cpq_acme.agents import cpq
+  from cpq_acme import behaviour_policy, critics, cvae, data, networks
+  from cpq_acme.agents import saved_runs
   from rlds_builders import mixed
 
-  if not _WORKDIR.value or not os.path.exists(os.path.join(_WORKDIR.value, 'run.json')):
-    raise SystemExit(f'error: --workdir {_WORKDIR.value!r} holds no run.json of a CPQ run')
-  with open(os.path.join(_WORKDIR.value, 'run.json')) as f:
-    settings = json.load(f)
-  if settings.get('agent') != 'cpq':
-    raise SystemExit(f"error: {_WORKDIR.value} is a run of {settings.get('agent')!r}, not cpq")
   try:
-    config = config_utils.from_dict(cpq.CPQConfig, settings['config'])
-  except config_utils.ConfigOverrideError as e:
-    raise SystemExit(f'error: {_WORKDIR.value}: {e}') from None
-  try:
+    settings = saved_runs.read_settings(_WORKDIR.value, ('cpq',), 'a CPQ run')
     domain, dataset_config = mixed.parse_name(_DATASET.value or settings['dataset'])
-  except mixed.DatasetConfigError as e:
-    raise SystemExit(f'error: {e}') from None
-  restored = checkpointing.Checkpointer(os.path.join(_WORKDIR.value, 'checkpoints')).restore_latest()
-  if restored is None:
-    raise SystemExit(f'error: {_WORKDIR.value} has no checkpoint')
-  step, state, _ = restored
-  try:
+    saved = saved_runs.load(_WORKDIR.value, ('cpq',), what='a CPQ run')
     dataset_dir = mixed.build(domain, dataset_config,
                               data_dir=_DATA_DIR.value or mixed.default_data_dir())
-  except (data.DatasetError, mixed.DatasetConfigError, behaviour_policy.PolicyFileError) as e:
+  except (saved_runs.SavedRunError, data.DatasetError, mixed.DatasetConfigError,
+          behaviour_policy.PolicyFileError) as e:
     raise SystemExit(f'error: {e}') from None
-  spec = environments.domain_spec(domain)
-  nets = cpq.CPQBuilder(config, spec.observation_size, spec.action_size).networks
+  config, step, state = saved.config, saved.step, saved.learner.save()
+  nets = saved.builder.networks
   d = float(state.ood_threshold)
   threshold = config.mask_threshold()
   print(f'{_WORKDIR.value} at learner step {step}: d = {d:.3g} ({config.ood_score} score), '
