@@ -78,6 +78,22 @@ def test_actor_loss_terms_and_warm_start():
   np.testing.assert_allclose(grads[2], [1.0, 1.0])
 
 
+def test_the_normalised_actor_keeps_the_mmd_terms_weight_as_lambda_grows():
+  qr, qc, mmd = jnp.array([2.0, 4.0]), jnp.array([1.0, 3.0]), jnp.array([0.1, 0.3])
+  # (-3 + 0.5 * 2) / 1.5 + 2 * 0.2: only the value term is divided.
+  assert float(losses.actor_loss(qr, qc, mmd, 2.0, 0.5, normalise=True)) == pytest.approx(
+      (-3.0 + 1.0) / 1.5 + 0.4)
+  # The gradient's ratio of cost to MMD grows with lambda unnormalised, and is bounded
+  # normalised: what keeps a large lambda from buying its way off the data's support.
+  def ratio(multiplier, normalise):
+    g_cost, g_mmd = jax.grad(losses.actor_loss, argnums=(1, 2))(
+        qr, qc, mmd, 100.0, multiplier, 1.0, normalise)
+    return float(g_cost[0] / g_mmd[0])
+  assert ratio(1000.0, False) == pytest.approx(10.0) and ratio(10.0, False) == pytest.approx(0.1)
+  assert ratio(1000.0, True) == pytest.approx(1000.0 / 1001.0 / 100.0, rel=1e-5)
+  assert ratio(1000.0, True) < 0.01 + 1e-9
+
+
 def test_multipliers_move_in_the_right_directions():
   config = lagrange.LagrangeConfig(kind='gradient', init=1.0, learning_rate=0.1)
   state = lagrange.init(config)

@@ -82,6 +82,12 @@ class BEARLagConfig:
     num_eval_samples: actor samples per state when the evaluation policy acts (10: BEAR's
       select_action, which acts with the sample of the highest actor objective, here
       min Q_r - lambda max Q_c).
+    normalise_actor: divide the actor's value term -Q_r + lambda Q_c by 1 + lambda, the MMD
+      term left as it is (False: BEAR's and OSRL's objective, the grid's setting). Unnormalised,
+      the cost term's weight grows with lambda while alpha is capped (1e4), so a lambda in the
+      hundreds can buy its way off the data's support; on cheetah, where the constraint cannot
+      be met on the support, it did, and the cost critic fell below 0 (WORKSPACE.md, "BEAR-L on
+      cheetah"). True bounds the value term's weight by 1, as BCQ-L's `normalise_actor` does.
     updates_per_call: updates run in one jitted `lax.scan` call (10, as every agent).
   """
   hidden: Tuple[int, ...] = (256, 256)
@@ -110,6 +116,7 @@ class BEARLagConfig:
   lagrange: lagrange_lib.LagrangeConfig = lagrange_lib.LagrangeConfig(
       kind='pid', init=0.0, pid=(0.1, 0.003, 0.001))
   num_eval_samples: int = 10
+  normalise_actor: bool = False
   updates_per_call: int = 10
 
   def __post_init__(self):

@@ -131,7 +131,8 @@ def make_update_step(networks: bear_networks.BEARLagNetworks,
                    axis=0)
       qc = jnp.max(jnp.mean(networks.cost_critic.apply(cost_params, obs, actions), axis=1),
                    axis=0)
-      loss = losses.actor_loss(qr, qc, mmd, alpha, multiplier, reward_weight)
+      loss = losses.actor_loss(qr, qc, mmd, alpha, multiplier, reward_weight,
+                                config.normalise_actor)
       return loss, (mmd, qr, qc)
 
     policy_params, policy_opt, (actor_loss, (mmd, qr_pi, qc_pi)) = learning_utils.gradient_step(

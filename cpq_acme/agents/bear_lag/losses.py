@@ -11,7 +11,7 @@ Shapes: B states, n samples per state with the sample axis first ([n, B, A] acti
 * `next_values`: which sampled next action the targets read ('lagrangian' or OSRL's
   'independent'), from soft clipped double-Q values.
 * `actor_loss`: E_s[-w * Q_r(s, pi) + lambda * Q_c(s, pi) + alpha * MMD(s)], w = 0 during
-  the warm start.
+  the warm start, the first two terms divided by 1 + lambda if normalised.
 * `mmd_violation`, `cost_violation`: what the two multipliers see (each grows while its
   violation is positive).
 """
@@ -73,8 +73,9 @@ def next_values(next_q_reward: jnp.ndarray, next_q_cost: jnp.ndarray, multiplier
 
 
 def actor_loss(q_reward: jnp.ndarray, q_cost: jnp.ndarray, mmd_value: jnp.ndarray, alpha,
-               multiplier, reward_weight=1.0) -> jnp.ndarray:
-  """E_s[-w Q_r(s, pi) + lambda Q_c(s, pi) + alpha MMD(s)]; all inputs [B] but the scalars.
+               multiplier, reward_weight=1.0, normalise: bool = False) -> jnp.ndarray:
+  """E_s[(-w Q_r(s, pi) + lambda Q_c(s, pi)) / z + alpha MMD(s)], z = 1 + lambda if
+  `normalise` else 1; all inputs [B] but the scalars.
 
   Args:
     q_reward: BEAR's actor value: the ensemble minimum of the mean over the n actor
@@ -84,10 +85,15 @@ def actor_loss(q_reward: jnp.ndarray, q_cost: jnp.ndarray, mmd_value: jnp.ndarra
     alpha: the MMD multiplier (no gradient).
     multiplier: lambda, the cost multiplier (no gradient).
     reward_weight: w, 0 during BEAR's warm start (support matching only), else 1.
+    normalise: divide the value term by 1 + lambda (`BEARLagConfig.normalise_actor`), so
+      the MMD term's weight against it does not fall as lambda grows.
   """
   alpha = jax.lax.stop_gradient(alpha)
   multiplier = jax.lax.stop_gradient(multiplier)
-  return jnp.mean(-reward_weight * q_reward + multiplier * q_cost + alpha * mmd_value)
+  value = -reward_weight * q_reward + multiplier * q_cost
+  if normalise:
+    value = value / (1.0 + multiplier)
+  return jnp.mean(value + alpha * mmd_value)
 
 
 def mmd_violation(mmd_value: jnp.ndarray, threshold: float) -> jnp.ndarray:
