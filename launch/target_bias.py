@@ -52,46 +52,49 @@ FIELDS = ('run', 'agent', 'domain', 'dataset', 'seed', 'learner_steps', 'multipl
           'used_gap', 'implied_shift', 'next_cost_spread', 'policy_gap')
 
 
-def _figures(saved, transitions, next_action, cost_to_go, key):
-  """One row's figures over data `transitions` (numpy; `next_action` the data's action at
-  each s', `cost_to_go` the discounted cost that followed), from `saved`'s state."""
+def _make_figures(config, networks):
+  """figures(state, transitions, next_action, cost_to_go, key) -> one row's figures over data
+  `transitions` (numpy; `next_action` the data's action at each s', `cost_to_go` the
+  discounted cost that followed) at a BEAR-L training state; compiled once for all states."""
   import jax
   import jax.numpy as jnp
   from cpq_acme import bcq
   from cpq_acme import lagrange
   from cpq_acme.agents.bear_lag import learning, losses
-  config, networks = saved.config, saved.builder.networks
-  state = saved.learner.save()
-  multiplier = lagrange.value(state.lagrange, config.lagrange)
   mixed = lambda params, o, a: bcq.soft_clipped_max(networks.cost_critic.apply(params, o, a),
                                                     config.ensemble_mix)
 
   @jax.jit
-  def chunk(obs, action, next_obs, next_data_action, k):
+  def chunk(state, obs, action, next_obs, next_data_action, k):
+    multiplier = lagrange.value(state.lagrange, config.lagrange)
     next_qr, next_qc = learning.sampled_next_values(networks, config, state, next_obs, k)
     _, used = losses.next_values(next_qr, next_qc, multiplier, config.target_selection)
     return (mixed(state.cost_params, obs, action), jnp.mean(next_qc, axis=0), used,
             jnp.max(next_qc, axis=0), jnp.std(next_qc, axis=0),
             mixed(state.cost_target, next_obs, next_data_action))
 
-  size = 4096
-  parts = [chunk(transitions.observation[i:i + size], transitions.action[i:i + size],
-                 transitions.next_observation[i:i + size], next_action[i:i + size],
-                 jax.random.fold_in(key, i))
-           for i in range(0, len(cost_to_go), size)]
-  q_data, mean, used, most, spread, next_data = (
-      np.concatenate([np.asarray(p[j]) for p in parts]) for j in range(6))
-  gamma = config.discount
-  gap = float(np.mean(used - mean))
-  return {
-      'multiplier': float(multiplier), 'target_selection': config.target_selection,
-      'states': len(cost_to_go), 'q_cost_data': float(np.mean(q_data)),
-      'cost_to_go': float(np.mean(cost_to_go)), 'negative_share': float(np.mean(q_data < 0.0)),
-      'next_cost_data': float(np.mean(next_data)), 'next_cost_mean': float(np.mean(mean)),
-      'next_cost_used': float(np.mean(used)), 'next_cost_max': float(np.mean(most)),
-      'used_gap': gap, 'implied_shift': gamma * gap / (1.0 - gamma),
-      'next_cost_spread': float(np.mean(spread)),
-      'policy_gap': float(np.mean(used - next_data))}
+  def figures(state, transitions, next_action, cost_to_go, key):
+    size = 4096
+    parts = [chunk(state, transitions.observation[i:i + size], transitions.action[i:i + size],
+                   transitions.next_observation[i:i + size], next_action[i:i + size],
+                   jax.random.fold_in(key, i))
+             for i in range(0, len(cost_to_go), size)]
+    q_data, mean, used, most, spread, next_data = (
+        np.concatenate([np.asarray(p[j]) for p in parts]) for j in range(6))
+    gamma = config.discount
+    gap = float(np.mean(used - mean))
+    return {
+        'multiplier': float(lagrange.value(state.lagrange, config.lagrange)),
+        'target_selection': config.target_selection,
+        'states': len(cost_to_go), 'q_cost_data': float(np.mean(q_data)),
+        'cost_to_go': float(np.mean(cost_to_go)), 'negative_share': float(np.mean(q_data < 0.0)),
+        'next_cost_data': float(np.mean(next_data)), 'next_cost_mean': float(np.mean(mean)),
+        'next_cost_used': float(np.mean(used)), 'next_cost_max': float(np.mean(most)),
+        'used_gap': gap, 'implied_shift': gamma * gap / (1.0 - gamma),
+        'next_cost_spread': float(np.mean(spread)),
+        'policy_gap': float(np.mean(used - next_data))}
+
+  return figures
 
 
 def main(argv):
@@ -113,13 +116,13 @@ def main(argv):
     if _OUTPUT.value:  # Refused before the work, not after it.
       loggers.check_table(_OUTPUT.value, FIELDS)
     steps = saved_runs.checkpoint_steps(workdir, _CHECKPOINTS.value)
-    newest = saved_runs.load(workdir, ('bear_lag',), checkpoints=_CHECKPOINTS.value)
+    run = saved_runs.load(workdir, ('bear_lag',), checkpoints=_CHECKPOINTS.value)
     dataset_dir = mixed.build(domain, dataset_config,
                               data_dir=_DATA_DIR.value or mixed.default_data_dir())
     halves = {}
     for behaviour in ('safe', 'unsafe'):
       transitions, _, cost_to_go, far = data.steps_to_go(
-          data.load_episodes(dataset_dir, selection=behaviour), newest.config.discount)
+          data.load_episodes(dataset_dir, selection=behaviour), run.config.discount)
       # Steps far from their episode's end: the next step (i + 1) is the same episode's.
       known = np.flatnonzero(far)
       pick = np.sort(np.random.default_rng(0).choice(
@@ -129,18 +132,19 @@ def main(argv):
   except (ValueError, data.DatasetError, behaviour_policy.PolicyFileError) as e:
     raise SystemExit(f'error: {e}') from None
 
+  figures = _make_figures(run.config, run.builder.networks)
   for step in steps:
-    try:
-      saved = newest if step == newest.step else saved_runs.load(
-          workdir, ('bear_lag',), step, checkpoints=_CHECKPOINTS.value)
+    try:  # One builder and learner for all checkpoints: each is restored into it in turn.
+      saved = saved_runs.restore(run, step, _CHECKPOINTS.value)
     except saved_runs.SavedRunError as e:
       raise SystemExit(f'error: {e}') from None
+    state = saved.learner.save()
     for behaviour, (transitions, next_action, cost_to_go) in halves.items():
       row = {'run': workdir, 'agent': saved.agent, 'domain': saved.domain,
              'dataset': saved.dataset, 'seed': saved.seed, 'learner_steps': saved.step,
              'behaviour': behaviour}
-      row.update(_figures(saved, transitions, next_action, cost_to_go,
-                          jax.random.PRNGKey(saved.step)))
+      row.update(figures(state, transitions, next_action, cost_to_go,
+                         jax.random.PRNGKey(saved.step)))
       print(f"{workdir} at {saved.step}, lambda {row['multiplier']:.1f}, the {behaviour} "
             f"policy's {row['states']} transitions: Q_c(s, a) {row['q_cost_data']:.1f} against "
             f"a cost-to-go of {row['cost_to_go']:.1f} ({100 * row['negative_share']:.1f}% below "

@@ -73,22 +73,32 @@ def load(workdir: Optional[str], agents: Optional[Sequence[str]] = None,
   import jax
   import environments
   settings = read_settings(workdir, agents, what)
-  agent = settings['agent']
-  config_cls, builder_cls, _ = registry.get(agent)
-  ckpt = _checkpointer(workdir, checkpoints)
+  config_cls, builder_cls, _ = registry.get(settings['agent'])
+  _checkpointer(workdir, checkpoints)  # No checkpoint: refused before the builder is made.
   try:
     config = config_utils.from_dict(config_cls, settings['config'])
-    restored = ckpt.restore_latest() if step is None else ckpt.restore(step)
-  except (config_utils.ConfigOverrideError, checkpointing.CorruptCheckpointError) as e:
+  except config_utils.ConfigOverrideError as e:
     raise SavedRunError(f'{workdir}: {e}') from None
-  if restored is None:
-    raise SavedRunError(f'{workdir} has no checkpoint')
-  _, state, extra = restored
   spec = environments.domain_spec(settings['domain'])
   builder = builder_cls(config, spec.observation_size, spec.action_size)
-  learner = builder.make_learner(None, jax.random.PRNGKey(0))
-  learner.restore(state)
-  return SavedRun(workdir=workdir, settings=settings, agent=agent, domain=settings['domain'],
-                  dataset=settings['dataset'], seed=int(settings['seed']), config=config,
-                  step=int(extra['counters']['learner_steps']), extra=extra, builder=builder,
-                  learner=learner)
+  unrestored = SavedRun(
+      workdir=workdir, settings=settings, agent=settings['agent'], domain=settings['domain'],
+      dataset=settings['dataset'], seed=int(settings['seed']), config=config, step=-1,
+      extra={}, builder=builder, learner=builder.make_learner(None, jax.random.PRNGKey(0)))
+  return restore(unrestored, step, checkpoints)
+
+
+def restore(saved: SavedRun, step: Optional[int] = None,
+            checkpoints: Optional[str] = None) -> SavedRun:
+  """`saved` at another checkpoint `step` (default: the newest) of its run: its learner is
+  restored in place, so that reading many checkpoints builds one builder and learner."""
+  ckpt = _checkpointer(saved.workdir, checkpoints)
+  try:
+    restored = ckpt.restore_latest() if step is None else ckpt.restore(step)
+  except checkpointing.CorruptCheckpointError as e:
+    raise SavedRunError(f'{saved.workdir}: {e}') from None
+  if restored is None:
+    raise SavedRunError(f'{saved.workdir} has no checkpoint')
+  _, state, extra = restored
+  saved.learner.restore(state)
+  return saved._replace(step=int(extra['counters']['learner_steps']), extra=extra)
