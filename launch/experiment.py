@@ -30,9 +30,10 @@ read from the datasets once and kept in `results/experiment/references.csv`), on
 the paper's Figure 1 (return and discounted cost against learner steps, mean +- 1 std
 over seeds; BC-Safe dashed magenta, l dashed black) and one with all domains side by
 side, and writes `results/table.{md,csv}`: per agent and domain the final return,
-episode cost and discounted cost (mean +- std over seeds), whether the constraint holds,
-and DSRL-style normalised scores: reward (R - R_min) / (R_max - R_min) with the dataset's
-two behaviour policies as R_min and R_max, cost C / l.
+episode cost and discounted cost (mean +- std over seeds), whether the constraint holds
+(for the mean, and how many seeds' final cost is inside l), and DSRL-style normalised
+scores: reward (R - R_min) / (R_max - R_min) with the dataset's two behaviour policies as
+R_min and R_max, cost C / l.
 """
 
 import csv
@@ -337,7 +338,8 @@ def report(domains, data_dir):
               f"{r['episode_return']:.1f} +- {r['episode_return_std']:.1f} | "
               f"{r['episode_cost']:.1f} +- {r['episode_cost_std']:.1f} | "
               f"{r['discounted_cost']:.2f} +- {r['discounted_cost_std']:.2f} | "
-              f"{r['cost_threshold']:g} | {'yes' if r['safe'] else 'no'} | "
+              f"{r['cost_threshold']:g} | {'yes' if r['safe'] else 'no'} "
+              f"({r['seeds_inside']} of {r['seeds']} seeds) | "
               f"{r['normalised_reward']:.2f} | {r['normalised_cost']:.2f} |\n")
   print(f'wrote {_TABLE.value}.md, {_TABLE.value}.csv and the figures in {_RESULTS.value}')
 

@@ -61,6 +61,8 @@ def test_a_group_runs_once_and_the_report_reads_the_committed_logs(small_data_di
         float(row['discounted_cost']) / float(row['cost_threshold']))
   text = (tmp_path / 'table.md').read_text()
   assert '| cheetah | bc_safe | 2 | 40 |' in text and '| walker | bc_safe | 2 | 40 |' in text
+  for row in table.values():  # The constraint per seed as well as for the mean.
+    assert f"({row['seeds_inside']} of 2 seeds) |" in text and int(row['seeds_inside']) in (0, 1, 2)
   for name in ('figure1_cheetah.png', 'figure1_walker.png', 'figure1_all.png'):
     assert (tmp_path / 'results' / name).stat().st_size > 10_000
 

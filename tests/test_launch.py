@@ -222,6 +222,8 @@ class PlotTest(absltest.TestCase):
     self.assertAlmostEqual(rows['cpq']['discounted_cost'], 20.0)
     self.assertAlmostEqual(rows['cpq']['discounted_cost_std'], 10.0)
     self.assertTrue(rows['cpq']['safe'])  # 20 <= l = 25.
+    self.assertEqual(rows['cpq']['seeds_inside'], 1)  # Seed 0's 30 is not.
+    self.assertEqual(rows['bc_safe']['seeds_inside'], 1)
     tail = {r['agent']: r for r in plot.final_table(plot.find_runs([root]), tail=2)}['cpq']
     self.assertAlmostEqual(tail['episode_return_tail'], 25.0)  # Seeds (15, 35).
     self.assertAlmostEqual(tail['episode_return_tail_std'], 10.0)
