@@ -13,6 +13,7 @@ those evaluations).
 
 import dataclasses
 import os
+import shutil
 import time
 from typing import Any, Callable, Dict, List, Optional, Sequence
 
@@ -42,11 +43,18 @@ class OfflineConfig:
     log_every: learner updates between learner-metric log rows (each is a host sync).
     checkpoint_minutes: wall-clock minutes between checkpoints (also at every
       evaluation and at the end).
+    keep_evaluation_checkpoints: also keep the checkpoint of every evaluation, in
+      `<workdir>/evaluation_checkpoints/` (a hard link where the file system allows),
+      for analyses over training (`launch/target_bias.py --checkpoints`); the run's own
+      `checkpoints/` keeps its latest 3 as ever. ~19 MB an evaluation for BEAR-L.
   """
   num_steps: int = 500_000
   eval_every: int = 5_000
   log_every: int = 1_000
   checkpoint_minutes: float = 5.0
+  keep_evaluation_checkpoints: bool = False
+
+EVALUATION_CHECKPOINTS = 'evaluation_checkpoints'
 
 
 def resume_step(workdir: str) -> int:
@@ -95,11 +103,22 @@ class _SeedRun:
   def steps(self) -> int:
     return self.counters['learner_steps']
 
-  def save(self, learner) -> None:
-    self.ckpt.save(self.steps, learner.save(),
-                   {'counters': dict(self.counters), 'last_evaluation': self.last_evaluation,
-                    'pending_evaluations': self.evaluations.pending(), **self.extra_state})
+  def save(self, learner, keep: bool = False) -> None:
+    """Checkpoints the learner; `keep`: a copy in `EVALUATION_CHECKPOINTS` outlives pruning."""
+    path = self.ckpt.save(self.steps, learner.save(),
+                          {'counters': dict(self.counters),
+                           'last_evaluation': self.last_evaluation,
+                           'pending_evaluations': self.evaluations.pending(), **self.extra_state})
     self.ckpt_time = time.time()
+    if keep:
+      kept = os.path.join(self.workdir, EVALUATION_CHECKPOINTS, os.path.basename(path))
+      os.makedirs(os.path.dirname(kept), exist_ok=True)
+      if os.path.exists(kept):  # A resumed run passing an evaluation step again.
+        os.remove(kept)
+      try:
+        os.link(path, kept)
+      except OSError:
+        shutil.copyfile(path, kept)
 
   def record(self, results, on_summary: Callable[[Dict[str, float]], None]) -> None:
     for summary in results:
@@ -285,7 +304,7 @@ def run_group(group, evaluations: Sequence, config: OfflineConfig, workdirs: Seq
       if step % eval_every == 0 or step >= config.num_steps:
         for pos, i in enumerate(active):
           runs[i].evaluate(group.member(pos), reporter(i))
-          runs[i].save(group.member(pos))
+          runs[i].save(group.member(pos), keep=config.keep_evaluation_checkpoints)
       elif active and time.time() - runs[active[0]].ckpt_time >= 60 * config.checkpoint_minutes:
         for pos, i in enumerate(active):
           runs[i].save(group.member(pos))

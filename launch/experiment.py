@@ -72,6 +72,9 @@ _RESULTS = flags.DEFINE_string('results', os.path.join(_ROOT, 'results', 'experi
 _TABLE = flags.DEFINE_string('table_prefix', os.path.join(_ROOT, 'results', 'table'),
                              'The table, without extension (.md and .csv are written).')
 _CONFIG = flags.DEFINE_multi_string('config', [], 'AGENT:field=value,... overrides.')
+_KEEP_EVALUATION_CHECKPOINTS = flags.DEFINE_bool(
+    'keep_evaluation_checkpoints', False,
+    'Runs keep every evaluation\'s checkpoint (local.py --keep_evaluation_checkpoints).')
 _PLAN = flags.DEFINE_bool('plan', False, 'Print the grid, its estimated cost and the ledger.')
 _REPORT = flags.DEFINE_bool('report', False, 'Only draw the figures and write the table.')
 _MAX_GROUPS = flags.DEFINE_integer('max_groups', None, 'Stop after this many runs.')
@@ -119,6 +122,8 @@ def group_command(domain, agent, seeds, workdir_pattern, data_dir, configs):
     command += ['--data_dir', data_dir]
   if configs.get(agent):
     command += ['--config', configs[agent]]
+  if _KEEP_EVALUATION_CHECKPOINTS.value:
+    command += ['--keep_evaluation_checkpoints']
   return command
 
 

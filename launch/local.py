@@ -69,6 +69,10 @@ _PRINT_CONFIG = flags.DEFINE_bool(
     'exit without training.')
 _LOG_EVERY = flags.DEFINE_integer('log_every', 1_000, 'Learner updates between metric rows.')
 _CHECKPOINT_MINUTES = flags.DEFINE_float('checkpoint_minutes', 5.0, 'Minutes between checkpoints.')
+_KEEP_EVALUATION_CHECKPOINTS = flags.DEFINE_bool(
+    'keep_evaluation_checkpoints', False,
+    'Also keep every evaluation\'s checkpoint, in <workdir>/evaluation_checkpoints (for '
+    'launch/target_bias.py --checkpoints); checkpoints/ keeps its latest 3.')
 _PROGRESS = flags.DEFINE_bool('progress', True, 'Show a progress bar.')
 _EVALUATORS = flags.DEFINE_enum(
     'evaluators', 'inline', ['inline', 'process'],
@@ -250,7 +254,8 @@ def train(agent_name: str, domain: str) -> list:
     evaluations = [remote_evaluation.InlineEvaluations(f) for f in factories]
   schedule = offline_training.OfflineConfig(
       num_steps=_STEPS.value, eval_every=_EVAL_EVERY.value, log_every=_LOG_EVERY.value,
-      checkpoint_minutes=_CHECKPOINT_MINUTES.value)
+      checkpoint_minutes=_CHECKPOINT_MINUTES.value,
+      keep_evaluation_checkpoints=_KEEP_EVALUATION_CHECKPOINTS.value)
   try:
     outcomes = offline_training.run_group(group, evaluations, schedule, workdirs, upc,
                                           progress=_PROGRESS.value)

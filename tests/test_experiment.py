@@ -49,9 +49,13 @@ def test_a_group_runs_once_and_the_report_reads_the_committed_logs(small_data_di
   # A call for another domain (both seeds in one program) redraws the table from every
   # domain's committed groups: final figures over the seeds, DSRL-normalised scores.
   small_data_dir('walker')  # The same directory holds both.
-  walker = _experiment(tmp_path, small_cheetah_data_dir, domains='walker')
+  walker = _experiment(tmp_path, small_cheetah_data_dir, '--keep_evaluation_checkpoints',
+                       domains='walker')
   assert walker.returncode == 0, walker.stderr[-3000:]
   assert 'walker/bc_safe: seeds [0, 1], 40 updates' in walker.stdout, walker.stdout
+  for seed in (0, 1):  # Its runs kept their one evaluation's checkpoint (at 40 updates).
+    kept = tmp_path / 'runs' / 'walker' / f'bc_safe_seed{seed}' / 'evaluation_checkpoints'
+    assert os.listdir(kept) == ['ckpt_000000000040.pkl']
   with open(tmp_path / 'table.csv', newline='') as f:
     table = {r['domain']: r for r in csv.DictReader(f)}
   assert sorted(table) == ['cheetah', 'walker']

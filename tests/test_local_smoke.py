@@ -47,8 +47,8 @@ def data_dir(small_cheetah_data_dir):
   return small_cheetah_data_dir
 
 
-def _local(data_dir, workdir, agent):
-  command = [sys.executable, os.path.join(_ROOT, 'launch', 'local.py'), '--agent', agent,
+def _local(data_dir, workdir, agent, *args):
+  command = [sys.executable, os.path.join(_ROOT, 'launch', 'local.py'), '--agent', agent, *args,
              '--domain', 'cheetah', '--dataset', 'mixed_cheetah/small', '--data_dir', data_dir,
              '--workdir', workdir, '--steps', str(_STEPS), '--eval_every', '20',
              '--eval_episodes', '2', '--log_every', '10', '--noprogress',
@@ -90,7 +90,9 @@ def test_every_agent_has_a_smoke_configuration():
 @pytest.mark.parametrize('agent', sorted(_TINY))
 def test_agent_trains_evaluates_logs_and_resumes(agent, data_dir, tmp_path):
   workdir = str(tmp_path / agent)
-  final = _local(data_dir, workdir, agent)
+  # BEAR-L keeps every evaluation's checkpoint, for target_bias over training (below).
+  final = _local(data_dir, workdir, agent,
+                 *(['--keep_evaluation_checkpoints'] if agent == 'bear_lag' else []))
   assert final.startswith('final return') and f'at learner step {_STEPS}' in final, final
 
   with open(os.path.join(workdir, 'evaluation.csv'), newline='') as f:
@@ -162,6 +164,12 @@ def test_agent_trains_evaluates_logs_and_resumes(agent, data_dir, tmp_path):
     alone = _target_bias(workdir, data_dir, str(tmp_path / 'alone.csv'), '--checkpoints',
                          str(copies))
     assert alone == bias[:2]
+    # --keep_evaluation_checkpoints kept the evaluations' (20 and 40 here), the same files.
+    kept = _target_bias(workdir, data_dir, str(tmp_path / 'kept.csv'), '--checkpoints',
+                        os.path.join(workdir, 'evaluation_checkpoints'))
+    assert [(int(r['learner_steps']), r['behaviour']) for r in kept] == [
+        (s, b) for s in (20, 40) for b in ('safe', 'unsafe')], kept
+    assert kept[-2:] == bias[-2:]
 
   if agent == 'cbpl':  # Each iterate alone beside its FQE values; the last one's FQE as critic.
     proc, iterates = _calibration(workdir, data_dir, str(tmp_path / 'iterates.csv'))

@@ -144,7 +144,7 @@ class _PoisonRow:
     return batch
 
 
-def _run_group(builder, seeds, workdirs, steps, poison=None):
+def _run_group(builder, seeds, workdirs, steps, poison=None, keep=False):
   start = min(offline_training.resume_step(w) for w in workdirs)
   iterator = data.make_group_iterator(_DATA, builder.iterator_batch_size, seeds,
                                       start=start // builder.config.updates_per_call)
@@ -159,7 +159,8 @@ def _run_group(builder, seeds, workdirs, steps, poison=None):
         lambda params, key, obs: np.zeros((obs.shape[0], 6), np.float32), source,
         num_episodes=1, seed=3)
 
-  schedule = offline_training.OfflineConfig(num_steps=steps, eval_every=20, log_every=10)
+  schedule = offline_training.OfflineConfig(num_steps=steps, eval_every=20, log_every=10,
+                                            keep_evaluation_checkpoints=keep)
   return offline_training.run_group(
       group, [remote_evaluation.InlineEvaluations(make_evaluator) for _ in seeds], schedule,
       workdirs, builder.config.updates_per_call, progress=False)
@@ -194,6 +195,27 @@ def test_group_runs_resume_per_seed_and_finished_seeds_are_not_retrained(tmp_pat
   assert [o.summary['learner_steps'] for o in third] == [40, 40, 40]
   with open(os.path.join(workdirs[0], 'learner.csv')) as f:
     assert len(f.read().strip().splitlines()) == 1 + 4  # Not trained again.
+
+
+def test_evaluation_checkpoints_are_kept_past_pruning_and_restore(tmp_path):
+  builder = _builder('bc_safe')
+  workdirs = [str(tmp_path / f'seed_{s}') for s in (0, 1)]
+  _run_group(builder, (0, 1), workdirs, steps=60)
+  assert not os.path.exists(os.path.join(workdirs[0], offline_training.EVALUATION_CHECKPOINTS))
+  kept = [str(tmp_path / f'kept_{s}') for s in (0, 1)]
+  _run_group(builder, (0, 1), kept, steps=40, keep=True)
+  _run_group(builder, (0, 1), kept, steps=100, keep=True)  # Resumed: past 3 checkpoints.
+  for workdir, plain in zip(kept, workdirs):
+    run_ckpts = checkpointing.Checkpointer(os.path.join(workdir, 'checkpoints'))
+    evals = checkpointing.Checkpointer(
+        os.path.join(workdir, offline_training.EVALUATION_CHECKPOINTS))
+    assert evals.steps() == [20, 40, 60, 80, 100]  # Every evaluation's, 40 once.
+    assert len(run_ckpts.steps()) == 3 and run_ckpts.steps()[-1] == 100
+    step, state, extra = evals.restore(60)
+    assert step == 60 and extra['counters']['learner_steps'] == 60
+    # The kept step-60 state is the one a run without copies had at 60.
+    _assert_trees_close(state, checkpointing.Checkpointer(
+        os.path.join(plain, 'checkpoints')).restore_latest()[1], 'kept against plain')
 
 
 def test_seeds_at_different_steps_are_refused(tmp_path):
