@@ -4,6 +4,7 @@ import glob
 import os
 import pickle
 import re
+import shutil
 from typing import Any, List, Optional, Tuple
 
 import jax
@@ -47,6 +48,23 @@ class Checkpointer:
   def steps(self) -> List[int]:
     """The learner steps of the checkpoints kept, oldest first."""
     return [int(_RE.search(p).group(1)) for p in self._paths()]
+
+  def keep(self, step: int, directory: str) -> str:
+    """A copy of the checkpoint of `step` in `directory`, beyond this checkpointer's pruning
+    (a hard link where the file system allows, else a copy); it appears whole or not at all,
+    replacing one of the same step, and `Checkpointer(directory)` reads it back."""
+    source = os.path.join(self.directory, _PATTERN.format(step))
+    os.makedirs(directory, exist_ok=True)
+    kept = os.path.join(directory, _PATTERN.format(step))
+    tmp = kept + '.tmp'
+    if os.path.exists(tmp):
+      os.remove(tmp)
+    try:
+      os.link(source, tmp)
+    except OSError:
+      shutil.copyfile(source, tmp)
+    os.replace(tmp, kept)
+    return kept
 
   def latest_step(self) -> Optional[int]:
     steps = self.steps()

@@ -13,7 +13,6 @@ those evaluations).
 
 import dataclasses
 import os
-import shutil
 import time
 from typing import Any, Callable, Dict, List, Optional, Sequence
 
@@ -105,20 +104,12 @@ class _SeedRun:
 
   def save(self, learner, keep: bool = False) -> None:
     """Checkpoints the learner; `keep`: a copy in `EVALUATION_CHECKPOINTS` outlives pruning."""
-    path = self.ckpt.save(self.steps, learner.save(),
-                          {'counters': dict(self.counters),
-                           'last_evaluation': self.last_evaluation,
-                           'pending_evaluations': self.evaluations.pending(), **self.extra_state})
+    self.ckpt.save(self.steps, learner.save(),
+                   {'counters': dict(self.counters), 'last_evaluation': self.last_evaluation,
+                    'pending_evaluations': self.evaluations.pending(), **self.extra_state})
     self.ckpt_time = time.time()
     if keep:
-      kept = os.path.join(self.workdir, EVALUATION_CHECKPOINTS, os.path.basename(path))
-      os.makedirs(os.path.dirname(kept), exist_ok=True)
-      if os.path.exists(kept):  # A resumed run passing an evaluation step again.
-        os.remove(kept)
-      try:
-        os.link(path, kept)
-      except OSError:
-        shutil.copyfile(path, kept)
+      self.ckpt.keep(self.steps, os.path.join(self.workdir, EVALUATION_CHECKPOINTS))
 
   def record(self, results, on_summary: Callable[[Dict[str, float]], None]) -> None:
     for summary in results:

@@ -108,9 +108,9 @@ TABLE_KEYS = ('episode_return', 'episode_cost', 'discounted_cost')
 def final_table(run_dirs, tail=1):
   """One row an agent: its final evaluation, mean and std over seeds, whether the mean
   discounted cost is within the threshold l, and `seeds_inside`, how many seeds' final
-  discounted cost is (a mean inside l can hide a seed outside it). With `tail` > 1 also `<key>_tail` and
-  `<key>_tail_std`: each seed's mean over its last `tail` evaluations, then the mean and std
-  of those over seeds (a steadier figure than the last evaluation alone, for comparing
+  discounted cost is (a mean inside l can hide a seed outside it). With `tail` > 1 also
+  `<key>_tail` and `<key>_tail_std`: each seed's mean over its last `tail` evaluations, then
+  the mean and std of those over seeds (a steadier figure than the last evaluation alone, for comparing
   settings), and `tail_from`, the first learner step they cover."""
   rows = []
   for agent, runs in sorted(_group(run_dirs).items()):

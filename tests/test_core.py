@@ -127,6 +127,25 @@ def test_checkpoint_round_trip_and_max_to_keep(tmp_path):
     ckpt.restore(30)
 
 
+def test_a_kept_checkpoint_outlives_pruning_and_replaces_its_step_whole(tmp_path):
+  ckpt = checkpointing.Checkpointer(str(tmp_path / 'ckpt'), max_to_keep=1)
+  kept_dir = str(tmp_path / 'kept')
+  ckpt.save(10, _state(10))
+  assert ckpt.keep(10, kept_dir) == os.path.join(kept_dir, 'ckpt_000000000010.pkl')
+  ckpt.save(20, _state(20))  # Prunes 10 from ckpt/, not from kept/.
+  assert ckpt.steps() == [20]
+  # A stale temporary file of an interrupted keep is replaced; no .tmp is left behind.
+  with open(os.path.join(kept_dir, 'ckpt_000000000020.pkl.tmp'), 'wb') as f:
+    f.write(b'partial')
+  ckpt.keep(20, kept_dir)
+  assert sorted(os.listdir(kept_dir)) == ['ckpt_000000000010.pkl', 'ckpt_000000000020.pkl']
+  kept = checkpointing.Checkpointer(kept_dir)
+  assert kept.steps() == [10, 20] and int(kept.restore(10)[1]['step']) == 10
+  ckpt.save(20, _state(21))  # The same step saved again: keeping it replaces the copy.
+  ckpt.keep(20, kept_dir)
+  assert int(kept.restore(20)[1]['step']) == 21
+
+
 def test_partial_write_is_never_restored(tmp_path):
   ckpt = checkpointing.Checkpointer(str(tmp_path), max_to_keep=3)
   ckpt.save(5, _state(5))
