@@ -1,19 +1,22 @@
-"""Where do BEAR-L's cost targets come from? Reads each kept checkpoint of a BEAR-L run
-and measures, at the data's transitions, the next values its TD targets are built from.
+"""Where do BEAR-L's and BCQ-L's cost targets come from? Reads each kept checkpoint of a
+BEAR-L or BCQ-L run and measures, at the data's transitions, the next values its TD targets
+are built from.
 
     python launch/target_bias.py --workdir runs/experiment/cheetah/bear_lag_seed1
     python launch/target_bias.py --workdir ... --checkpoints DIR --output results/target_bias.csv
 
-A cost critic's target is c + gamma Q_c'(s', a') with a' from the target actor: the
-critic's values at the data's actions are only as sound as its values at the policy's
-actions at s', which no data action checks. BEAR-L reads n = `num_target_samples` such
-actions and, with `target_selection` 'lagrangian' (the default), takes both critics'
-values at the sample that maximises Q_r - lambda Q_c, which with lambda in the hundreds is
-the one of least Q_c. A target lowered by g at every backup lowers the critic's fixed
-point by about gamma g / (1 - gamma), 99 g at gamma 0.99. Per checkpoint and behaviour
-policy ('safe', 'unsafe'), at steps far enough from their episode's end that the
-discounted cost-to-go is known and the next step is the same episode's, it prints and
-writes:
+A cost critic's target is c + gamma Q_c'(s', a') with a' the policy's at s': the critic's
+values at the data's actions are only as sound as its values at the policy's actions at s',
+which no data action checks. Both agents read n candidate actions at s' and take the target
+critics' values at the one that maximises Q_r - lambda Q_c ('lagrangian', the default of
+BEAR-L's `target_selection` and BCQ-L's `selection_rule`), which with lambda in the hundreds
+is the one of least Q_c: BEAR-L's n = `num_target_samples` samples of the target actor,
+BCQ-L's n = `num_sampled_actions` CVAE decodings moved by the target xi. A choice by the
+same noisy values it then reads is biased low, and a target lowered by g at every backup
+lowers the critic's fixed point by about gamma g / (1 - gamma), 99 g at gamma 0.99. Per
+checkpoint and behaviour policy ('safe', 'unsafe'), at steps far enough from their
+episode's end that the discounted cost-to-go is known and the next step is the same
+episode's, it prints and writes:
 
 * lambda, and the data's actions' Q_c(s, a) (the agent's own soft clipped mix) beside
   their discounted cost-to-go, with the share of them below 0, outside a cost critic's
@@ -37,7 +40,8 @@ from absl import logging
 import numpy as np
 
 _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-_WORKDIR = flags.DEFINE_string('workdir', None, 'A BEAR-L run directory (run.json, checkpoints/).')
+_WORKDIR = flags.DEFINE_string('workdir', None, 'A BEAR-L or BCQ-L run directory (run.json, '
+                                'checkpoints/).')
 _DATA_DIR = flags.DEFINE_string('data_dir', None, 'TFDS data dir (default ~/tensorflow_datasets).')
 _STATES = flags.DEFINE_integer('states', 20_000, "Transitions sampled from each behaviour "
                                "policy's episodes.")
@@ -46,32 +50,73 @@ _CHECKPOINTS = flags.DEFINE_string('checkpoints', None, "A directory of the run'
                                    '(default: its checkpoints/; e.g. copies taken while it ran, '
                                    'since a run keeps only its newest 3).')
 
+_AGENTS = ('bear_lag', 'bcq_lag')
+
 FIELDS = ('run', 'agent', 'domain', 'dataset', 'seed', 'learner_steps', 'multiplier',
           'target_selection', 'behaviour', 'states', 'q_cost_data', 'cost_to_go',
           'negative_share', 'next_cost_data', 'next_cost_mean', 'next_cost_used', 'next_cost_max',
           'used_gap', 'implied_shift', 'next_cost_spread', 'policy_gap')
 
 
-def _make_figures(config, networks):
-  """figures(state, transitions, next_action, cost_to_go, key) -> one row's figures over data
-  `transitions` (numpy; `next_action` the data's action at each s', `cost_to_go` the
-  discounted cost that followed) at a BEAR-L training state; compiled once for all states."""
-  import jax
-  import jax.numpy as jnp
+def _agent_values(agent, config, networks):
+  """(q_cost, next_values) of a BEAR-L or BCQ-L run, jax-traceable:
+
+  * q_cost(state, params_name, obs, action): the agent's own mixed Q_c of `action` at `obs`
+    by its critic 'cost_params' or 'cost_target';
+  * next_values(state, next_obs, key) -> ([n, B] the candidates' target Q_c at s', [B] the one
+    the targets use): BEAR-L's target actor samples, chosen by `losses.next_values`; BCQ-L's
+    decoded-and-perturbed candidates, chosen by `losses.choose`, as their updates do."""
   from cpq_acme import bcq
   from cpq_acme import lagrange
-  from cpq_acme.agents.bear_lag import learning, losses
-  mixed = lambda params, o, a: bcq.soft_clipped_max(networks.cost_critic.apply(params, o, a),
-                                                    config.ensemble_mix)
+  if agent == 'bear_lag':
+    from cpq_acme.agents.bear_lag import learning, losses
+
+    def q_cost(state, params_name, obs, action):
+      return bcq.soft_clipped_max(
+          networks.cost_critic.apply(getattr(state, params_name), obs, action),
+          config.ensemble_mix)
+
+    def next_values(state, next_obs, key):
+      multiplier = lagrange.value(state.lagrange, config.lagrange)
+      next_qr, next_qc = learning.sampled_next_values(networks, config, state, next_obs, key)
+      _, used = losses.next_values(next_qr, next_qc, multiplier, config.target_selection)
+      return next_qc, used
+  else:
+    from cpq_acme.agents.bcq_lag import learning, losses
+
+    def q_cost(state, params_name, obs, action):
+      reward_name = params_name.replace('cost', 'reward')
+      return networks.values(getattr(state, reward_name), getattr(state, params_name), obs,
+                             action, config.lmbda)[1]
+
+    def next_values(state, next_obs, key):
+      multiplier = lagrange.value(state.lagrange, config.lagrange)
+      next_qr, next_qc = learning.sampled_next_values(networks, config, state,
+                                                      state.cvae_params, next_obs, key)
+      index = losses.choose(next_qr, next_qc, multiplier, config.limit(),
+                            config.selection_rule)
+      return next_qc, bcq.take(next_qc, index)
+  return q_cost, next_values
+
+
+def _make_figures(agent, config, networks):
+  """figures(state, transitions, next_action, cost_to_go, key) -> one row's figures over data
+  `transitions` (numpy; `next_action` the data's action at each s', `cost_to_go` the
+  discounted cost that followed) at a BEAR-L or BCQ-L training state; compiled once for all
+  states."""
+  import jax
+  import jax.numpy as jnp
+  from cpq_acme import lagrange
+  q_cost, next_values = _agent_values(agent, config, networks)
+  lagrange_config = config.lagrange
+  selection = (config.target_selection if agent == 'bear_lag' else config.selection_rule)
 
   @jax.jit
   def chunk(state, obs, action, next_obs, next_data_action, k):
-    multiplier = lagrange.value(state.lagrange, config.lagrange)
-    next_qr, next_qc = learning.sampled_next_values(networks, config, state, next_obs, k)
-    _, used = losses.next_values(next_qr, next_qc, multiplier, config.target_selection)
-    return (mixed(state.cost_params, obs, action), jnp.mean(next_qc, axis=0), used,
+    next_qc, used = next_values(state, next_obs, k)
+    return (q_cost(state, 'cost_params', obs, action), jnp.mean(next_qc, axis=0), used,
             jnp.max(next_qc, axis=0), jnp.std(next_qc, axis=0),
-            mixed(state.cost_target, next_obs, next_data_action))
+            q_cost(state, 'cost_target', next_obs, next_data_action))
 
   def figures(state, transitions, next_action, cost_to_go, key):
     size = 4096
@@ -84,8 +129,8 @@ def _make_figures(config, networks):
     gamma = config.discount
     gap = float(np.mean(used - mean))
     return {
-        'multiplier': float(lagrange.value(state.lagrange, config.lagrange)),
-        'target_selection': config.target_selection,
+        'multiplier': float(lagrange.value(state.lagrange, lagrange_config)),
+        'target_selection': selection,
         'states': len(cost_to_go), 'q_cost_data': float(np.mean(q_data)),
         'cost_to_go': float(np.mean(cost_to_go)), 'negative_share': float(np.mean(q_data < 0.0)),
         'next_cost_data': float(np.mean(next_data)), 'next_cost_mean': float(np.mean(mean)),
@@ -105,7 +150,7 @@ def main(argv):
   from cpq_acme.agents import saved_runs
   workdir = _WORKDIR.value
   try:
-    settings = saved_runs.read_settings(workdir, ('bear_lag',), 'a BEAR-L run')
+    settings = saved_runs.read_settings(workdir, _AGENTS, 'a BEAR-L or BCQ-L run')
   except saved_runs.SavedRunError as e:
     raise SystemExit(f'error: {e}') from None
   import jax
@@ -116,7 +161,7 @@ def main(argv):
     if _OUTPUT.value:  # Refused before the work, not after it.
       loggers.check_table(_OUTPUT.value, FIELDS)
     steps = saved_runs.checkpoint_steps(workdir, _CHECKPOINTS.value)
-    run = saved_runs.load(workdir, ('bear_lag',), checkpoints=_CHECKPOINTS.value)
+    run = saved_runs.load(workdir, _AGENTS, checkpoints=_CHECKPOINTS.value)
     dataset_dir = mixed.build(domain, dataset_config,
                               data_dir=_DATA_DIR.value or mixed.default_data_dir())
     halves = {}
@@ -132,7 +177,7 @@ def main(argv):
   except (ValueError, data.DatasetError, behaviour_policy.PolicyFileError) as e:
     raise SystemExit(f'error: {e}') from None
 
-  figures = _make_figures(run.config, run.builder.networks)
+  figures = _make_figures(settings['agent'], run.config, run.builder.networks)
   for step in steps:
     try:  # One builder and learner for all checkpoints: each is restored into it in turn.
       saved = saved_runs.restore(run, step, _CHECKPOINTS.value)

@@ -72,7 +72,7 @@ def _calibration(workdir, data_dir, output, check=True):
 
 
 def _target_bias(workdir, data_dir, output, *args):
-  """launch/target_bias.py on a BEAR-L smoke run: the rows of `output`."""
+  """launch/target_bias.py on a BEAR-L or BCQ-L smoke run: the rows of `output`."""
   proc = subprocess.run(
       [sys.executable, os.path.join(_ROOT, 'launch', 'target_bias.py'), '--workdir', workdir,
        '--data_dir', data_dir, '--states', '300', '--output', output, *args],
@@ -80,6 +80,10 @@ def _target_bias(workdir, data_dir, output, *args):
   assert proc.returncode == 0, proc.stderr[-3000:]
   with open(output, newline='') as f:
     return [dict(r, run='') for r in csv.DictReader(f)]
+
+
+# The agents whose cost targets choose among candidates at s' (launch/target_bias.py).
+_TARGET_BIAS = ('bcq_lag', 'bear_lag')
 
 
 def test_every_agent_has_a_smoke_configuration():
@@ -90,9 +94,9 @@ def test_every_agent_has_a_smoke_configuration():
 @pytest.mark.parametrize('agent', sorted(_TINY))
 def test_agent_trains_evaluates_logs_and_resumes(agent, data_dir, tmp_path):
   workdir = str(tmp_path / agent)
-  # BEAR-L keeps every evaluation's checkpoint, for target_bias over training (below).
+  # BEAR-L and BCQ-L keep every evaluation's checkpoint, for target_bias over training (below).
   final = _local(data_dir, workdir, agent,
-                 *(['--keep_evaluation_checkpoints'] if agent == 'bear_lag' else []))
+                 *(['--keep_evaluation_checkpoints'] if agent in _TARGET_BIAS else []))
   assert final.startswith('final return') and f'at learner step {_STEPS}' in final, final
 
   with open(os.path.join(workdir, 'evaluation.csv'), newline='') as f:
@@ -142,7 +146,7 @@ def test_agent_trains_evaluates_logs_and_resumes(agent, data_dir, tmp_path):
         (float(row['safe_q_cost_policy']) + float(row['unsafe_q_cost_policy'])) / 2)
     assert 'replayed (2 episodes)' in proc.stdout, proc.stdout
 
-  if agent == 'bear_lag':  # Its cost targets' next values, at every kept checkpoint.
+  if agent in _TARGET_BIAS:  # Its cost targets' next values, at every kept checkpoint.
     steps = sorted(int(re.search(r'(\d+)\.pkl$', p).group(1))
                    for p in glob.glob(os.path.join(workdir, 'checkpoints', 'ckpt_*.pkl')))
     bias = _target_bias(workdir, data_dir, str(tmp_path / 'bias.csv'))
@@ -150,7 +154,9 @@ def test_agent_trains_evaluates_logs_and_resumes(agent, data_dir, tmp_path):
         (s, b) for s in steps for b in ('safe', 'unsafe')], bias
     for row in bias:
       assert row['target_selection'] == 'lagrangian' and int(row['states']) == 300, row
+      assert row['agent'] == agent, row
       assert float(row['next_cost_used']) <= float(row['next_cost_max']) + 1e-5, row
+      assert float(row['multiplier']) >= 0.0, row
       assert 0.0 <= float(row['negative_share']) <= 1.0, row
       assert float(row['implied_shift']) == pytest.approx(99 * float(row['used_gap']), rel=1e-4)
       for name in ('q_cost_data', 'cost_to_go', 'next_cost_data', 'next_cost_mean',

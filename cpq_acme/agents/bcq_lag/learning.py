@@ -70,13 +70,26 @@ def _optimizers(config: bcq_lag_config.BCQLagConfig) -> _Optimizers:
                      cvae=optax.adam(config.cvae_learning_rate))
 
 
+def sampled_next_values(networks: bcq_lag_networks.BCQLagNetworks,
+                        config: bcq_lag_config.BCQLagConfig, state: TrainingState,
+                        cvae_params, next_obs, key):
+  """The targets' candidates at s': `num_sampled_actions` actions decoded by the CVAE
+  (`cvae_params`) and moved by the target xi, and their mixed target reward and cost values
+  ([n, B] each), among which `losses.choose` picks the one the targets read."""
+  candidates = bcq.sample_candidates(networks.cvae, cvae_params, networks.perturbation,
+                                     state.perturbation_target, next_obs, key,
+                                     config.num_sampled_actions)
+  return networks.values(state.reward_target, state.cost_target, next_obs, candidates,
+                         config.lmbda)
+
+
 def make_update_step(networks: bcq_lag_networks.BCQLagNetworks,
                      config: bcq_lag_config.BCQLagConfig):
   """The pure BCQ-L update (CVAE, critics, xi, lambda, targets)."""
   opts = _optimizers(config)
   lagrange_config = config.lagrange
   limit = config.limit()
-  gamma, lmbda, n = config.discount, config.lmbda, config.num_sampled_actions
+  gamma, lmbda = config.discount, config.lmbda
 
   def values(reward_params, cost_params, obs, actions):
     return networks.values(reward_params, cost_params, obs, actions, lmbda)
@@ -92,9 +105,8 @@ def make_update_step(networks: bcq_lag_networks.BCQLagNetworks,
         config.beta)
 
     # 2. Targets at the candidate the policy chooses at s'.
-    candidates = bcq.sample_candidates(networks.cvae, cvae_params, networks.perturbation,
-                                       state.perturbation_target, next_obs, k_next, n)
-    next_qr, next_qc = values(state.reward_target, state.cost_target, next_obs, candidates)
+    next_qr, next_qc = sampled_next_values(networks, config, state, cvae_params, next_obs,
+                                           k_next)
     index = losses.choose(next_qr, next_qc, multiplier, limit, config.selection_rule)
     y_r, y_c = losses.targets(batch.reward, batch.cost, batch.discount, gamma, next_qr,
                               next_qc, index)
