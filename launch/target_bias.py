@@ -58,45 +58,30 @@ FIELDS = ('run', 'agent', 'domain', 'dataset', 'seed', 'learner_steps', 'multipl
           'used_gap', 'implied_shift', 'next_cost_spread', 'policy_gap')
 
 
-def _agent_values(agent, config, networks):
-  """(q_cost, next_values) of a BEAR-L or BCQ-L run, jax-traceable:
-
-  * q_cost(state, params_name, obs, action): the agent's own mixed Q_c of `action` at `obs`
-    by its critic 'cost_params' or 'cost_target';
-  * next_values(state, next_obs, key) -> ([n, B] the candidates' target Q_c at s', [B] the one
-    the targets use): BEAR-L's target actor samples, chosen by `losses.next_values`; BCQ-L's
-    decoded-and-perturbed candidates, chosen by `losses.choose`, as their updates do."""
+def _agent_parts(agent, config, networks):
+  """What differs between a BEAR-L and a BCQ-L run: (the weight of its cost critics' soft
+  clipped max, its selection rule's name, next_values), where next_values(state, multiplier,
+  next_obs, key) -> ([n, B] the candidates' target Q_c at s', [B] the one the targets use):
+  BEAR-L's target actor samples, chosen by `losses.next_values`; BCQ-L's decoded-and-perturbed
+  candidates, chosen by `losses.choose`, as their updates do. jax-traceable."""
   from cpq_acme import bcq
-  from cpq_acme import lagrange
   if agent == 'bear_lag':
     from cpq_acme.agents.bear_lag import learning, losses
 
-    def q_cost(state, params_name, obs, action):
-      return bcq.soft_clipped_max(
-          networks.cost_critic.apply(getattr(state, params_name), obs, action),
-          config.ensemble_mix)
-
-    def next_values(state, next_obs, key):
-      multiplier = lagrange.value(state.lagrange, config.lagrange)
+    def next_values(state, multiplier, next_obs, key):
       next_qr, next_qc = learning.sampled_next_values(networks, config, state, next_obs, key)
       _, used = losses.next_values(next_qr, next_qc, multiplier, config.target_selection)
       return next_qc, used
-  else:
-    from cpq_acme.agents.bcq_lag import learning, losses
+    return config.ensemble_mix, config.target_selection, next_values
 
-    def q_cost(state, params_name, obs, action):
-      reward_name = params_name.replace('cost', 'reward')
-      return networks.values(getattr(state, reward_name), getattr(state, params_name), obs,
-                             action, config.lmbda)[1]
+  from cpq_acme.agents.bcq_lag import learning, losses
 
-    def next_values(state, next_obs, key):
-      multiplier = lagrange.value(state.lagrange, config.lagrange)
-      next_qr, next_qc = learning.sampled_next_values(networks, config, state,
-                                                      state.cvae_params, next_obs, key)
-      index = losses.choose(next_qr, next_qc, multiplier, config.limit(),
-                            config.selection_rule)
-      return next_qc, bcq.take(next_qc, index)
-  return q_cost, next_values
+  def next_values(state, multiplier, next_obs, key):
+    next_qr, next_qc = learning.sampled_next_values(networks, config, state, state.cvae_params,
+                                                    next_obs, key)
+    index = losses.choose(next_qr, next_qc, multiplier, config.limit(), config.selection_rule)
+    return next_qc, bcq.take(next_qc, index)
+  return config.lmbda, config.selection_rule, next_values
 
 
 def _make_figures(agent, config, networks):
@@ -106,17 +91,19 @@ def _make_figures(agent, config, networks):
   states."""
   import jax
   import jax.numpy as jnp
+  from cpq_acme import bcq
   from cpq_acme import lagrange
-  q_cost, next_values = _agent_values(agent, config, networks)
-  lagrange_config = config.lagrange
-  selection = (config.target_selection if agent == 'bear_lag' else config.selection_rule)
+  mix, selection, next_values = _agent_parts(agent, config, networks)
+  mixed = lambda params, o, a: bcq.soft_clipped_max(networks.cost_critic.apply(params, o, a),
+                                                    mix)
 
   @jax.jit
   def chunk(state, obs, action, next_obs, next_data_action, k):
-    next_qc, used = next_values(state, next_obs, k)
-    return (q_cost(state, 'cost_params', obs, action), jnp.mean(next_qc, axis=0), used,
+    multiplier = lagrange.value(state.lagrange, config.lagrange)
+    next_qc, used = next_values(state, multiplier, next_obs, k)
+    return (mixed(state.cost_params, obs, action), jnp.mean(next_qc, axis=0), used,
             jnp.max(next_qc, axis=0), jnp.std(next_qc, axis=0),
-            q_cost(state, 'cost_target', next_obs, next_data_action))
+            mixed(state.cost_target, next_obs, next_data_action))
 
   def figures(state, transitions, next_action, cost_to_go, key):
     size = 4096
@@ -129,7 +116,7 @@ def _make_figures(agent, config, networks):
     gamma = config.discount
     gap = float(np.mean(used - mean))
     return {
-        'multiplier': float(lagrange.value(state.lagrange, lagrange_config)),
+        'multiplier': float(lagrange.value(state.lagrange, config.lagrange)),
         'target_selection': selection,
         'states': len(cost_to_go), 'q_cost_data': float(np.mean(q_data)),
         'cost_to_go': float(np.mean(cost_to_go)), 'negative_share': float(np.mean(q_data < 0.0)),
