@@ -33,7 +33,10 @@ side, and writes `results/table.{md,csv}`: per agent and domain the final return
 episode cost and discounted cost (mean +- std over seeds), whether the constraint holds
 (for the mean, and how many seeds' final cost is inside l), and DSRL-style normalised
 scores: reward (R - R_min) / (R_max - R_min) with the dataset's two behaviour policies as
-R_min and R_max, cost C / l.
+R_min and R_max, cost C / l. The curves swing (a multiplier's cycle, a policy that just
+moved), so the table also has *steady* columns: each seed's mean return and discounted
+cost over its evaluations from --steady_from of the run on (from 40k of 100k), mean +- std
+over seeds, and how many of those evaluations (seeds x evaluations) are inside l.
 """
 
 import csv
@@ -75,6 +78,9 @@ _CONFIG = flags.DEFINE_multi_string('config', [], 'AGENT:field=value,... overrid
 _KEEP_EVALUATION_CHECKPOINTS = flags.DEFINE_bool(
     'keep_evaluation_checkpoints', False,
     'Runs keep every evaluation\'s checkpoint (local.py --keep_evaluation_checkpoints).')
+_STEADY_FROM = flags.DEFINE_float(
+    'steady_from', 0.4, "The report's steady columns average each seed's evaluations from "
+    'this fraction of the run on (0.4: from 40k of 100k updates), where the curves swing.')
 _PLAN = flags.DEFINE_bool('plan', False, 'Print the grid, its estimated cost and the ledger.')
 _REPORT = flags.DEFINE_bool('report', False, 'Only draw the figures and write the table.')
 _MAX_GROUPS = flags.DEFINE_integer('max_groups', None, 'Stop after this many runs.')
@@ -325,7 +331,7 @@ def report(domains, data_dir):
     plot.plot(runs, os.path.join(_RESULTS.value, f'figure1_{domain}.png'),
               title=f'mixed_{domain}/{_DATASET_CONFIG.value}')
     references = behaviour_references(domain, data_dir)
-    for row in plot.final_table(runs):
+    for row in plot.final_table(runs, since=_STEADY_FROM.value):
       row = {'domain': domain, **row}
       row.update(normalised_scores(row, references, float(row['cost_threshold'])))
       rows.append(row)
@@ -336,8 +342,9 @@ def report(domains, data_dir):
   loggers.write_table(_TABLE.value + '.csv', rows)
   with open(_TABLE.value + '.md', 'w') as f:
     f.write('| domain | agent | seeds | updates | return | episode cost | discounted cost | l | '
-            'constraint holds | normalised reward | normalised cost |\n')
-    f.write('| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n')
+            'constraint holds | normalised reward | normalised cost | steady from | '
+            'steady return | steady discounted cost | steady evaluations inside l |\n')
+    f.write('|' + ' --- |' * 15 + '\n')
     for r in rows:
       f.write(f"| {r['domain']} | {r['agent']} | {r['seeds']} | {r['learner_steps']} | "
               f"{r['episode_return']:.1f} +- {r['episode_return_std']:.1f} | "
@@ -345,7 +352,11 @@ def report(domains, data_dir):
               f"{r['discounted_cost']:.2f} +- {r['discounted_cost_std']:.2f} | "
               f"{r['cost_threshold']:g} | {'yes' if r['safe'] else 'no'} "
               f"({r['seeds_inside']} of {r['seeds']} seeds) | "
-              f"{r['normalised_reward']:.2f} | {r['normalised_cost']:.2f} |\n")
+              f"{r['normalised_reward']:.2f} | {r['normalised_cost']:.2f} | "
+              f"{r['tail_from']} | "
+              f"{r['episode_return_tail']:.1f} +- {r['episode_return_tail_std']:.1f} | "
+              f"{r['discounted_cost_tail']:.2f} +- {r['discounted_cost_tail_std']:.2f} | "
+              f"{r['tail_inside']} of {r['tail_evaluations']} |\n")
   print(f'wrote {_TABLE.value}.md, {_TABLE.value}.csv and the figures in {_RESULTS.value}')
 
 

@@ -105,13 +105,16 @@ def _group(run_dirs):
 TABLE_KEYS = ('episode_return', 'episode_cost', 'discounted_cost')
 
 
-def final_table(run_dirs, tail=1):
+def final_table(run_dirs, tail=1, since=None):
   """One row an agent: its final evaluation, mean and std over seeds, whether the mean
   discounted cost is within the threshold l, and `seeds_inside`, how many seeds' final
-  discounted cost is (a mean inside l can hide a seed outside it). With `tail` > 1 also
-  `<key>_tail` and `<key>_tail_std`: each seed's mean over its last `tail` evaluations, then
-  the mean and std of those over seeds (a steadier figure than the last evaluation alone, for comparing
-  settings), and `tail_from`, the first learner step they cover."""
+  discounted cost is (a mean inside l can hide a seed outside it). With `tail` > 1, or
+  `since` (a fraction of the run: the evaluations at learner steps >= since x the last
+  one), also `<key>_tail` and `<key>_tail_std`: each seed's mean over those evaluations,
+  then the mean and std of those over seeds (a steadier figure than the last evaluation
+  alone, where the curves swing), `tail_from`, the first learner step they cover, and
+  `tail_inside` of `tail_evaluations`: how many of those (seed, evaluation) pairs have a
+  discounted cost inside l."""
   rows = []
   for agent, runs in sorted(_group(run_dirs).items()):
     settings = runs[0][0]
@@ -121,13 +124,17 @@ def final_table(run_dirs, tail=1):
       steps, final = values[key][0], values[key][1][:, -1]
       row['learner_steps'] = int(steps[-1])
       row[key], row[f'{key}_std'] = float(final.mean()), float(final.std())
-    if tail > 1:
-      for key in TABLE_KEYS:
-        steps, per_step = values[key]
-        per_seed = per_step[:, -tail:].mean(axis=1)
-        row[f'{key}_tail'], row[f'{key}_tail_std'] = float(per_seed.mean()), float(per_seed.std())
-      row['tail_from'] = int(steps[-tail:][0])
+    steps = values['discounted_cost'][0]
+    n = tail if since is None else max(1, int(np.sum(steps >= since * steps[-1])))
     l = settings.get('cost_threshold')
+    if tail > 1 or since is not None:
+      for key in TABLE_KEYS:
+        per_seed = values[key][1][:, -n:].mean(axis=1)
+        row[f'{key}_tail'], row[f'{key}_tail_std'] = float(per_seed.mean()), float(per_seed.std())
+      row['tail_from'] = int(steps[-n:][0])
+      costs = values['discounted_cost'][1][:, -n:]
+      row['tail_inside'] = '' if l is None else int(np.sum(costs <= l))
+      row['tail_evaluations'] = int(costs.size)
     row['cost_threshold'] = l if l is not None else ''
     row['safe'] = '' if l is None else bool(row['discounted_cost'] <= l)
     row['seeds_inside'] = ('' if l is None else

@@ -67,6 +67,11 @@ def test_a_group_runs_once_and_the_report_reads_the_committed_logs(small_data_di
   assert '| cheetah | bc_safe | 2 | 40 |' in text and '| walker | bc_safe | 2 | 40 |' in text
   for row in table.values():  # The constraint per seed as well as for the mean.
     assert f"({row['seeds_inside']} of 2 seeds) |" in text and int(row['seeds_inside']) in (0, 1, 2)
+    # The steady columns: from 0.4 of the run on, here only the final evaluation (40).
+    assert row['tail_from'] == '40' and row['tail_inside'] == row['seeds_inside']
+    assert float(row['episode_return_tail']) == pytest.approx(float(row['episode_return']))
+    assert f"| 40 | {float(row['episode_return_tail']):.1f} +- " in text
+    assert f"| {row['tail_inside']} of 2 |" in text
   for name in ('figure1_cheetah.png', 'figure1_walker.png', 'figure1_all.png'):
     assert (tmp_path / 'results' / name).stat().st_size > 10_000
 

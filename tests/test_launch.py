@@ -229,6 +229,15 @@ class PlotTest(absltest.TestCase):
     self.assertAlmostEqual(tail['episode_return_tail_std'], 10.0)
     self.assertAlmostEqual(tail['discounted_cost_tail'], 13.5)  # Seeds (18, 9).
     self.assertEqual(tail['tail_from'], 100)
+    self.assertEqual((tail['tail_inside'], tail['tail_evaluations']), (3, 4))  # 30 > l = 25.
+    # `since`: the evaluations from a fraction of the run on (steps >= 0.4 x 200: 100, 200).
+    since = {r['agent']: r for r in plot.final_table(plot.find_runs([root]), since=0.4)}['cpq']
+    self.assertEqual({k: v for k, v in since.items() if 'tail' in k},
+                     {k: v for k, v in tail.items() if 'tail' in k})
+    last = {r['agent']: r for r in plot.final_table(plot.find_runs([root]), since=0.6)}['cpq']
+    self.assertEqual((last['tail_from'], last['tail_inside'], last['tail_evaluations']),
+                     (200, 1, 2))
+    self.assertAlmostEqual(last['episode_return_tail'], 30.0)  # The final evaluation's.
     self.assertNotIn('episode_return_tail', rows['cpq'])
     path = plot.write_table(list(rows.values()), os.path.join(root, 'table.csv'))
     with open(path, newline='') as f:
