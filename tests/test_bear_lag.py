@@ -38,6 +38,23 @@ def test_mmd_is_zero_for_identical_samples_and_grows_with_shift(kernel):
   assert float(jnp.mean(losses.mmd(x, x + 1.0, kernel, sigma=20.0))) < shifted[1]
 
 
+def test_the_default_support_constraint_admits_a_shift_of_0_09_a_dimension():
+  """The scale of BEAR's MMD ball at the defaults (Gaussian kernel, sigma 20, epsilon 0.05):
+  between two deterministic action distributions (every sample the same) in walker's 6
+  dimensions, MMD = sqrt(2 (1 - exp(-6 d^2 / (2 sigma)))) for a shift d a dimension (pre-tanh),
+  which reaches epsilon only at d = 0.091, a third of the safe walker behaviour's mean |a|
+  (0.26; WORKSPACE "BEAR-L on walker"), and the warm-up's 0.068 at d = 0.124."""
+  config = bear_lag.BEARLagConfig()
+  data = jnp.zeros((config.num_mmd_samples, 1, 6))
+  def ball(d):
+    return float(losses.mmd(data + d, data, config.kernel, config.mmd_sigma)[0])
+  edge = np.sqrt(-np.log(1.0 - config.mmd_threshold ** 2 / 2.0) * 2.0 * config.mmd_sigma / 6.0)
+  assert edge == pytest.approx(0.091, abs=5e-4)
+  assert ball(edge) == pytest.approx(config.mmd_threshold, rel=0.01)  # sqrt(+ 1e-6): 1%.
+  assert ball(0.124) == pytest.approx(0.068, abs=1e-3)
+  assert ball(0.5 * edge) < config.mmd_threshold < ball(1.5 * edge)
+
+
 def test_pre_tanh_inverts_tanh_and_stays_finite_at_the_bounds():
   raw = jnp.array([-2.0, -0.3, 0.0, 1.5])
   np.testing.assert_allclose(losses.pre_tanh(jnp.tanh(raw)), raw, atol=1e-4)
