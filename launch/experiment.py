@@ -318,6 +318,12 @@ def behaviour_references(domain, data_dir):
   return references
 
 
+TABLE_COLUMNS = ('domain', 'agent', 'seeds', 'updates', 'return', 'episode cost',
+                 'discounted cost', 'l', 'constraint holds', 'normalised reward',
+                 'normalised cost', 'steady from', 'steady return', 'steady discounted cost',
+                 'steady evaluations inside l')
+
+
 def report(domains, data_dir):
   sys.path.insert(0, os.path.join(_ROOT, 'launch'))
   import plot  # pylint: disable=g-import-not-at-top
@@ -341,10 +347,8 @@ def report(domains, data_dir):
   from cpq_acme import loggers
   loggers.write_table(_TABLE.value + '.csv', rows)
   with open(_TABLE.value + '.md', 'w') as f:
-    f.write('| domain | agent | seeds | updates | return | episode cost | discounted cost | l | '
-            'constraint holds | normalised reward | normalised cost | steady from | '
-            'steady return | steady discounted cost | steady evaluations inside l |\n')
-    f.write('|' + ' --- |' * 15 + '\n')
+    f.write('| ' + ' | '.join(TABLE_COLUMNS) + ' |\n')
+    f.write('|' + ' --- |' * len(TABLE_COLUMNS) + '\n')
     for r in rows:
       f.write(f"| {r['domain']} | {r['agent']} | {r['seeds']} | {r['learner_steps']} | "
               f"{r['episode_return']:.1f} +- {r['episode_return_std']:.1f} | "
