@@ -36,7 +36,10 @@ scores: reward (R - R_min) / (R_max - R_min) with the dataset's two behaviour po
 R_min and R_max, cost C / l. The curves swing (a multiplier's cycle, a policy that just
 moved), so the table also has *steady* columns: each seed's mean return and discounted
 cost over its evaluations from --steady_from of the run on (from 40k of 100k), mean +- std
-over seeds, and how many of those evaluations (seeds x evaluations) are inside l.
+over seeds, how many of those evaluations (seeds x evaluations) are inside l, and how
+many are inside l *and* earn at least the floor: BC-Safe's final return plus a tenth of the
+two behaviours' return span, the test of the paper's claim that CPQ earns more than the
+safe behaviour's clone while it keeps the constraint.
 """
 
 import csv
@@ -318,10 +321,30 @@ def behaviour_references(domain, data_dir):
   return references
 
 
+FLOOR_SPAN = 0.1
+
+
+def return_floor(rows, references):
+  """The return a learner must reach to count as earning more than BC-Safe: BC-Safe's final
+  return plus FLOOR_SPAN of the two behaviours' return span (so that noise around BC-Safe's
+  return does not count); None without a BC-Safe row."""
+  safe = [r['episode_return'] for r in rows if r['agent'] == 'bc_safe']
+  if not safe:
+    return None
+  return safe[0] + FLOOR_SPAN * (max(references) - min(references))
+
+
 TABLE_COLUMNS = ('domain', 'agent', 'seeds', 'updates', 'return', 'episode cost',
                  'discounted cost', 'l', 'constraint holds', 'normalised reward',
                  'normalised cost', 'steady from', 'steady return', 'steady discounted cost',
-                 'steady evaluations inside l')
+                 'steady evaluations inside l',
+                 'steady evaluations inside l above the floor')
+
+
+def _above(row):
+  if row.get('tail_above', '') == '':
+    return ''
+  return f"{row['tail_above']} (return >= {row['return_floor']:.1f})"
 
 
 def report(domains, data_dir):
@@ -337,7 +360,8 @@ def report(domains, data_dir):
     plot.plot(runs, os.path.join(_RESULTS.value, f'figure1_{domain}.png'),
               title=f'mixed_{domain}/{_DATASET_CONFIG.value}')
     references = behaviour_references(domain, data_dir)
-    for row in plot.final_table(runs, since=_STEADY_FROM.value):
+    floor = return_floor(plot.final_table(runs), references)
+    for row in plot.final_table(runs, since=_STEADY_FROM.value, return_floor=floor):
       row = {'domain': domain, **row}
       row.update(normalised_scores(row, references, float(row['cost_threshold'])))
       rows.append(row)
@@ -360,7 +384,8 @@ def report(domains, data_dir):
               f"{r['tail_from']} | "
               f"{r['episode_return_tail']:.1f} +- {r['episode_return_tail_std']:.1f} | "
               f"{r['discounted_cost_tail']:.2f} +- {r['discounted_cost_tail_std']:.2f} | "
-              f"{r['tail_inside']} of {r['tail_evaluations']} |\n")
+              f"{r['tail_inside']} of {r['tail_evaluations']} | "
+              f"{_above(r)} |\n")
   print(f'wrote {_TABLE.value}.md, {_TABLE.value}.csv and the figures in {_RESULTS.value}')
 
 

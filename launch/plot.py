@@ -105,7 +105,7 @@ def _group(run_dirs):
 TABLE_KEYS = ('episode_return', 'episode_cost', 'discounted_cost')
 
 
-def final_table(run_dirs, tail=1, since=None):
+def final_table(run_dirs, tail=1, since=None, return_floor=None):
   """One row an agent: its final evaluation, mean and std over seeds, whether the mean
   discounted cost is within the threshold l, and `seeds_inside`, how many seeds' final
   discounted cost is (a mean inside l can hide a seed outside it). With `tail` > 1, or
@@ -114,7 +114,9 @@ def final_table(run_dirs, tail=1, since=None):
   then the mean and std of those over seeds (a steadier figure than the last evaluation
   alone, where the curves swing), `tail_from`, the first learner step they cover, and
   `tail_inside` of `tail_evaluations`: how many of those (seed, evaluation) pairs have a
-  discounted cost inside l."""
+  discounted cost inside l. With `return_floor` as well, `tail_above`: how many of those
+  pairs are inside l *and* have a return >= return_floor (the report's floor is BC-Safe's
+  final return plus a tenth of the two behaviours' return span)."""
   rows = []
   for agent, runs in sorted(_group(run_dirs).items()):
     settings = runs[0][0]
@@ -135,6 +137,11 @@ def final_table(run_dirs, tail=1, since=None):
       costs = values['discounted_cost'][1][:, -n:]
       row['tail_inside'] = '' if l is None else int(np.sum(costs <= l))
       row['tail_evaluations'] = int(costs.size)
+      if return_floor is not None:
+        returns = values['episode_return'][1][:, -n:]
+        row['return_floor'] = float(return_floor)
+        row['tail_above'] = ('' if l is None else
+                             int(np.sum((costs <= l) & (returns >= return_floor))))
     row['cost_threshold'] = l if l is not None else ''
     row['safe'] = '' if l is None else bool(row['discounted_cost'] <= l)
     row['seeds_inside'] = ('' if l is None else

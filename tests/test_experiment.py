@@ -82,6 +82,12 @@ def test_a_group_runs_once_and_the_report_reads_the_committed_logs(small_data_di
   assert sorted(references) == ['mixed_cheetah/small', 'mixed_walker/small']
   for r in references.values():
     assert float(r['safe_return']) < float(r['unsafe_return'])
+  for domain, row in table.items():  # The floor is BC-Safe's final return + 0.1 of the span,
+    r = references[f'mixed_{domain}/small']  # so BC-Safe's own final evaluation is below it.
+    span = float(r['unsafe_return']) - float(r['safe_return'])
+    assert float(row['return_floor']) == pytest.approx(float(row['episode_return']) + 0.1 * span)
+    assert row['tail_above'] == '0'
+    assert f"| 0 (return >= {float(row['return_floor']):.1f}) |" in text
   os.remove(tmp_path / 'table.csv')
   empty = tmp_path / 'no_datasets'
   empty.mkdir()

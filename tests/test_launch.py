@@ -238,6 +238,13 @@ class PlotTest(absltest.TestCase):
     self.assertEqual((last['tail_from'], last['tail_inside'], last['tail_evaluations']),
                      (200, 1, 2))
     self.assertAlmostEqual(last['episode_return_tail'], 30.0)  # The final evaluation's.
+    # `return_floor`: of the pairs (10, 6), (20, 30), (30, 8), (40, 10), those inside l with a
+    # return >= the floor; 20 is above 10 but its cost is outside l, and the floor is inclusive.
+    for floor, above in ((10, 3), (20, 2), (30, 2), (30.5, 1), (41, 0)):
+      row = {r['agent']: r for r in plot.final_table(plot.find_runs([root]), tail=2,
+                                                     return_floor=floor)}['cpq']
+      self.assertEqual((row['tail_above'], row['return_floor']), (above, floor), floor)
+    self.assertNotIn('tail_above', tail)
     self.assertNotIn('episode_return_tail', rows['cpq'])
     path = plot.write_table(list(rows.values()), os.path.join(root, 'table.csv'))
     with open(path, newline='') as f:
