@@ -439,6 +439,23 @@ class TargetBiasTest(absltest.TestCase):
     self.assertIn('nowhere is not a directory of checkpoints', run('--checkpoints', 'nowhere'))
 
 
+class SupportGapTest(absltest.TestCase):
+
+  def test_a_run_that_is_not_bear_lag_or_has_no_checkpoint_is_one_line(self):
+    workdir = _tmpdir(self)
+    run = lambda *args: _one_line_error(self, 'support_gap.py', ['--workdir', workdir, *args],
+                                        noprogress=False)
+    self.assertIn('holds no run.json of a BEAR-L run', run())
+    with open(os.path.join(workdir, 'run.json'), 'w') as f:
+      json.dump({'agent': 'bcq_lag'}, f)
+    self.assertIn("a run of 'bcq_lag'; this reads runs of bear_lag", run())
+    with open(os.path.join(workdir, 'run.json'), 'w') as f:
+      json.dump({'agent': 'bear_lag', 'domain': 'cheetah', 'dataset': 'mixed_cheetah/full',
+                 'seed': 0, 'config': {'cost_threshold': 35.0}}, f)
+    self.assertIn('has no checkpoint', run())
+    self.assertIn('--samples must be >= 0', run('--samples', '-1'))
+
+
 class DetectorStudyTest(absltest.TestCase):
 
   def test_settings_parse_with_an_optional_latent_size(self):

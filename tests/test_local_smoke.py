@@ -82,6 +82,17 @@ def _target_bias(workdir, data_dir, output, *args):
     return [dict(r, run='') for r in csv.DictReader(f)]
 
 
+def _support_gap(workdir, data_dir, output):
+  """launch/support_gap.py on a BEAR-L smoke run: the rows of `output`."""
+  proc = subprocess.run(
+      [sys.executable, os.path.join(_ROOT, 'launch', 'support_gap.py'), '--workdir', workdir,
+       '--data_dir', data_dir, '--states', '300', '--output', output],
+      capture_output=True, text=True, timeout=300)
+  assert proc.returncode == 0, proc.stderr[-3000:]
+  with open(output, newline='') as f:
+    return list(csv.DictReader(f))
+
+
 # The agents whose cost targets choose among candidates at s' (launch/target_bias.py).
 _TARGET_BIAS = ('bcq_lag', 'bear_lag')
 
@@ -176,6 +187,26 @@ def test_agent_trains_evaluates_logs_and_resumes(agent, data_dir, tmp_path):
     assert [(int(r['learner_steps']), r['behaviour']) for r in kept] == [
         (s, b) for s in (20, 40) for b in ('safe', 'unsafe')], kept
     assert kept[-2:] == bias[-2:]
+
+  if agent == 'bear_lag':  # Its actor against the data's actions and its behaviour model.
+    steps = sorted(int(re.search(r'(\d+)\.pkl$', p).group(1))
+                   for p in glob.glob(os.path.join(workdir, 'checkpoints', 'ckpt_*.pkl')))
+    gaps = _support_gap(workdir, data_dir, str(tmp_path / 'support.csv'))
+    assert [(int(r['learner_steps']), r['behaviour']) for r in gaps] == [
+        (s, b) for s in steps for b in ('safe', 'unsafe')], gaps
+    for row in gaps:
+      values = {k: float(v) for k, v in row.items() if k not in (
+          'run', 'agent', 'domain', 'dataset', 'behaviour')}
+      assert all(math.isfinite(v) for v in values.values()), row
+      assert int(row['states']) == 300 and values['spread'] > 0 and values['alpha'] > 0, row
+      # A deterministic actor's MMD to the data's action, sqrt(2 - 2 k + 1e-6) a state with
+      # k = exp(-d^2 / (2 sigma)) >= 1 - d^2 / (2 sigma), is at most sqrt(d^2 / sigma + 1e-6);
+      # averaged over states, at most that of the mean d^2 = 6 (cheetah's actions) mean_gap^2.
+      bound = math.sqrt(6 * values['mean_gap'] ** 2 / 20.0 + 1e-6)
+      assert 0 < values['mmd_mean'] <= bound * (1 + 1e-4), row
+      assert 0 <= values['action_mean_gap'] <= 2 and 0 <= values['action_size_eval'] <= 1, row
+    safe, unsafe = gaps[-2:]
+    assert float(safe['action_size_data']) < float(unsafe['action_size_data'])  # Less torque.
 
   if agent == 'cbpl':  # Each iterate alone beside its FQE values; the last one's FQE as critic.
     proc, iterates = _calibration(workdir, data_dir, str(tmp_path / 'iterates.csv'))
