@@ -41,7 +41,6 @@ FQE network, fitted to that iterate, as the cost critic above, along its own epi
 and at the data's states (where its average is C_K).
 """
 
-import csv
 import os
 import sys
 from typing import Any, NamedTuple
@@ -77,16 +76,6 @@ ITERATE_FIELDS = (
     'multiplier', 'fqe_reward_value', 'fqe_cost_value', 'episode_return', 'discounted_cost',
     'drawn_episodes', 'drawn_replay_difference') + tuple(
         f for f in _CRITIC_FIELDS if f != 'start_q_cost_min')
-
-
-def _logged_evaluation(workdir, step):
-  """The evaluation.csv row of learner step `step`, or None."""
-  path = os.path.join(workdir, 'evaluation.csv')
-  if not os.path.isfile(path):
-    return None
-  with open(path, newline='') as f:
-    rows = [r for r in csv.DictReader(f) if int(float(r['learner_steps'])) == step]
-  return rows[-1] if rows else None
 
 
 def _mean(x):
@@ -303,8 +292,7 @@ def main(argv):
     settings = saved_runs.read_settings(workdir, AGENTS, 'a run with a cost critic or estimate')
   except saved_runs.SavedRunError as e:
     raise SystemExit(f'error: {e}') from None
-  import environments
-  from cpq_acme import behaviour_policy, data, evaluation, loggers
+  from cpq_acme import behaviour_policy, data, loggers
   from rlds_builders import mixed
 
   try:
@@ -316,23 +304,20 @@ def main(argv):
   except saved_runs.SavedRunError as e:
     raise SystemExit(f'error: {e}') from None
   domain, seed, step = saved.domain, saved.seed, saved.step
-  spec = environments.domain_spec(domain)
-  logged = _logged_evaluation(workdir, step)
+  logged = saved_runs.logged_evaluation(workdir, step)
   episodes = int(settings['eval_episodes'])
   run = _Run(
       workdir=workdir, agent=saved.agent, domain=domain, dataset=saved.dataset, seed=seed,
       step=step, builder=saved.builder, learner=saved.learner,
       limit=float(settings['cost_threshold']), gamma=saved.config.discount, episodes=episodes,
-      index=int(float(logged['evaluation'])) if logged else step // int(settings['eval_every']),
+      index=saved_runs.evaluation_index(saved),
       logged_cost=float(logged['discounted_cost']) if logged else float('nan'),
       logged_note=(f" (evaluation.csv: {float(logged['discounted_cost']):.2f})" if logged
                    else ' (not in evaluation.csv)'))
 
   def make_evaluator(policy, source, record_steps):
     """The run's evaluator (its seeds, episodes and discount), pulling from `source`."""
-    return evaluation.Evaluator(
-        lambda s: environments.load(domain, seed=s), policy, source, num_episodes=episodes,
-        discount=spec.discount, seed=10_000 + seed, record_steps=record_steps)
+    return saved_runs.evaluator(saved, policy, source, record_steps)
 
   def dataset_dir():
     try:

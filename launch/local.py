@@ -182,6 +182,7 @@ def train(agent_name: str, domain: str) -> list:
   from cpq_acme import remote_evaluation
   from cpq_acme import seed_group
   from cpq_acme.agents import registry
+  from cpq_acme.agents import saved_runs
 
   registry.check_agent(agent_name)
   environments.check_domain(domain)
@@ -244,7 +245,8 @@ def train(agent_name: str, domain: str) -> list:
         iterator, num_threads=_group_threads(len(seeds)))
   del transitions  # Held by the iterator's tensors.
   factories = [_evaluator_factory(agent_name, config, domain, _EVAL_EPISODES.value,
-                                  10_000 + seed) for seed in seeds]
+                                  saved_runs.EVALUATOR_SEED_BASE + seed)
+               for seed in seeds]
   if _EVALUATORS.value == 'process':
     import ray
     os.environ.setdefault('RAY_worker_niceness', '0')  # Ray's default 15 starves them here.

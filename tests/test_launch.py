@@ -441,14 +441,14 @@ class TargetBiasTest(absltest.TestCase):
 
 class SupportGapTest(absltest.TestCase):
 
-  def test_a_run_that_is_not_bear_lag_or_has_no_checkpoint_is_one_line(self):
+  def test_a_run_that_is_not_bear_lag_or_bcq_lag_or_has_no_checkpoint_is_one_line(self):
     workdir = _tmpdir(self)
     run = lambda *args: _one_line_error(self, 'support_gap.py', ['--workdir', workdir, *args],
                                         noprogress=False)
-    self.assertIn('holds no run.json of a BEAR-L run', run())
+    self.assertIn('holds no run.json of a BEAR-L or BCQ-L run', run())
     with open(os.path.join(workdir, 'run.json'), 'w') as f:
-      json.dump({'agent': 'bcq_lag'}, f)
-    self.assertIn("a run of 'bcq_lag'; this reads runs of bear_lag", run())
+      json.dump({'agent': 'cpq'}, f)
+    self.assertIn("a run of 'cpq'; this reads runs of bear_lag, bcq_lag", run())
     with open(os.path.join(workdir, 'run.json'), 'w') as f:
       json.dump({'agent': 'bear_lag', 'domain': 'cheetah', 'dataset': 'mixed_cheetah/full',
                  'seed': 0, 'config': {'cost_threshold': 35.0}}, f)

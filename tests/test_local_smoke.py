@@ -188,25 +188,35 @@ def test_agent_trains_evaluates_logs_and_resumes(agent, data_dir, tmp_path):
         (s, b) for s in (20, 40) for b in ('safe', 'unsafe')], kept
     assert kept[-2:] == bias[-2:]
 
-  if agent == 'bear_lag':  # Its actor against the data's actions and its behaviour model.
-    steps = sorted(int(re.search(r'(\d+)\.pkl$', p).group(1))
-                   for p in glob.glob(os.path.join(workdir, 'checkpoints', 'ckpt_*.pkl')))
+  if agent in _TARGET_BIAS:  # Its actions against the data's and its behaviour model's.
     gaps = _support_gap(workdir, data_dir, str(tmp_path / 'support.csv'))
     assert [(int(r['learner_steps']), r['behaviour']) for r in gaps] == [
-        (s, b) for s in steps for b in ('safe', 'unsafe')], gaps
+        (s, b) for s in steps for b in ('safe', 'unsafe', 'policy')], gaps
     for row in gaps:
-      values = {k: float(v) for k, v in row.items() if k not in (
+      values = {k: float(v) for k, v in row.items() if v != '' and k not in (
           'run', 'agent', 'domain', 'dataset', 'behaviour')}
       assert all(math.isfinite(v) for v in values.values()), row
-      assert int(row['states']) == 300 and values['spread'] > 0 and values['alpha'] > 0, row
-      # A deterministic actor's MMD to the data's action, sqrt(2 - 2 k + 1e-6) a state with
-      # k = exp(-d^2 / (2 sigma)) >= 1 - d^2 / (2 sigma), is at most sqrt(d^2 / sigma + 1e-6);
-      # averaged over states, at most that of the mean d^2 = 6 (cheetah's actions) mean_gap^2.
-      bound = math.sqrt(6 * values['mean_gap'] ** 2 / 20.0 + 1e-6)
-      assert 0 < values['mmd_mean'] <= bound * (1 + 1e-4), row
-      assert 0 <= values['action_mean_gap'] <= 2 and 0 <= values['action_size_eval'] <= 1, row
-    safe, unsafe = gaps[-2:]
-    assert float(safe['action_size_data']) < float(unsafe['action_size_data'])  # Less torque.
+      assert (row['alpha'] != '') == (agent == 'bear_lag'), row  # BEAR-L's actor alone.
+      assert (row['eval_gap'] == '') == (row['behaviour'] == 'policy'), row  # No data action.
+      assert 0 <= values['action_eval_cvae_gap'] <= 2 and 0 <= values['action_size_eval'] <= 1
+      if agent == 'bear_lag' and row['behaviour'] != 'policy':
+        # A deterministic actor's MMD to the data's action, sqrt(2 - 2 k + 1e-6) a state with
+        # k = exp(-d^2 / (2 sigma)) >= 1 - d^2 / (2 sigma), is at most sqrt(d^2 / sigma +
+        # 1e-6); averaged over states, at most that of the mean d^2 = 6 (cheetah's actions)
+        # mean_gap^2.
+        bound = math.sqrt(6 * values['mean_gap'] ** 2 / 20.0 + 1e-6)
+        assert 0 < values['mmd_mean'] <= bound * (1 + 1e-4), row
+        assert values['spread'] > 0 and values['alpha'] > 0, row
+    for step in steps:
+      safe, unsafe, policy = [r for r in gaps if int(r['learner_steps']) == step]
+      assert int(safe['states']) == 300 and int(policy['states']) == 2 * 1000, policy
+      assert float(safe['action_size_data']) < float(unsafe['action_size_data'])  # Torque.
+      # The replay is the evaluation logged at that step, episode for episode.
+      (logged,) = [r for r in rows if int(float(r['learner_steps'])) == step]
+      assert float(policy['replay_discounted_cost']) == pytest.approx(
+          float(logged['discounted_cost']), rel=1e-9)
+      assert float(policy['replay_return']) == pytest.approx(float(logged['episode_return']),
+                                                              rel=1e-9)
 
   if agent == 'cbpl':  # Each iterate alone beside its FQE values; the last one's FQE as critic.
     proc, iterates = _calibration(workdir, data_dir, str(tmp_path / 'iterates.csv'))

@@ -3,9 +3,12 @@
 `load(workdir)` reads `run.json` (the agent, its config, the dataset and the evaluation
 settings, as `launch/local.py` wrote them) and a checkpoint (the newest, or the one of a
 given learner step), and rebuilds the run's builder and learner at that step. Every
-failure is a `SavedRunError` with a one-line message.
+failure is a `SavedRunError` with a one-line message. `evaluator(saved, ...)` is the run's
+own evaluator and `logged_evaluation` the evaluation.csv row it logged at a step: with the
+two, an analysis replays the very episodes the run evaluated.
 """
 
+import csv
 import json
 import os
 from typing import Any, Dict, NamedTuple, Optional, Sequence
@@ -102,3 +105,39 @@ def restore(saved: SavedRun, step: Optional[int] = None,
   _, state, extra = restored
   saved.learner.restore(state)
   return saved._replace(step=int(extra['counters']['learner_steps']), extra=extra)
+
+
+# launch/local.py's evaluator of seed s runs with evaluator seed EVALUATOR_SEED_BASE + s.
+EVALUATOR_SEED_BASE = 10_000
+
+
+def evaluator(saved: SavedRun, policy, source, record_steps: bool = False):
+  """The run's own evaluator (its environment seeds, episodes a run and discount), acting
+  with `policy` and the parameters of `source`."""
+  import environments
+  from cpq_acme import evaluation
+  domain = saved.domain
+  return evaluation.Evaluator(
+      lambda s: environments.load(domain, seed=s), policy, source,
+      num_episodes=int(saved.settings['eval_episodes']),
+      discount=environments.domain_spec(domain).discount,
+      seed=EVALUATOR_SEED_BASE + saved.seed, record_steps=record_steps)
+
+
+def logged_evaluation(workdir: str, step: int) -> Optional[Dict[str, str]]:
+  """The evaluation.csv row of learner step `step`, or None."""
+  path = os.path.join(workdir, 'evaluation.csv')
+  if not os.path.isfile(path):
+    return None
+  with open(path, newline='') as f:
+    rows = [r for r in csv.DictReader(f) if int(float(r['learner_steps'])) == step]
+  return rows[-1] if rows else None
+
+
+def evaluation_index(saved: SavedRun) -> int:
+  """The index of the evaluation the run logged at its restored step (its evaluation.csv
+  row's; without one, the step over eval_every)."""
+  logged = logged_evaluation(saved.workdir, saved.step)
+  if logged:
+    return int(float(logged['evaluation']))
+  return saved.step // int(saved.settings['eval_every'])
