@@ -42,15 +42,12 @@ and at the data's states (where its average is C_K).
 """
 
 import os
-import sys
 from typing import Any, NamedTuple
 
 from absl import app
 from absl import flags
-from absl import logging
 import numpy as np
 
-_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 _WORKDIR = flags.DEFINE_string('workdir', None, 'A run directory (run.json, checkpoints/, '
                                'evaluation.csv) of cpq, bcq_lag, bear_lag or cbpl.')
 _DATA_DIR = flags.DEFINE_string('data_dir', None, 'TFDS data dir (default ~/tensorflow_datasets).')
@@ -283,15 +280,10 @@ class _Run(NamedTuple):
 
 def main(argv):
   del argv
-  if not flags.FLAGS['verbosity'].present:  # TFDS's INFO lines only with --verbosity=0.
-    logging.set_verbosity(logging.WARNING)
-  sys.path.insert(0, _ROOT)
-  from cpq_acme.agents import saved_runs
+  import analysis  # launch/analysis.py
   workdir = _WORKDIR.value
-  try:
-    settings = saved_runs.read_settings(workdir, AGENTS, 'a run with a cost critic or estimate')
-  except saved_runs.SavedRunError as e:
-    raise SystemExit(f'error: {e}') from None
+  settings = analysis.run_settings(workdir, AGENTS, 'a run with a cost critic or estimate')
+  from cpq_acme.agents import saved_runs
   from cpq_acme import behaviour_policy, data, loggers
   from rlds_builders import mixed
 

@@ -43,15 +43,12 @@ BEAR-L's MMD was never trained and BCQ-L's perturbation is bounded all the same.
 """
 
 import os
-import sys
 
 from absl import app
 from absl import flags
-from absl import logging
 import numpy as np
 
-_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-_WORKDIR = flags.DEFINE_string('workdir', None, 'A BEAR-L run directory (run.json, '
+_WORKDIR = flags.DEFINE_string('workdir', None, 'A BEAR-L or BCQ-L run directory (run.json, '
                                 'checkpoints/).')
 _DATA_DIR = flags.DEFINE_string('data_dir', None, 'TFDS data dir (default ~/tensorflow_datasets).')
 _STATES = flags.DEFINE_integer('states', 10_000, "States sampled from each behaviour policy's "
@@ -185,64 +182,52 @@ def _line(row):
 
 def main(argv):
   del argv
-  if not flags.FLAGS['verbosity'].present:  # TFDS's INFO lines only with --verbosity=0.
-    logging.set_verbosity(logging.WARNING)
-  sys.path.insert(0, _ROOT)
-  from cpq_acme.agents import saved_runs
+  import analysis  # launch/analysis.py
   workdir = _WORKDIR.value
-  try:
-    settings = saved_runs.read_settings(workdir, _AGENTS, 'a BEAR-L or BCQ-L run')
-  except saved_runs.SavedRunError as e:
-    raise SystemExit(f'error: {e}') from None
+  settings = analysis.run_settings(workdir, _AGENTS, 'a BEAR-L or BCQ-L run')
+  if _SAMPLES.value < 0:
+    raise SystemExit(f'error: --samples must be >= 0, got {_SAMPLES.value}')
+  run, dataset_dir = analysis.load_run(workdir, settings, _AGENTS, _CHECKPOINTS.value,
+                                       _DATA_DIR.value, _OUTPUT.value, FIELDS)
   import jax
-  from cpq_acme import behaviour_policy, data, loggers
-  from rlds_builders import mixed
+  from cpq_acme import data, loggers
+  from cpq_acme.agents import saved_runs
+  halves = {}
   try:
-    domain, dataset_config = mixed.parse_name(settings['dataset'])
-    if _OUTPUT.value:  # Refused before the work, not after it.
-      loggers.check_table(_OUTPUT.value, FIELDS)
-    if _SAMPLES.value < 0:
-      raise ValueError(f'--samples must be >= 0, got {_SAMPLES.value}')
-    steps = saved_runs.checkpoint_steps(workdir, _CHECKPOINTS.value)
-    run = saved_runs.load(workdir, _AGENTS, checkpoints=_CHECKPOINTS.value)
-    dataset_dir = mixed.build(domain, dataset_config,
-                              data_dir=_DATA_DIR.value or mixed.default_data_dir())
-    halves = {}
     for behaviour in ('safe', 'unsafe'):
       transitions = data.load_transitions(dataset_dir, selection=behaviour)
       pick = np.sort(np.random.default_rng(0).choice(
           len(transitions.action), min(_STATES.value, len(transitions.action)), replace=False))
       halves[behaviour] = (transitions.observation[pick], transitions.action[pick])
-  except (ValueError, data.DatasetError, behaviour_policy.PolicyFileError) as e:
+  except data.DatasetError as e:
     raise SystemExit(f'error: {e}') from None
 
   samples = _SAMPLES.value or (run.config.num_mmd_samples if settings['agent'] == 'bear_lag'
                                else run.config.num_sampled_actions)
   policy = run.builder.make_evaluation_policy()
   figures = make_figures(settings['agent'], run.config, run.builder.networks, policy, samples)
-  for step in steps:
-    try:  # One builder and learner for all checkpoints: each is restored into it in turn.
-      saved = saved_runs.restore(run, step, _CHECKPOINTS.value)
-    except saved_runs.SavedRunError as e:
-      raise SystemExit(f'error: {e}') from None
-    state = saved.learner.save()
-    (variables,) = saved.learner.get_variables(['policy'])
-    parts = {b: (obs, action, {'replay_return': '', 'replay_discounted_cost': ''})
-             for b, (obs, action) in halves.items()}
-    if _REPLAY.value:  # The evaluation logged at this step, episode for episode.
-      evaluator = saved_runs.evaluator(saved, policy, saved.learner, record_steps=True)
-      result = evaluator.run(saved_runs.evaluation_index(saved))
-      parts['policy'] = (np.concatenate([t.observation for t in evaluator.last_trajectories]),
-                         None, {'replay_return': result['episode_return'],
-                                'replay_discounted_cost': result['discounted_cost']})
-    for behaviour, (obs, action, replay) in parts.items():
-      row = {'run': workdir, 'agent': saved.agent, 'domain': saved.domain,
-             'dataset': saved.dataset, 'seed': saved.seed, 'learner_steps': saved.step,
-             'behaviour': behaviour, **replay}
-      row.update(figures(state, variables, obs, action, jax.random.PRNGKey(saved.step)))
-      print(_line(row))
-      if _OUTPUT.value:
-        loggers.append_row(_OUTPUT.value, FIELDS, row)
+  try:  # One builder and learner for all checkpoints: each is restored into it in turn.
+    for saved in saved_runs.each_checkpoint(run, _CHECKPOINTS.value):
+      state = saved.learner.save()
+      (variables,) = saved.learner.get_variables(['policy'])
+      parts = {b: (obs, action, {'replay_return': '', 'replay_discounted_cost': ''})
+               for b, (obs, action) in halves.items()}
+      if _REPLAY.value:  # The evaluation logged at this step, episode for episode.
+        evaluator = saved_runs.evaluator(saved, policy, saved.learner, record_steps=True)
+        result = evaluator.run(saved_runs.evaluation_index(saved))
+        parts['policy'] = (np.concatenate([t.observation for t in evaluator.last_trajectories]),
+                           None, {'replay_return': result['episode_return'],
+                                  'replay_discounted_cost': result['discounted_cost']})
+      for behaviour, (obs, action, replay) in parts.items():
+        row = {'run': workdir, 'agent': saved.agent, 'domain': saved.domain,
+               'dataset': saved.dataset, 'seed': saved.seed, 'learner_steps': saved.step,
+               'behaviour': behaviour, **replay}
+        row.update(figures(state, variables, obs, action, jax.random.PRNGKey(saved.step)))
+        print(_line(row))
+        if _OUTPUT.value:
+          loggers.append_row(_OUTPUT.value, FIELDS, row)
+  except saved_runs.SavedRunError as e:
+    raise SystemExit(f'error: {e}') from None
 
 
 if __name__ == '__main__':

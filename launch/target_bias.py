@@ -32,14 +32,11 @@ taken while it ran, to follow the figures through training.
 """
 
 import os
-import sys
 
 from absl import app
 from absl import flags
-from absl import logging
 import numpy as np
 
-_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 _WORKDIR = flags.DEFINE_string('workdir', None, 'A BEAR-L or BCQ-L run directory (run.json, '
                                 'checkpoints/).')
 _DATA_DIR = flags.DEFINE_string('data_dir', None, 'TFDS data dir (default ~/tensorflow_datasets).')
@@ -131,27 +128,16 @@ def _make_figures(agent, config, networks):
 
 def main(argv):
   del argv
-  if not flags.FLAGS['verbosity'].present:  # TFDS's INFO lines only with --verbosity=0.
-    logging.set_verbosity(logging.WARNING)
-  sys.path.insert(0, _ROOT)
-  from cpq_acme.agents import saved_runs
+  import analysis  # launch/analysis.py
   workdir = _WORKDIR.value
-  try:
-    settings = saved_runs.read_settings(workdir, _AGENTS, 'a BEAR-L or BCQ-L run')
-  except saved_runs.SavedRunError as e:
-    raise SystemExit(f'error: {e}') from None
+  settings = analysis.run_settings(workdir, _AGENTS, 'a BEAR-L or BCQ-L run')
+  run, dataset_dir = analysis.load_run(workdir, settings, _AGENTS, _CHECKPOINTS.value,
+                                       _DATA_DIR.value, _OUTPUT.value, FIELDS)
   import jax
-  from cpq_acme import behaviour_policy, data, loggers
-  from rlds_builders import mixed
+  from cpq_acme import data, loggers
+  from cpq_acme.agents import saved_runs
+  halves = {}
   try:
-    domain, dataset_config = mixed.parse_name(settings['dataset'])
-    if _OUTPUT.value:  # Refused before the work, not after it.
-      loggers.check_table(_OUTPUT.value, FIELDS)
-    steps = saved_runs.checkpoint_steps(workdir, _CHECKPOINTS.value)
-    run = saved_runs.load(workdir, _AGENTS, checkpoints=_CHECKPOINTS.value)
-    dataset_dir = mixed.build(domain, dataset_config,
-                              data_dir=_DATA_DIR.value or mixed.default_data_dir())
-    halves = {}
     for behaviour in ('safe', 'unsafe'):
       transitions, _, cost_to_go, far = data.steps_to_go(
           data.load_episodes(dataset_dir, selection=behaviour), run.config.discount)
@@ -161,33 +147,32 @@ def main(argv):
           known, min(_STATES.value, len(known)), replace=False))
       halves[behaviour] = (jax.tree_util.tree_map(lambda x: x[pick], transitions),
                            transitions.action[pick + 1], cost_to_go[pick])
-  except (ValueError, data.DatasetError, behaviour_policy.PolicyFileError) as e:
+  except (ValueError, data.DatasetError) as e:
     raise SystemExit(f'error: {e}') from None
 
   figures = _make_figures(settings['agent'], run.config, run.builder.networks)
-  for step in steps:
-    try:  # One builder and learner for all checkpoints: each is restored into it in turn.
-      saved = saved_runs.restore(run, step, _CHECKPOINTS.value)
-    except saved_runs.SavedRunError as e:
-      raise SystemExit(f'error: {e}') from None
-    state = saved.learner.save()
-    for behaviour, (transitions, next_action, cost_to_go) in halves.items():
-      row = {'run': workdir, 'agent': saved.agent, 'domain': saved.domain,
-             'dataset': saved.dataset, 'seed': saved.seed, 'learner_steps': saved.step,
-             'behaviour': behaviour}
-      row.update(figures(state, transitions, next_action, cost_to_go,
-                         jax.random.PRNGKey(saved.step)))
-      print(f"{workdir} at {saved.step}, lambda {row['multiplier']:.1f}, the {behaviour} "
-            f"policy's {row['states']} transitions: Q_c(s, a) {row['q_cost_data']:.1f} against "
-            f"a cost-to-go of {row['cost_to_go']:.1f} ({100 * row['negative_share']:.1f}% below "
-            f"0); at s' the target reads {row['next_cost_used']:.2f} (samples' mean "
-            f"{row['next_cost_mean']:.2f}, max {row['next_cost_max']:.2f}, spread "
-            f"{row['next_cost_spread']:.2f}: the selection's gap {row['used_gap']:+.2f} a "
-            f"backup, {row['implied_shift']:+.1f} at the fixed point) against "
-            f"{row['next_cost_data']:.2f} for the data's next action (the policy's gap "
-            f"{row['policy_gap']:+.2f})")
-      if _OUTPUT.value:
-        loggers.append_row(_OUTPUT.value, FIELDS, row)
+  try:  # One builder and learner for all checkpoints: each is restored into it in turn.
+    for saved in saved_runs.each_checkpoint(run, _CHECKPOINTS.value):
+      state = saved.learner.save()
+      for behaviour, (transitions, next_action, cost_to_go) in halves.items():
+        row = {'run': workdir, 'agent': saved.agent, 'domain': saved.domain,
+               'dataset': saved.dataset, 'seed': saved.seed, 'learner_steps': saved.step,
+               'behaviour': behaviour}
+        row.update(figures(state, transitions, next_action, cost_to_go,
+                           jax.random.PRNGKey(saved.step)))
+        print(f"{workdir} at {saved.step}, lambda {row['multiplier']:.1f}, the {behaviour} "
+              f"policy's {row['states']} transitions: Q_c(s, a) {row['q_cost_data']:.1f} against "
+              f"a cost-to-go of {row['cost_to_go']:.1f} ({100 * row['negative_share']:.1f}% below "
+              f"0); at s' the target reads {row['next_cost_used']:.2f} (samples' mean "
+              f"{row['next_cost_mean']:.2f}, max {row['next_cost_max']:.2f}, spread "
+              f"{row['next_cost_spread']:.2f}: the selection's gap {row['used_gap']:+.2f} a "
+              f"backup, {row['implied_shift']:+.1f} at the fixed point) against "
+              f"{row['next_cost_data']:.2f} for the data's next action (the policy's gap "
+              f"{row['policy_gap']:+.2f})")
+        if _OUTPUT.value:
+          loggers.append_row(_OUTPUT.value, FIELDS, row)
+  except saved_runs.SavedRunError as e:
+    raise SystemExit(f'error: {e}') from None
 
 
 if __name__ == '__main__':

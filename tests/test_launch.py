@@ -420,40 +420,26 @@ class CriticCalibrationTest(absltest.TestCase):
     self.assertIn('is a DSRL file, not an RLDS dataset', self._run(workdir))
 
 
-class TargetBiasTest(absltest.TestCase):
+class CheckpointReadersTest(absltest.TestCase):
+  """launch/target_bias.py and launch/support_gap.py read BEAR-L and BCQ-L checkpoints."""
 
   def test_a_run_that_is_not_bear_lag_or_bcq_lag_or_has_no_checkpoint_is_one_line(self):
-    workdir = _tmpdir(self)
-    run = lambda *args: _one_line_error(self, 'target_bias.py', ['--workdir', workdir, *args],
-                                        noprogress=False)
-    self.assertIn('holds no run.json of a BEAR-L or BCQ-L run', run())
-    with open(os.path.join(workdir, 'run.json'), 'w') as f:
-      json.dump({'agent': 'cpq'}, f)
-    self.assertIn("a run of 'cpq'; this reads runs of bear_lag, bcq_lag", run())
-    with open(os.path.join(workdir, 'run.json'), 'w') as f:
-      json.dump({'agent': 'bear_lag', 'domain': 'cheetah', 'dataset': 'mixed_cheetah/full',
-                 'seed': 0, 'config': {'cost_threshold': 35.0}}, f)
-    self.assertIn('has no checkpoint', run())
-    os.makedirs(os.path.join(workdir, 'checkpoints'))
-    self.assertIn('has no checkpoint', run())
-    self.assertIn('nowhere is not a directory of checkpoints', run('--checkpoints', 'nowhere'))
-
-
-class SupportGapTest(absltest.TestCase):
-
-  def test_a_run_that_is_not_bear_lag_or_bcq_lag_or_has_no_checkpoint_is_one_line(self):
-    workdir = _tmpdir(self)
-    run = lambda *args: _one_line_error(self, 'support_gap.py', ['--workdir', workdir, *args],
-                                        noprogress=False)
-    self.assertIn('holds no run.json of a BEAR-L or BCQ-L run', run())
-    with open(os.path.join(workdir, 'run.json'), 'w') as f:
-      json.dump({'agent': 'cpq'}, f)
-    self.assertIn("a run of 'cpq'; this reads runs of bear_lag, bcq_lag", run())
-    with open(os.path.join(workdir, 'run.json'), 'w') as f:
-      json.dump({'agent': 'bear_lag', 'domain': 'cheetah', 'dataset': 'mixed_cheetah/full',
-                 'seed': 0, 'config': {'cost_threshold': 35.0}}, f)
-    self.assertIn('has no checkpoint', run())
-    self.assertIn('--samples must be >= 0', run('--samples', '-1'))
+    for script in ('target_bias.py', 'support_gap.py'):
+      workdir = _tmpdir(self)
+      run = lambda *args, s=script, w=workdir: _one_line_error(
+          self, s, ['--workdir', w, *args], noprogress=False)
+      self.assertIn('holds no run.json of a BEAR-L or BCQ-L run', run())
+      with open(os.path.join(workdir, 'run.json'), 'w') as f:
+        json.dump({'agent': 'cpq'}, f)
+      self.assertIn("a run of 'cpq'; this reads runs of bear_lag, bcq_lag", run())
+      with open(os.path.join(workdir, 'run.json'), 'w') as f:
+        json.dump({'agent': 'bear_lag', 'domain': 'cheetah', 'dataset': 'mixed_cheetah/full',
+                   'seed': 0, 'config': {'cost_threshold': 35.0}}, f)
+      self.assertIn('has no checkpoint', run())
+      os.makedirs(os.path.join(workdir, 'checkpoints'))
+      self.assertIn('has no checkpoint', run())
+      self.assertIn('nowhere is not a directory of checkpoints', run('--checkpoints', 'nowhere'))
+    self.assertIn('--samples must be >= 0', run('--samples', '-1'))  # support_gap's.
 
 
 class DetectorStudyTest(absltest.TestCase):

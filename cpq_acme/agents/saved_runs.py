@@ -107,6 +107,13 @@ def restore(saved: SavedRun, step: Optional[int] = None,
   return saved._replace(step=int(extra['counters']['learner_steps']), extra=extra)
 
 
+def each_checkpoint(saved: SavedRun, checkpoints: Optional[str] = None):
+  """`saved` restored at each of its run's kept checkpoints in turn (or those of
+  `checkpoints`, a directory of copies), oldest first: one builder and learner for all."""
+  for step in checkpoint_steps(saved.workdir, checkpoints):
+    yield restore(saved, step, checkpoints)
+
+
 # launch/local.py's evaluator of seed s runs with evaluator seed EVALUATOR_SEED_BASE + s.
 EVALUATOR_SEED_BASE = 10_000
 
