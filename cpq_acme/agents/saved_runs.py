@@ -119,8 +119,8 @@ EVALUATOR_SEED_BASE = 10_000
 
 
 def evaluator(saved: SavedRun, policy, source, record_steps: bool = False):
-  """The run's own evaluator (its environment seeds, episodes a run and discount), acting
-  with `policy` and the parameters of `source`."""
+  """The run's own evaluator (its environment seeds, episodes an evaluation and discount),
+  acting with `policy` and the parameters of `source`."""
   import environments
   from cpq_acme import evaluation
   domain = saved.domain
