@@ -74,6 +74,7 @@ FIELDS = ('run', 'agent', 'domain', 'dataset', 'seed', 'learner_steps', 'multipl
 
 
 def rms(x) -> float:
+  """The root-mean-square of all of `x`'s entries (over states and action dimensions)."""
   return float(np.sqrt(np.mean(np.square(x))))
 
 
@@ -86,9 +87,10 @@ _DATA_FIELDS = ('mean_gap', 'eval_gap', 'cvae_gap', 'cvae_mode_gap', 'mmd_data',
 
 
 def make_figures(agent, config, networks, evaluation_policy, samples):
-  """figures(state, variables, obs, action, key) -> one row's figures over the data's states
-  `obs` [N, O] and actions `action` [N, A] (numpy) at a BEAR-L or BCQ-L training state,
-  `variables` the evaluation policy's; compiled once for all states."""
+  """figures(state, variables, obs, action, key) -> one row's figures over the states `obs`
+  [N, O] and the data's actions there `action` [N, A] (numpy; None at the policy's own
+  states, which leaves the figures against the data's action empty) at a BEAR-L or BCQ-L
+  training state, `variables` the evaluation policy's; compiled once for all states."""
   import jax
   import jax.numpy as jnp
   from cpq_acme import cvae as cvae_lib
