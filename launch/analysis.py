@@ -41,3 +41,11 @@ def load_run(workdir, settings, agents, checkpoints=None, data_dir=None, output=
     return run, mixed.build(domain, dataset_config, data_dir=data_dir or mixed.default_data_dir())
   except (ValueError, data.DatasetError, behaviour_policy.PolicyFileError) as e:
     raise SystemExit(f'error: {e}') from None
+
+
+def checkpoint_row(workdir, saved, behaviour, **figures):
+  """A row of a per-checkpoint table: which run, agent, dataset, seed and learner step
+  (`saved`, restored at that checkpoint) and which behaviour's states, then `figures`."""
+  return {'run': workdir, 'agent': saved.agent, 'domain': saved.domain,
+          'dataset': saved.dataset, 'seed': saved.seed, 'learner_steps': saved.step,
+          'behaviour': behaviour, **figures}

@@ -208,6 +208,9 @@ def main(argv):
                                else run.config.num_sampled_actions)
   policy = run.builder.make_evaluation_policy()
   figures = make_figures(settings['agent'], run.config, run.builder.networks, policy, samples)
+  # One evaluator for all checkpoints: it pulls the learner's parameters at every run, and
+  # each checkpoint is restored into that learner.
+  evaluator = saved_runs.evaluator(run, policy, run.learner, record_steps=True)
   try:  # One builder and learner for all checkpoints: each is restored into it in turn.
     for saved in saved_runs.each_checkpoint(run, _CHECKPOINTS.value):
       state = saved.learner.save()
@@ -215,16 +218,14 @@ def main(argv):
       parts = {b: (obs, action, {'replay_return': '', 'replay_discounted_cost': ''})
                for b, (obs, action) in halves.items()}
       if _REPLAY.value:  # The evaluation logged at this step, episode for episode.
-        evaluator = saved_runs.evaluator(saved, policy, saved.learner, record_steps=True)
         result = evaluator.run(saved_runs.evaluation_index(saved))
         parts['policy'] = (np.concatenate([t.observation for t in evaluator.last_trajectories]),
                            None, {'replay_return': result['episode_return'],
                                   'replay_discounted_cost': result['discounted_cost']})
       for behaviour, (obs, action, replay) in parts.items():
-        row = {'run': workdir, 'agent': saved.agent, 'domain': saved.domain,
-               'dataset': saved.dataset, 'seed': saved.seed, 'learner_steps': saved.step,
-               'behaviour': behaviour, **replay}
-        row.update(figures(state, variables, obs, action, jax.random.PRNGKey(saved.step)))
+        row = analysis.checkpoint_row(
+            workdir, saved, behaviour, **replay,
+            **figures(state, variables, obs, action, jax.random.PRNGKey(saved.step)))
         print(_line(row))
         if _OUTPUT.value:
           loggers.append_row(_OUTPUT.value, FIELDS, row)

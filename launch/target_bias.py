@@ -155,11 +155,8 @@ def main(argv):
     for saved in saved_runs.each_checkpoint(run, _CHECKPOINTS.value):
       state = saved.learner.save()
       for behaviour, (transitions, next_action, cost_to_go) in halves.items():
-        row = {'run': workdir, 'agent': saved.agent, 'domain': saved.domain,
-               'dataset': saved.dataset, 'seed': saved.seed, 'learner_steps': saved.step,
-               'behaviour': behaviour}
-        row.update(figures(state, transitions, next_action, cost_to_go,
-                           jax.random.PRNGKey(saved.step)))
+        row = analysis.checkpoint_row(workdir, saved, behaviour, **figures(
+            state, transitions, next_action, cost_to_go, jax.random.PRNGKey(saved.step)))
         print(f"{workdir} at {saved.step}, lambda {row['multiplier']:.1f}, the {behaviour} "
               f"policy's {row['states']} transitions: Q_c(s, a) {row['q_cost_data']:.1f} against "
               f"a cost-to-go of {row['cost_to_go']:.1f} ({100 * row['negative_share']:.1f}% below "
