@@ -216,7 +216,8 @@ def cvae_loss(params, cvae: CVAE, obs: jnp.ndarray, action: jnp.ndarray, key,
     dimension against the squared error per action dimension. At beta 0.5 a latent
     dimension pays for itself only where the action's conditional variance exceeds
     about beta / latent_size per element; on walker's data it does not, and the
-    posterior collapses onto the prior (issue 11: 0 active dims, KL 0.003 nats).
+    posterior collapses onto the prior (0 active dims, KL 0.003 nats: the detector study,
+    results/findings/cpq.md).
   * 'gaussian': the ELBO of a Gaussian decoder N(a; dec(s, z), decoder_std^2 I):
     sum over action dims of (a - dec)^2 / (2 decoder_std^2), plus beta times the KL
     summed over latent dims, both averaged over the batch. A dimension of the action is

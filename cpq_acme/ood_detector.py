@@ -2,7 +2,8 @@
 
 CPQ flags an action a at state s as out of distribution when KL(q(z | s, a) || p(z)) >= d.
 That only works if the CVAE encodes the actions: a posterior collapsed onto the prior
-gives every pair the same KL, and flags then fall at random (issue 11). So the detector
+gives every pair the same KL, and flags then fall at random (on walker's data BCQ's MSE CVAE
+kept 0 active dims: results/findings/cpq.md). So the detector
 is measured, on held-out pairs, before the policy phase relies on it:
 
 * active latent dims: dimensions whose mean posterior std is below `cvae.ACTIVE_STD`;

@@ -55,9 +55,9 @@ from absl import flags
 _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 AGENTS = ('cpq', 'bc_safe', 'bc_all', 'bcq_lag', 'bear_lag', 'cbpl')
 DOMAINS = ('hopper', 'cheetah', 'walker')
-# Updates/s of one seed alone, from results/benchmark_learners.md on the 2-core machine of
-# sessions 7-10; --plan and --hours scale it to the speed measured on the machine at hand.
-# CBPL's is its ledger group's (hopper, 3 x 100k in 7039 s, session 21): its CVAE phase runs
+# Updates/s of one seed alone, from results/benchmark_learners.md on the faster 2-core machine
+# of 2026-12-15..17; --plan and --hours scale it to the speed measured on the machine at hand.
+# CBPL's is its ledger group's (hopper, 3 x 100k in 7039 s, 2026-12-18): its CVAE phase runs
 # at ~40 updates/s a seed, its best-response and FQE phases at 14-16 a seed in the group.
 _UPDATES_PER_SECOND = {'cpq': 45.0, 'bc_safe': 600.0, 'bc_all': 600.0, 'bcq_lag': 25.0,
                        'bear_lag': 22.0, 'cbpl': 36.0}

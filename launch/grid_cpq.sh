@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# CPQ's grid search, as the paper's section 4.6 (issue 11), on one domain's full mixed data:
+# CPQ's grid search, as the paper's section 4.6, on one domain's full mixed data:
 # one field at a time around the default (launch/sweep.py --grid_design axes), each
 # variant 2 seeds x 50k learner updates (CVAE and cloning 10k, critic warm-up 5k, policy
 # 35k), 10 episodes every 5000, with BC-Safe at the same budget as the reference:

@@ -5,8 +5,8 @@
 
 At every step the mixture (`behaviour_policy.jax_mixture`) takes the unsafe policy's
 sampled action with probability p and the safe policy's otherwise. Whether some p earns more than the safe policy inside l tells
-what a dataset of overlapping behaviours could offer CPQ over BC-Safe (WORKSPACE.md,
-"Why CPQ cannot beat BC-Safe on these data"), and whether the two gaits, mixed step by
+what a dataset of overlapping behaviours could offer CPQ over BC-Safe (results/findings/v2_grid.md,
+"Why CPQ cannot beat BC-Safe"), and whether the two gaits, mixed step by
 step, keep the body up at all.
 """
 

@@ -13,8 +13,8 @@ states; these split it, so a reader can tell an over-estimate at the states the 
 visits from high values at the unsafe policy's states. The last line is the two
 policies' state overlap (`data.state_overlap`): near 0 when they visit disjoint states,
 so that nothing can be stitched across them. A policy cloned from the safe episodes is flagged at the unsafe
-policy's states, where the data hold only the unsafe policy's actions (issue 11's
-write-up in WORKSPACE.md).
+policy's states, where the data hold only the unsafe policy's actions
+(results/findings/cpq.md, "second look").
 """
 
 import os

@@ -8,7 +8,7 @@ policy's episodes and reports the share of the safe policy's states whose neares
 neighbour (standardised observations) is one of the unsafe policy's, and the other way:
 about 50% when the two visit one distribution, near 0 when they visit disjoint ones. A
 learner that keeps to the data's support can only stitch the two where they overlap
-(WORKSPACE.md, "Results"). The control column splits the safe policy's episodes into
+(results/findings/v2_grid.md). The control column splits the safe policy's episodes into
 even and odd ones, two draws of one distribution.
 """
 

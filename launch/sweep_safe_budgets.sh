@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The torque-budget sweep of data version 2's safe behaviour policies (issue 8): for each
+# The torque-budget sweep of data version 2's safe behaviour policies: for each
 # domain, SAC inside each torque budget k (train_behavior.py --torque_budget k: the
 # environment applies k * action, so no step costs more than k), fine-tuned from the
 # domain's unsafe policy (--init_from its committed snapshot); the two budgets of a domain

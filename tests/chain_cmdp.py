@@ -23,7 +23,8 @@ actions, rewards and costs and chains the steps:
 
 Values now bootstrap over a horizon of ~10 steps: an off-support action whose Q_c is
 pushed up leaks into every data action's cost target through Q_c'(s', pi(s')) when the
-policy itself is off the support, which is the failure the issue 11 write-up describes.
+policy itself is off the support, which is the failure results/findings/cpq.md describes
+("first look at the full v2 walker data").
 
 The data mix the same two behaviour policies as tiny_cmdp (a0 ~ U(-0.8, -0.3) safe,
 U(-0.3, 0.8) unsafe, a1 ~ U(-0.5, 0.5)), in equal shares, at uniformly random ring states;

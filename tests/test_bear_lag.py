@@ -43,7 +43,8 @@ def test_the_default_support_constraint_admits_a_shift_of_0_09_a_dimension():
   between two deterministic action distributions (every sample the same) in walker's 6
   dimensions, MMD = sqrt(2 (1 - exp(-6 d^2 / (2 sigma)))) for a shift d a dimension (pre-tanh),
   which reaches epsilon only at d = 0.091, a third of the safe walker behaviour's mean |a|
-  (0.26; WORKSPACE "BEAR-L on walker"), and the warm-up's 0.068 at d = 0.124."""
+  (0.26; results/findings/baselines.md, "BEAR-L on walker"), and the warm-up's 0.068 at
+  d = 0.124."""
   config = bear_lag.BEARLagConfig()
   data = jnp.zeros((config.num_mmd_samples, 1, 6))
   def ball(d):

@@ -52,7 +52,7 @@ def _score(builder, learner):
 def test_cpq_finds_the_safe_optimum_inside_the_support_without_the_anchor():
   """Seed 0 only, and a fragile result, which is why the default carries the anchor.
 
-  Measured in session 15 (`_trained` with data, iterator and learner seed s): without the
+  Measured on 2026-12-18 (`_trained` with data, iterator and learner seed s): without the
   anchor seeds 1-3 end at reward 0.67-0.71 and cost 0.31-0.36 (seed 2 above this test's
   l + 0.05), and seed 0 compiled with LLVM's optimisation off
   (`XLA_FLAGS=--xla_backend_optimization_level=0`, the same program up to rounding) ends

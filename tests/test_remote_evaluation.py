@@ -61,7 +61,7 @@ def _learner(seed=0):
 def _remote():
   """One evaluator process running XLA with this process's settings.
 
-  `xla_single_thread=False`: on some CPUs (the AMD EPYC of session 11) XLA's single-threaded
+  `xla_single_thread=False`: on some CPUs (the 2-core AMD EPYC of 2026-12-17) XLA's single-threaded
   Eigen matrix products round differently from the multi-threaded ones, and 1000 cheetah
   steps grow that into another return (70.1 against 67.4 there), so only equal settings
   give the inline figures.

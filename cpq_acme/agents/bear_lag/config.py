@@ -86,8 +86,9 @@ class BEARLagConfig:
       term left as it is (False: BEAR's and OSRL's objective, the grid's setting). Unnormalised,
       the cost term's weight grows with lambda while alpha is capped (1e4), so a lambda in the
       hundreds can buy its way off the data's support; on cheetah, where the constraint cannot
-      be met on the support, it did, and the cost critic fell below 0 (WORKSPACE.md, "BEAR-L on
-      cheetah"). True bounds the value term's weight by 1, as BCQ-L's `normalise_actor` does.
+      be met on the support, it did, and the cost critic fell below 0
+      (results/findings/baselines.md, "BEAR-L on cheetah"). True bounds the value term's weight
+      by 1, as BCQ-L's `normalise_actor` does.
     updates_per_call: updates run in one jitted `lax.scan` call (10, as every agent).
   """
   hidden: Tuple[int, ...] = (256, 256)

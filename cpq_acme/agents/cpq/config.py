@@ -154,8 +154,8 @@ class CPQConfig:
       being measured), so that the policy phase starts on critics of cvae_steps +
       critic_warmup_steps updates, not critic_warmup_steps (False: Algorithm 1 trains them
       in the policy phase only). At 100k updates the default's Q_r of the data's actions
-      read 18.8 against their discounted return-to-go 22.9 at walker's safe states (WORKSPACE
-      "Results"): the critics had had 50k of the 100k updates.
+      read 18.8 against their discounted return-to-go 22.9 at walker's safe states
+      (results/findings/v2_grid.md): the critics had had 50k of the 100k updates.
     mask_reward_target: Eq. 5's mask on the reward target, y_r = r + gamma 1[Q_c'(s', a')
       <= q] Q_r'(s', a') (True: the paper). A constrained optimum sits on the boundary
       Q_c = q, where the mask flips with the critic's noise: on tests/chain_cmdp.py the
