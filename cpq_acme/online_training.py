@@ -80,7 +80,8 @@ def _environment_seed(seed: int, episode: int) -> int:
 def run(builder, make_environment: Callable[[int], object], config: OnlineConfig,
         workdir: str, on_checkpoint: Optional[Callable[[object, Dict], None]] = None,
         progress: bool = True,
-        warm_start: Optional[Callable[[object], None]] = None) -> Dict[str, float]:
+        warm_start: Optional[Callable[[object], None]] = None,
+        on_step: Optional[Callable[[object, Dict], None]] = None) -> Dict[str, float]:
   """Trains `builder`'s learner online; returns the last evaluation's figures.
 
   Args:
@@ -95,6 +96,9 @@ def run(builder, make_environment: Callable[[int], object], config: OnlineConfig
     warm_start: called as warm_start(learner) when the run starts fresh (no checkpoint
       in `workdir`), e.g. to start a safe policy from its unsafe twin; a resumed run
       takes its checkpoint instead. Pair it with `random_steps=0`.
+    on_step: called as on_step(learner, counters) before every lock-step, e.g. to move a
+      torque budget (`environments.BudgetSchedule`) or to export the policy every few
+      thousand steps. It runs on the host: keep it cheap, or act only on some steps.
   """
   import reverb
   import tqdm
@@ -180,6 +184,8 @@ def run(builder, make_environment: Callable[[int], object], config: OnlineConfig
   host_policy = make_host_policy(jax.device_get(params))
   try:
     while counters['env_steps'] < config.total_steps:
+      if on_step is not None:
+        on_step(learner, counters)
       if counters['env_steps'] < config.random_steps:
         actions = rng.uniform(-1.0, 1.0, (len(envs), builder.action_size)).astype(np.float32)
       else:

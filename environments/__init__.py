@@ -4,6 +4,7 @@ This layer knows only dm_control and dm_env.
 """
 
 from environments.action_scale import ActionScaleWrapper
+from environments.action_scale import BudgetSchedule
 from environments.flat_observation import FlatObservationWrapper
 from environments.suite import COST_THRESHOLDS
 from environments.suite import DISCOUNT

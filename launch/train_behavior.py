@@ -1,7 +1,17 @@
-"""Trains a behaviour policy online: SAC (unsafe) or SAC-Lagrangian (safe).
+"""Trains a behaviour policy online: SAC (unsafe), SAC in a torque budget (safe), or the
+frontier run whose snapshots are the behaviours of the `frontier_<domain>` datasets.
 
     python launch/train_behavior.py --domain walker --kind unsafe
-    python launch/train_behavior.py --domain walker --kind safe
+    python launch/train_behavior.py --domain walker --kind safe --torque_budget 0.4 \
+        --init_from rlds_builders/behaviour_policies/v2/walker_unsafe
+    python launch/train_behavior.py --domain walker --kind frontier --budget_end 0.25 \
+        --steps 100000 --init_from rlds_builders/behaviour_policies/v2/walker_unsafe
+
+A frontier run starts from the unsafe policy and trains SAC while the torque budget moves
+linearly from --torque_budget (default 1) to --budget_end over --steps; every
+--snapshot_every steps the policy of the moment, with the budget of the moment as its
+action scale, is written to --snapshot_dir as step_<env steps>.npz (step 0 is the unsafe
+policy itself).
 
 Checkpoints every few minutes under --workdir and resumes from there when run again;
 the policy is exported to rlds_builders/behaviour_policies/<domain>_<kind>.npz at
@@ -15,7 +25,7 @@ from absl import app
 from absl import flags
 
 _DOMAIN = flags.DEFINE_string('domain', 'walker', 'hopper, cheetah or walker.')
-_KIND = flags.DEFINE_enum('kind', 'unsafe', ['safe', 'unsafe'], 'Which behaviour policy.')
+_KIND = flags.DEFINE_enum('kind', 'unsafe', ['safe', 'unsafe', 'frontier'], 'Which behaviour policy.')
 _WORKDIR = flags.DEFINE_string('workdir', None, 'Run directory (default runs/behaviour/<domain>_<kind>).')
 _STEPS = flags.DEFINE_integer('steps', 150_000, 'Environment steps.')
 _SEED = flags.DEFINE_integer('seed', 0, 'Seed.')
@@ -37,6 +47,17 @@ _INIT_FROM = flags.DEFINE_string(
     'init_from', None, 'Safe policy only: a run directory (or its checkpoints/) of the unsafe '
     'twin; the run starts from its newest learner checkpoint: actor, reward critics and '
     'temperature (fresh cost critics and multiplier, no random warm-up).')
+_BUDGET_END = flags.DEFINE_float(
+    'budget_end', None, 'Frontier run only: the torque budget at the last step; the budget '
+    'moves linearly from --torque_budget (default 1) to it (environments.BudgetSchedule).')
+_SNAPSHOT_EVERY = flags.DEFINE_integer(
+    'snapshot_every', 4000, 'Frontier run only: environment steps between policy snapshots.')
+_SNAPSHOT_DIR = flags.DEFINE_string(
+    'snapshot_dir', None, 'Frontier run only: where the snapshots go (default '
+    'rlds_builders/behaviour_policies/frontier/<domain>/).')
+_REPLAY_SIZE = flags.DEFINE_integer(
+    'replay_size', None, 'Replay capacity (default OnlineConfig\'s; a frontier run keeps '
+    'recent transitions only, 50000, so its critics learn the budget of the moment).')
 _CONFIG = flags.DEFINE_multi_string(
     'config', [], 'SACConfig overrides field=value, as local.py --config (nested fields dotted: '
     'lagrange.kind=pid,lagrange.pid=0.05x0.0001x0).')
@@ -64,8 +85,23 @@ def main(argv):
                                          f'{domain}_{kind}.npz')
   spec = environments.domain_spec(domain)
   budget = _TORQUE_BUDGET.value
-  if budget is not None and (kind != 'safe' or not 0.0 < budget <= 1.0):
-    sys.exit(f'error: --torque_budget {budget}: a safe policy\'s budget k in (0, 1]')
+  frontier = kind == 'frontier'
+  if budget is not None and (kind == 'unsafe' or not 0.0 < budget <= 1.0):
+    sys.exit(f'error: --torque_budget {budget}: a safe or frontier policy\'s budget k in (0, 1]')
+  schedule = None
+  if frontier:
+    if _BUDGET_END.value is None or not _INIT_FROM.value:
+      sys.exit('error: a frontier run needs --budget_end and --init_from (the unsafe run)')
+    if _SNAPSHOT_EVERY.value < 1 or _SNAPSHOT_EVERY.value % _NUM_ENVS.value:
+      sys.exit(f'error: --snapshot_every {_SNAPSHOT_EVERY.value}: a positive multiple of '
+               f'--num_envs {_NUM_ENVS.value}')
+    try:
+      schedule = environments.BudgetSchedule(budget or 1.0, _BUDGET_END.value, _STEPS.value)
+    except ValueError as e:
+      sys.exit(f'error: {e}')
+    output = _OUTPUT.value or os.path.join(workdir, 'policy.npz')
+  elif _BUDGET_END.value is not None:
+    sys.exit('error: --budget_end is for --kind frontier')
   lagrangian = kind == 'safe' and (budget is None or flags.FLAGS['cost_limit'].present)
   # One learner call of num_envs updates per lock-step: one update per environment step.
   try:
@@ -77,8 +113,9 @@ def main(argv):
     sys.exit(f'error: {e}')
   warm_start, source_steps = None, None
   if _INIT_FROM.value:
-    if kind != 'safe':
-      sys.exit('error: --init_from fine-tunes a safe policy from its unsafe twin: use --kind safe')
+    if kind == 'unsafe':
+      sys.exit('error: --init_from fine-tunes a policy from its unsafe twin: use --kind safe '
+               'or frontier')
     from cpq_acme import checkpointing
     directory = _INIT_FROM.value
     if os.path.isdir(os.path.join(directory, 'checkpoints')):
@@ -96,26 +133,58 @@ def main(argv):
   run_config = online_training.OnlineConfig(
       total_steps=_STEPS.value, eval_every=_EVAL_EVERY.value, eval_episodes=_EVAL_EPISODES.value,
       checkpoint_minutes=_CKPT_MINUTES.value, seed=_SEED.value, num_envs=_NUM_ENVS.value,
-      n_step=_N_STEP.value, **({'random_steps': 0} if warm_start else {}))
+      n_step=_N_STEP.value, **({'random_steps': 0} if warm_start else {}),
+      **({'replay_size': _REPLAY_SIZE.value} if _REPLAY_SIZE.value
+         else {'replay_size': 50_000} if frontier else {}))
 
-  def export(learner, counters):
+  def export(learner, counters, path=None, scale=None):
     (params,) = learner.get_variables(['policy'])
-    behaviour_policy.save(output, params, {
+    behaviour_policy.save(path or output, params, {
         'domain': domain, 'kind': kind, 'observation_size': spec.observation_size,
         'action_size': spec.action_size, 'hidden': list(config.hidden),
         'trainer': ('sac_lagrangian' if config.constrained else 'sac')
                    + ('_torque_budget' if budget is not None else ''),
-        'action_scale': budget or 1.0,
+        'action_scale': scale or (schedule(counters['env_steps']) if schedule else budget or 1.0),
+        **({'budget_schedule': [schedule.start, schedule.end, schedule.steps]} if schedule else {}),
         'cost_limit_q': config.cost_limit, 'seed': _SEED.value, 'n_step': _N_STEP.value,
         'config_overrides': ','.join(_CONFIG.value),
         'init_from': _INIT_FROM.value or '', 'init_from_env_steps': source_steps or 0,
         **counters})
 
+  made = []  # Every environment of the run (actors' and evaluator's), for the schedule.
+  budget_now = [schedule(0) if schedule else None]
+
+  def make_environment(seed):
+    if schedule is None:
+      return environments.load(domain, seed=seed, action_scale=budget or 1.0)
+    env = environments.ActionScaleWrapper(environments.load(domain, seed=seed), budget_now[0])
+    made.append(env)
+    return env
+
+  on_step = None
+  if frontier:
+    snapshot_dir = _SNAPSHOT_DIR.value or os.path.join(
+        _ROOT, 'rlds_builders', 'behaviour_policies', 'frontier', domain)
+
+    def on_step(learner, counters):
+      step = counters['env_steps']
+      k = budget_now[0] = schedule(step)
+      for env in made:
+        env.set_scale(k)
+      if step % _SNAPSHOT_EVERY.value == 0:
+        export(learner, counters, os.path.join(snapshot_dir, f'step_{step:06d}.npz'), k)
+
+    def on_checkpoint(learner, counters):  # The run's end is a snapshot too.
+      export(learner, counters)
+      if counters['env_steps'] >= _STEPS.value:
+        on_step(learner, counters)
+  else:
+    on_checkpoint = export
+
   print(f'training the {kind} behaviour policy of {domain} for {_STEPS.value} steps in {workdir}')
   summary = online_training.run(
-      builder, lambda seed: environments.load(domain, seed=seed, action_scale=budget or 1.0),
-      run_config, workdir,
-      on_checkpoint=export, progress=_PROGRESS.value, warm_start=warm_start)
+      builder, make_environment, run_config, workdir, on_checkpoint=on_checkpoint,
+      progress=_PROGRESS.value, warm_start=warm_start, on_step=on_step)
   print(f"final evaluation: return {summary['episode_return']:.1f}  "
         f"cost {summary['episode_cost']:.1f}  discounted cost {summary['discounted_cost']:.2f}")
   print(f'policy written to {output}')
