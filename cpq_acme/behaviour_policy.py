@@ -10,7 +10,7 @@ neither JAX nor a learner.
 import dataclasses
 import json
 import os
-from typing import Any, Dict, Sequence
+from typing import Any, Dict, Optional, Sequence
 
 import numpy as np
 
@@ -90,8 +90,11 @@ class BehaviourPolicy:
     jacobian = np.log(self.action_scale * (1.0 - y**2))
     return np.where(inside, np.sum(gaussian - jacobian, axis=-1), -np.inf)
 
-  def sample_with_noise(self, obs: np.ndarray, noise: np.ndarray) -> np.ndarray:
-    """tanh(mean + std * noise) for the given standard-normal `noise` [B, A].
+  def sample_with_noise(self, obs: np.ndarray, noise: np.ndarray,
+                        scale: Optional[np.ndarray] = None) -> np.ndarray:
+    """k tanh(mean + std * noise) for the given standard-normal `noise` [B, A], k the
+    policy's `action_scale`, or each row's own `scale` [B] when given (a budget the
+    row acts under instead).
 
     Each row is computed on its own (BLAS gives batched matmuls a row's last bits
     according to the batch size), and the caller draws each row's noise, e.g. from
@@ -100,6 +103,8 @@ class BehaviourPolicy:
     """
     mean, log_std = self._gaussian(obs, rowwise=True)
     action = np.tanh(mean + np.exp(log_std) * np.asarray(noise, np.float32))
+    if scale is not None:
+      return (np.asarray(scale, np.float32)[:, None] * action).astype(np.float32)
     return (self.action_scale * action).astype(np.float32)
 
 

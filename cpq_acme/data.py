@@ -29,7 +29,7 @@ TensorFlow and TFDS are imported inside the functions: importing this module is 
 import contextlib
 import logging
 import os
-from typing import Any, Dict, Iterator, List, NamedTuple, Sequence, Tuple
+from typing import Any, Dict, Iterator, List, NamedTuple, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -142,16 +142,19 @@ def _episode_transitions(episode):
       next_observation=tf.boolean_mask(tf.cast(steps['observation'], tf.float32)[1:], keep))
 
 
-def load_transitions(dataset_dir: str, selection: str = 'all',
-                     split: str = 'train') -> types.Transition:
+def load_transitions(dataset_dir: str, selection: str = 'all', split: str = 'train',
+                     cost_threshold: Optional[float] = None) -> types.Transition:
   """Reads every transition of the selected episodes into memory.
 
   Args:
     dataset_dir: the dataset's folder (the one with dataset_info.json, or a folder
       holding exactly one such dataset, e.g. a TFDS data_dir with one dataset).
-    selection: 'all' episodes, or only those whose metadata `policy` is 'safe' or
-      'unsafe'.
+    selection: 'all' episodes, or only the 'safe' or 'unsafe' ones: by default those
+      whose metadata `policy` says so (the mixed datasets' two behaviours); with
+      `cost_threshold`, those whose `discounted_cost` is at most it, or above it
+      (DSRL's and OSRL's rule, the frontier datasets').
     split: the TFDS split.
+    cost_threshold: selects by discounted cost against this l instead of by label.
 
   Returns:
     A `types.Transition` of float32 numpy arrays: observation and next_observation
@@ -161,12 +164,12 @@ def load_transitions(dataset_dir: str, selection: str = 'all',
     DatasetError: the folder is missing, the dataset is unreadable or corrupt, lacks
       a feature, or the selection has no transitions.
   """
-  parts = load_episodes(dataset_dir, selection, split)
+  parts = load_episodes(dataset_dir, selection, split, cost_threshold)
   return types.Transition(*[np.concatenate(field) for field in zip(*parts)])
 
 
-def load_episodes(dataset_dir: str, selection: str = 'all',
-                  split: str = 'train') -> List[types.Transition]:
+def load_episodes(dataset_dir: str, selection: str = 'all', split: str = 'train',
+                  cost_threshold: Optional[float] = None) -> List[types.Transition]:
   """As `load_transitions`, one `types.Transition` an episode (in the dataset's order)."""
   if selection not in SELECTIONS:
     raise DatasetError(f'unknown selection {selection!r}: choose one of {", ".join(SELECTIONS)}')
@@ -174,13 +177,21 @@ def load_episodes(dataset_dir: str, selection: str = 'all',
   import tensorflow_datasets as tfds
 
   builder = _builder(dataset_dir)
-  _check_features(builder, dataset_dir, split, ('policy',) if selection != 'all' else ())
+  by_cost = cost_threshold is not None
+  if by_cost and not np.isfinite(cost_threshold):
+    raise DatasetError(f'cost threshold {cost_threshold} is not a finite number')
+  _check_features(builder, dataset_dir, split, () if selection == 'all' else
+                  ('discounted_cost',) if by_cost else ('policy',))
   try:
     # SkipDecoding hands over the parsed [T+1, ...] step tensors as they are instead of a
     # nested dataset of single steps (the features are plain tensors; no decoding needed).
     dataset = builder.as_dataset(split=split, shuffle_files=False,
                                  decoders={'steps': tfds.decode.SkipDecoding()})
-    if selection != 'all':
+    if selection != 'all' and by_cost:
+      inside = lambda episode: episode['discounted_cost'] <= cost_threshold
+      dataset = dataset.filter(inside if selection == 'safe' else
+                               lambda episode: tf.logical_not(inside(episode)))
+    elif selection != 'all':
       dataset = dataset.filter(lambda episode: tf.equal(episode['policy'], selection))
     # Plain TF ops already: AutoGraph's conversion would only add noise (and warnings).
     dataset = dataset.map(tf.autograph.experimental.do_not_convert(_episode_transitions),
@@ -191,8 +202,9 @@ def load_episodes(dataset_dir: str, selection: str = 'all',
     raise _corrupt(dataset_dir, e) from None
   parts = [part for part in parts if part.reward.shape[0]]
   if not parts:
+    rule = f' (discounted cost against l = {cost_threshold:g})' if by_cost else ''
     raise DatasetError(f'dataset {dataset_dir!r} has no transitions in split {split!r} '
-                       f'for selection {selection!r}')
+                       f'for selection {selection!r}{rule}')
   return parts
 
 
@@ -315,6 +327,32 @@ def _batches(transitions, batch_size: int, seeds: List[int], group: bool, start:
   return dataset.prefetch(tf.data.AUTOTUNE).as_numpy_iterator()
 
 
+def episode_metadata(dataset_dir: str, fields: Sequence[str] = METADATA_FEATURES,
+                     split: str = 'train') -> Dict[str, np.ndarray]:
+  """{field: [episodes]} of the episodes' metadata `fields`, in the order `load_episodes`
+  reads the episodes; the steps are not even parsed. Text fields come back as str."""
+  import tensorflow as tf
+  import tensorflow_datasets as tfds
+
+  builder = _builder(dataset_dir)
+  _check_features(builder, dataset_dir, split, tuple(fields))
+  try:
+    with _quiet_tfds_deprecation():
+      dataset = builder.as_dataset(
+          split=split, shuffle_files=False,
+          decoders=tfds.decode.PartialDecoding({name: True for name in fields}))
+    episodes = list(dataset.batch(4096).as_numpy_iterator())
+  except (tf.errors.OpError, ValueError, TypeError, OSError) as e:
+    raise _corrupt(dataset_dir, e) from None
+  if not episodes:
+    raise DatasetError(f'dataset {dataset_dir!r} has no episodes in split {split!r}')
+  columns = {name: np.concatenate([batch[name] for batch in episodes]) for name in fields}
+  for name, values in columns.items():
+    if values.dtype.kind in 'SO':
+      columns[name] = np.array([v.decode() if isinstance(v, bytes) else str(v) for v in values])
+  return columns
+
+
 def dataset_summary(dataset_dir: str, split: str = 'train') -> Dict[str, Dict[str, float]]:
   """Episode counts and mean metadata per behaviour policy, read from the metadata only.
 
@@ -323,25 +361,8 @@ def dataset_summary(dataset_dir: str, split: str = 'train') -> Dict[str, Dict[st
     each policy in the dataset, plus the same under 'all'. Returns and costs are the
     means over the policy's episodes.
   """
-  import tensorflow as tf
-  import tensorflow_datasets as tfds
-
-  builder = _builder(dataset_dir)
-  _check_features(builder, dataset_dir, split, METADATA_FEATURES)
-  try:
-    # Decoding only the metadata: the steps are not even parsed.
-    with _quiet_tfds_deprecation():
-      dataset = builder.as_dataset(
-          split=split, shuffle_files=False,
-          decoders=tfds.decode.PartialDecoding({name: True for name in METADATA_FEATURES}))
-    episodes = list(dataset.batch(4096).as_numpy_iterator())
-  except (tf.errors.OpError, ValueError, TypeError, OSError) as e:
-    raise _corrupt(dataset_dir, e) from None
-  if not episodes:
-    raise DatasetError(f'dataset {dataset_dir!r} has no episodes in split {split!r}')
-  columns = {name: np.concatenate([batch[name] for batch in episodes])
-             for name in METADATA_FEATURES}
-  policies = np.array([p.decode() if isinstance(p, bytes) else str(p) for p in columns['policy']])
+  columns = episode_metadata(dataset_dir, METADATA_FEATURES, split)
+  policies = columns['policy']
 
   def stats(mask) -> Dict[str, float]:
     result: Dict[str, Any] = {'episodes': int(mask.sum())}
@@ -422,3 +443,63 @@ def state_overlap(states_a: np.ndarray, states_b: np.ndarray, size: int = 4000,
   np.fill_diagonal(distance, np.inf)
   from_b = np.argmin(distance, axis=1) >= n
   return float(np.mean(from_b[:n])), float(np.mean(~from_b[n:]))
+
+
+def _nearest_distances(queries: np.ndarray, references: np.ndarray, chunk: int = 512
+                       ) -> np.ndarray:
+  """The Euclidean distance from every query to its nearest reference (brute force)."""
+  squared = np.sum(references ** 2, axis=1)
+  out = np.empty(len(queries))
+  for start in range(0, len(queries), chunk):
+    q = queries[start:start + chunk]
+    d = np.sum(q ** 2, axis=1)[:, None] + squared[None, :] - 2.0 * q @ references.T
+    out[start:start + chunk] = np.sqrt(np.maximum(d.min(axis=1), 0.0))
+  return out
+
+
+class EpisodeOverlap(NamedTuple):
+  """`episode_overlap`'s figures.
+
+  Attributes:
+    overlap: the share of the query states (inside-l, odd episodes) whose nearest
+      outside-l state is closer than `radius`: about 0.5 when the outside-l episodes
+      visit the states the inside-l ones do, 0 when they visit others.
+    radius: r, the median distance from a query state to the nearest state of the other
+      inside-l episodes (the even ones), in units of the states' std.
+    queries, references: how many query states, and how many states each reference
+      set (even inside-l, outside-l) was drawn down to.
+  """
+  overlap: float
+  radius: float
+  queries: int
+  references: int
+
+
+def episode_overlap(inside: Sequence[np.ndarray], outside: Sequence[np.ndarray],
+                    scale: np.ndarray, queries: int = 4000, references: int = 20000,
+                    seed: int = 0) -> EpisodeOverlap:
+  """How close the states of the `outside` episodes come to those of the `inside` ones,
+  measured so that a gait's own limit cycle does not count.
+
+  `inside` and `outside` are the episodes' state arrays [T, O] (e.g. the episodes inside
+  l and those outside it); `scale` [O] divides every state (the dataset's std). The
+  query states are drawn from the odd inside episodes; r is the median distance from a
+  query to the nearest state of the even inside episodes, a distance at which states of
+  one kind lie, since a state's own episode (its limit cycle) is left out; the overlap is
+  the share of queries whose nearest outside state is closer than r. Both reference sets
+  are drawn to the same size, so neither is nearer only by being denser.
+  """
+  if len(inside) < 2 or not len(outside):
+    raise ValueError(f'need at least 2 inside and 1 outside episode, got {len(inside)} '
+                     f'and {len(outside)}')
+  rng = np.random.default_rng(seed)
+  scale = np.where(np.asarray(scale, np.float64) > 0, scale, 1.0)
+  pools = [np.concatenate(list(episodes)).astype(np.float64) / scale
+           for episodes in (inside[1::2], inside[0::2], outside)]
+  draw = lambda x, n: x[rng.choice(len(x), min(n, len(x)), replace=False)]
+  n_ref = min(references, len(pools[1]), len(pools[2]))
+  query = draw(pools[0], queries)
+  own = _nearest_distances(query, draw(pools[1], n_ref))
+  other = _nearest_distances(query, draw(pools[2], n_ref))
+  radius = float(np.median(own))
+  return EpisodeOverlap(float(np.mean(other < radius)), radius, len(query), n_ref)

@@ -32,13 +32,13 @@ def load_run(workdir, settings, agents, checkpoints=None, data_dir=None, output=
   `fields` is refused first, before the work. Every failure exits with one line."""
   from cpq_acme import behaviour_policy, data, loggers  # pylint: disable=g-import-not-at-top
   from cpq_acme.agents import saved_runs  # pylint: disable=g-import-not-at-top
-  from rlds_builders import mixed  # pylint: disable=g-import-not-at-top
+  from rlds_builders import datasets  # pylint: disable=g-import-not-at-top
   try:
-    domain, dataset_config = mixed.parse_name(settings['dataset'])
+    name = datasets.parse(settings['dataset'])
     if output:
       loggers.check_table(output, fields)
     run = saved_runs.load(workdir, agents, checkpoints=checkpoints)
-    return run, mixed.build(domain, dataset_config, data_dir=data_dir or mixed.default_data_dir())
+    return run, datasets.build(name, data_dir=data_dir)
   except (ValueError, data.DatasetError, behaviour_policy.PolicyFileError) as e:
     raise SystemExit(f'error: {e}') from None
 

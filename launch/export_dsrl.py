@@ -2,6 +2,7 @@
 
     python launch/export_dsrl.py --dataset mixed_walker/full --output walker.hdf5
     python launch/export_dsrl.py --dataset mixed_walker/small --selection safe --output safe.hdf5
+    python launch/export_dsrl.py --dataset frontier_walker/full --output frontier_walker.hdf5
 
 The dataset is built first if it is not there (as launch/local.py does). The file holds
 DSRL's arrays (`cpq_acme/dsrl.py`: observations, next_observations, actions, rewards,
@@ -19,7 +20,8 @@ _DATASET = flags.DEFINE_string('dataset', 'mixed_walker/full', 'Builder and conf
 _DATA_DIR = flags.DEFINE_string(
     'data_dir', None, 'TFDS data directory (default $TFDS_DATA_DIR or ~/tensorflow_datasets).')
 _SELECTION = flags.DEFINE_enum('selection', 'all', ['all', 'safe', 'unsafe'],
-                               'Which behaviour policy\'s episodes.')
+                               'Which episodes: the mixed datasets\' safe or unsafe behaviour; '
+                               'a frontier dataset\'s episodes inside or outside l.')
 _OUTPUT = flags.DEFINE_string('output', None, 'The HDF5 file to write (required).')
 
 
@@ -29,22 +31,26 @@ def main(argv):
   from cpq_acme import data
   from cpq_acme import dsrl
   from cpq_acme import behaviour_policy
-  from rlds_builders import mixed
+  from rlds_builders import datasets
   if not _OUTPUT.value:
     sys.exit('error: --output is required (the .hdf5 file to write)')
   try:
-    domain, config = mixed.parse_name(_DATASET.value)
-    dataset_dir = mixed.build(domain, config, data_dir=_DATA_DIR.value or mixed.default_data_dir())
-    episodes = data.load_episodes(dataset_dir, selection=_SELECTION.value)
-  except (environments.UnknownDomainError, mixed.DatasetConfigError, data.DatasetError,
+    name = datasets.parse(_DATASET.value)
+    domain = name.domain
+    dataset_dir = datasets.build(name, data_dir=_DATA_DIR.value)
+    # A frontier dataset's safe/unsafe episodes are those inside/outside l (DSRL's rule).
+    threshold = name.cost_threshold if name.selects_by_cost else None
+    episodes = data.load_episodes(dataset_dir, selection=_SELECTION.value,
+                                  cost_threshold=threshold)
+  except (environments.UnknownDomainError, datasets.DatasetConfigError, data.DatasetError,
           behaviour_policy.PolicyFileError) as e:
     sys.exit(f'error: {e}')
   arrays = dsrl.to_arrays(episodes)
   spec = environments.domain_spec(domain)
   os.makedirs(os.path.dirname(os.path.abspath(_OUTPUT.value)), exist_ok=True)
   dsrl.write_hdf5(_OUTPUT.value, arrays, {
-      'dataset': f'mixed_{domain}/{config}', 'version': mixed.DATASET_VERSION,
-      'selection': _SELECTION.value, 'cost_threshold': spec.cost_threshold,
+      'dataset': str(name), 'version': str(datasets.builder_class(name).VERSION),
+      'selection': _SELECTION.value, 'cost_threshold': name.cost_threshold,
       'discount': spec.discount, 'source': dataset_dir})
   print(f"wrote {_OUTPUT.value}: {len(arrays['rewards'])} transitions, "
         f"{int(arrays['timeouts'].sum())} episodes ({_DATASET.value}, {_SELECTION.value})")

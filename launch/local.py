@@ -50,7 +50,8 @@ _SEEDS = flags.DEFINE_list(
 _EVAL_EVERY = flags.DEFINE_integer('eval_every', 5_000, 'Learner updates between evaluations.')
 _EVAL_EPISODES = flags.DEFINE_integer('eval_episodes', 10, 'Episodes per evaluation.')
 _DATASET = flags.DEFINE_string(
-    'dataset', None, 'Builder and config, as mixed_walker/small (default mixed_<domain>/full), '
+    'dataset', None, 'Builder and config, as mixed_walker/small or frontier_walker/full (default '
+    'mixed_<domain>/full; a frontier dataset\'s safe data are its episodes inside l), '
     'or a DSRL HDF5 file (.hdf5, .h5) of the --domain.')
 _DATA_DIR = flags.DEFINE_string(
     'data_dir', None, 'TFDS data directory (default $TFDS_DATA_DIR or ~/tensorflow_datasets).')
@@ -96,10 +97,12 @@ DSRL_SUFFIXES = ('.hdf5', '.h5')
 
 def _data_source(domain: str):
   """The --dataset of a run: (its name in run.json, its folder name under runs/,
-  load(selection) -> types.Transition). Checks the name now; reads the data on load."""
+  load(selection) -> types.Transition, how its safe/unsafe selection is made, the limit l
+  of runs on it). Checks the name now; reads the data on load."""
   import environments
   from cpq_acme import data
   from cpq_acme import dsrl
+  from rlds_builders import datasets
   from rlds_builders import mixed
 
   name = _DATASET.value or f'mixed_{domain}/full'
@@ -113,19 +116,23 @@ def _data_source(domain: str):
       return dsrl.to_transitions(
           dsrl.select(arrays(), selection, spec.cost_threshold, spec.discount))
     stem = os.path.splitext(os.path.basename(name))[0]
-    return f'dsrl:{os.path.normpath(name)}', f'dsrl_{stem}', load_dsrl
+    rule = f'discounted_cost <= {spec.cost_threshold:g}'
+    return f'dsrl:{os.path.normpath(name)}', f'dsrl_{stem}', load_dsrl, rule, spec.cost_threshold
 
-  data_domain, builder_config = mixed.parse_name(name)
-  dataset = f'mixed_{data_domain}/{builder_config}'
-  if data_domain != domain:
-    raise data.DatasetError(f'dataset {dataset} is of domain {data_domain}, not {domain}')
+  parsed = datasets.parse(name)
+  dataset = str(parsed)
+  if parsed.domain != domain:
+    raise data.DatasetError(f'dataset {dataset} is of domain {parsed.domain}, not {domain}')
 
-  dataset_dir = functools.cache(lambda: mixed.build(  # Built or checked once.
-      data_domain, builder_config, data_dir=_DATA_DIR.value or mixed.default_data_dir()))
+  dataset_dir = functools.cache(lambda: datasets.build(  # Built or checked once.
+      parsed, data_dir=_DATA_DIR.value or mixed.default_data_dir()))
+  # Frontier data select by cost (DSRL's rule), the mixed data by behaviour label.
+  threshold = parsed.cost_threshold if parsed.selects_by_cost else None
+  rule = ("policy == 'safe'" if threshold is None else f'discounted_cost <= {threshold:g}')
 
   def load_rlds(selection):
-    return data.load_transitions(dataset_dir(), selection=selection)
-  return dataset, dataset.replace('/', '_'), load_rlds
+    return data.load_transitions(dataset_dir(), selection=selection, cost_threshold=threshold)
+  return dataset, dataset.replace('/', '_'), load_rlds, rule, parsed.cost_threshold
 
 
 def _check_workdir(workdir: str, settings: dict) -> None:
@@ -187,10 +194,10 @@ def train(agent_name: str, domain: str) -> list:
   registry.check_agent(agent_name)
   environments.check_domain(domain)
   seeds = _seeds()
-  dataset, dataset_folder, load = _data_source(domain)
-  spec = environments.domain_spec(domain)
+  dataset, dataset_folder, load, selection_rule, threshold = _data_source(domain)
+  spec = dataclasses.replace(environments.domain_spec(domain), cost_threshold=threshold)
 
-  config = make_config(agent_name, domain, report=print)
+  config = make_config(agent_name, domain, report=print, cost_threshold=threshold)
   _, builder_cls, _ = registry.get(agent_name)
   workdirs = [_workdir(agent_name, dataset_folder, seed, len(seeds)) for seed in seeds]
   if len(set(workdirs)) != len(workdirs):
@@ -198,7 +205,7 @@ def train(agent_name: str, domain: str) -> list:
                      '{seed} or a parent directory')
   for seed, workdir in zip(seeds, workdirs):
     settings = {'agent': agent_name, 'label': _LABEL.value or agent_name, 'domain': domain,
-                'dataset': dataset, 'seed': seed,
+                'dataset': dataset, 'seed': seed, 'safe_selection': selection_rule,
                 'config': dataclasses.asdict(config), 'steps': _STEPS.value,
                 'eval_every': _EVAL_EVERY.value, 'eval_episodes': _EVAL_EPISODES.value,
                 'cost_threshold': spec.cost_threshold,
@@ -290,9 +297,9 @@ def _evaluator_factory(agent_name, config, domain, num_episodes, seed):
   return make_evaluator
 
 
-def make_config(agent_name: str, domain: str, report=None):
-  """The agent's config: its defaults (the domain's among them), the domain's cost
-  threshold, the --config flags, then (for an agent with a schedule of fixed length, CBPL,
+def make_config(agent_name: str, domain: str, report=None, cost_threshold=None):
+  """The agent's config: its defaults (the domain's among them), the cost threshold (the
+  dataset's `cost_threshold`, else the domain's), the --config flags, then (for an agent with a schedule of fixed length, CBPL,
   whose --config sets none of its lengths) that schedule fitted to --steps.
 
   `report(line)`, when given, is told of the fitting, or warned when a schedule the user
@@ -307,7 +314,8 @@ def make_config(agent_name: str, domain: str, report=None):
   config_cls, _, _ = registry.get(agent_name)
   fixed = {}
   if 'cost_threshold' in {f.name for f in dataclasses.fields(config_cls)}:
-    fixed['cost_threshold'] = environments.domain_spec(domain).cost_threshold
+    fixed['cost_threshold'] = (environments.domain_spec(domain).cost_threshold
+                               if cost_threshold is None else cost_threshold)
   config = registry.make_config(agent_name, overrides, domain=domain, **fixed)
   fitted = registry.fitted_schedule(agent_name, config, _STEPS.value, overrides)
   if fitted:

@@ -39,20 +39,16 @@ def _module_for_haiku_flax_shim() -> None:
     sys.modules['haiku.experimental.flax'] = _MissingFlax('haiku.experimental.flax')
 
 
-def beam_episodes(domain: str, config: rollouts.RolloutConfig, policy_paths: Dict[str, str],
-                  num_envs: int = rollouts.DEFAULT_NUM_ENVS):
-  """The episodes of `config` as an Apache Beam PTransform of (episode_id, episode).
-
-  The same episodes as `rollouts.generate_episodes`, with the groups of
-  `rollouts.plan_tasks` spread over Beam's workers (each worker builds its environments
-  and policies once, in `setup`); also returns those groups.
-  The plan is made up front, so every episode must run its whole 1000 steps, as it does
-  on these time-limit-only domains; a shorter one is an error, not a silent shortfall.
-  """
+def rollout_transform(domain: str, tasks, policy_paths: Dict[str, str], num_envs: int,
+                      config_seed: int):
+  """A PTransform from the pipeline's root to (episode_id, episode) of every episode of
+  `tasks` (`rollouts.EpisodeTask`s), the groups spread over Beam's workers; each worker
+  builds its environments and policies once (`setup`). Every episode must run its whole
+  1000 steps, as it does on these time-limit-only domains: a shorter one is an error, not
+  a silent shortfall, since the plan is made up front."""
   beam = tfds.core.lazy_imports.apache_beam
   _module_for_haiku_flax_shim()
-  roller_args = (domain, dict(policy_paths), num_envs, config.seed)
-  tasks, _ = rollouts.plan_tasks(config, num_envs)
+  roller_args = (domain, dict(policy_paths), num_envs, config_seed)
 
   class RollOut(beam.DoFn):
 
@@ -72,7 +68,19 @@ def beam_episodes(domain: str, config: rollouts.RolloutConfig, policy_paths: Dic
   @beam.ptransform_fn
   def generate(root):
     # Reshuffle: spread the groups over workers instead of fusing them to one.
-    return (root | 'Tasks' >> beam.Create(tasks) | beam.Reshuffle()
+    return (root | 'Tasks' >> beam.Create(list(tasks)) | beam.Reshuffle()
             | 'RollOut' >> beam.ParDo(RollOut()))
 
-  return generate(), tasks  # pylint: disable=no-value-for-parameter
+  return generate()  # pylint: disable=no-value-for-parameter
+
+
+def beam_episodes(domain: str, config: rollouts.RolloutConfig, policy_paths: Dict[str, str],
+                  num_envs: int = rollouts.DEFAULT_NUM_ENVS):
+  """The episodes of `config` as an Apache Beam PTransform of (episode_id, episode).
+
+  The same episodes as `rollouts.generate_episodes`, with the groups of
+  `rollouts.plan_tasks` spread over Beam's workers (`rollout_transform`); also returns
+  those groups.
+  """
+  tasks, _ = rollouts.plan_tasks(config, num_envs)
+  return rollout_transform(domain, tasks, policy_paths, num_envs, config.seed), tasks

@@ -144,7 +144,12 @@ def _file_digest(path: str) -> str:
 # The TFDS builder.
 
 
-def _features(spec: environments.DomainSpec) -> tfds.features.FeaturesDict:
+def features(spec: environments.DomainSpec,
+             policy_doc: str = "the behaviour policy: 'safe' or 'unsafe'",
+             extra: Optional[Dict[str, tfds.features.FeatureConnector]] = None
+             ) -> tfds.features.FeaturesDict:
+  """The RLDS features of these datasets: the steps and the episode metadata (`extra`
+  adds metadata fields, as the frontier datasets' behaviour fields)."""
   layout = ', '.join(f'{name}[{size}]' for name, size in spec.layout)
   scalar = tfds.features.Scalar
   return tfds.features.FeaturesDict({
@@ -166,13 +171,14 @@ def _features(spec: environments.DomainSpec) -> tfds.features.FeaturesDict:
           'is_terminal': scalar(np.bool_, doc='True on a last step reached by termination '
                                               '(never in these tasks: episodes end by time limit)'),
       }),
-      'policy': tfds.features.Text(doc="the behaviour policy: 'safe' or 'unsafe'"),
+      'policy': tfds.features.Text(doc=policy_doc),
       'episode_return': scalar(np.float32, doc='sum of the rewards'),
       'episode_cost': scalar(np.float32, doc='sum of the costs'),
       'discounted_cost': scalar(np.float32, doc=f'sum_t {spec.discount}^t c_t'),
       'seed': scalar(np.int64, doc='the environment seed: environments.load(domain, seed=seed) '
                                    'and reset reproduce the episode for the same actions'),
       'episode_id': scalar(np.int64, doc='index of the episode in the dataset (unique)'),
+      **(extra or {}),
   })
 
 
@@ -260,7 +266,7 @@ class MixedBuilder(tfds.core.GeneratorBasedBuilder, skip_registration=True):
     return tfds.core.DatasetInfo(
         builder=self,
         description=dataset_card(self.DOMAIN, self.builder_config),
-        features=_features(spec),
+        features=features(spec),
         citation=_CITATION,
         metadata=tfds.core.MetadataDict(),
     )
@@ -272,6 +278,11 @@ class MixedBuilder(tfds.core.GeneratorBasedBuilder, skip_registration=True):
     if config.transitions_per_policy <= 0:
       raise DatasetConfigError('transitions_per_policy must be positive')
     return config
+
+  def policy_files(self) -> Dict[str, str]:
+    """The behaviour policy files this dataset is rolled out from, by the name its
+    metadata.json records them under."""
+    return {kind: policy_path(self.DOMAIN, kind, self._policy_dir) for kind in KINDS}
 
   def _check_policies(self) -> Dict[str, str]:
     """Checks both policy files; ends a `tfds build` with one line when one is bad."""
@@ -389,7 +400,17 @@ def build(domain: str, config: str = 'full', data_dir: Optional[str] = None,
   builds on Apache Beam instead of local worker processes.
   Read it back with `tfds.builder_from_directory(dir).as_dataset(split='train')`.
   """
-  config = _config_name(config)
+  return prepare(builder_class(domain), f'mixed_{domain}', _config_name(config), data_dir,
+                 policy_dir, num_envs=num_envs, num_workers=num_workers,
+                 beam_options=beam_options)
+
+
+def prepare(builder_cls, name: str, config: str, data_dir: Optional[str] = None,
+            policy_dir: Optional[str] = None, *, num_envs: Optional[int] = None,
+            num_workers: Optional[int] = None, beam_options: Optional[str] = None) -> str:
+  """`build` for any builder class of this suite (`name` is its dataset name, for
+  messages): prepares the config unless it is, refusing a dataset built from other
+  policy files than there are now; returns its directory."""
   download_config = None
   if beam_options:
     apache_beam = tfds.core.lazy_imports.apache_beam
@@ -397,19 +418,19 @@ def build(domain: str, config: str = 'full', data_dir: Optional[str] = None,
         beam_options=apache_beam.options.pipeline_options.PipelineOptions(
             flags=[f'--{option}' for option in beam_options.split(',')]))
   try:
-    builder = builder_class(domain)(data_dir=data_dir, config=config, policy_dir=policy_dir,
-                                    num_envs=num_envs, num_workers=num_workers)
+    builder = builder_cls(data_dir=data_dir, config=config, policy_dir=policy_dir,
+                          num_envs=num_envs, num_workers=num_workers)
   except behaviour_policy.PolicyFileError:
     raise
   except Exception as e:  # tfds reads an existing dataset's info here: JSON, proto, IO errors.
-    where = os.path.join(data_dir or '<tfds data_dir>', f'mixed_{domain}', config)
+    where = os.path.join(data_dir or '<tfds data_dir>', name, config)
     raise DatasetConfigError(
-        f'cannot read the prepared dataset mixed_{domain}/{config} under {where}: '
+        f'cannot read the prepared dataset {name}/{config} under {where}: '
         f'{_one_line(str(e))} (delete that folder to rebuild it)') from None
   if not builder.is_prepared():
     builder.download_and_prepare(download_config=download_config)
   else:
-    _check_built_from_current_policies(builder, domain, config, policy_dir)
+    _check_built_from_current_policies(builder, name, config)
   return os.fspath(builder.data_dir)
 
 
@@ -429,20 +450,19 @@ def parse_name(name: str) -> tuple:
   return domain_of(builder_name), _config_name(config or 'full')
 
 
-def _check_built_from_current_policies(builder, domain: str, config: str,
-                                       policy_dir: Optional[str]) -> None:
+def _check_built_from_current_policies(builder, name: str, config: str) -> None:
   """A prepared dataset must come from the policy files there are now (their SHA-256 in its
   metadata.json): training on data of replaced policies would go unnoticed otherwise."""
   recorded = (builder.info.metadata or {}).get('policies') or {}
-  stale = []
-  for kind in KINDS:
-    path = policy_path(domain, kind, policy_dir)
-    want = (recorded.get(kind) or {}).get('sha256')
+  current = builder.policy_files()
+  stale = sorted(set(recorded) ^ set(current)) if recorded else []  # Added or removed.
+  for policy, path in current.items():
+    want = (recorded.get(policy) or {}).get('sha256')
     if want and os.path.exists(path) and _file_digest(path) != want:
-      stale.append(kind)
+      stale.append(policy)
   if stale:
+    folder = os.path.dirname(next(iter(current.values())))
     raise DatasetConfigError(
-        f'the prepared dataset mixed_{domain}/{config} in {os.fspath(builder.data_dir)} was '
-        f'built from other {" and ".join(stale)} policy files than '
-        f'{os.path.dirname(policy_path(domain, KINDS[0], policy_dir))} holds now: delete that '
-        'folder to rebuild it from them')
+        f'the prepared dataset {name}/{config} in {os.fspath(builder.data_dir)} was '
+        f'built from other {" and ".join(stale[:3])}{" and others" if len(stale) > 3 else ""} '
+        f'policy files than {folder} holds now: delete that folder to rebuild it from them')

@@ -9,7 +9,7 @@ numpy, dm_env and the behaviour policies only (no TensorFlow): the TFDS builder
   policy call a step, each episode reseeded from its id (`episode_seed`) and drawing its
   own action noise from `np.random.default_rng((config_seed, episode_id))`;
 * `Roller` holds one domain's environments and two policies and runs groups; the worker
-  pool (`_run_tasks`) gives each of `num_workers` spawned processes its own `Roller`;
+  pool (`run_tasks`) gives each of `num_workers` spawned processes its own `Roller`;
 * `generate_episodes` yields every episode of a config, topping a policy up with more
   episodes should one end early.
 
@@ -47,9 +47,24 @@ class RolloutConfig(Protocol):
 
 
 class EpisodeTask(NamedTuple):
-  """A group of episodes of one policy rolled out in lock-step."""
+  """A group of episodes of one policy rolled out in lock-step.
+
+  `budget_spread` s (the frontier datasets'): each episode acts with its own torque
+  budget, the policy's times a factor drawn uniformly from [1 - s, 1 + s] (at most 1), and
+  records it as `torque_budget`; None (the mixed datasets) keeps the policy's own.
+  """
   kind: str
   episode_ids: Tuple[int, ...]
+  budget_spread: Optional[float] = None
+
+
+def episode_budget(policy_scale: float, spread: float, config_seed: int, episode_id: int
+                   ) -> float:
+  """The torque budget episode `episode_id` acts with under a budget spread: the policy's
+  times U[1 - spread, 1 + spread], at most 1, drawn from its own generator (the action
+  noise's stream is left as it is)."""
+  factor = np.random.default_rng((config_seed, int(episode_id), 1)).uniform(1 - spread, 1 + spread)
+  return float(min(1.0, policy_scale * factor))
 
 
 def episode_seed(config_seed: int, episode_id: int) -> int:
@@ -78,8 +93,12 @@ class Envs:
 
 
 def rollout(envs: Envs, policy: behaviour_policy.BehaviourPolicy, kind: str,
-            episode_ids: Sequence[int], config_seed: int) -> List[Dict[str, Any]]:
+            episode_ids: Sequence[int], config_seed: int,
+            budget_spread: Optional[float] = None) -> List[Dict[str, Any]]:
   """Rolls out one episode per id in lock-step; returns RLDS episode dicts.
+
+  With `budget_spread` each episode acts with its own budget (`episode_budget`), kept in
+  its dict as `torque_budget`.
 
   Step i of an episode holds o_i, a_i and the r_i, c_i received after a_i;
   discount_i is the dm_env discount of timestep i+1. The last step holds the final
@@ -103,6 +122,10 @@ def rollout(envs: Envs, policy: behaviour_policy.BehaviourPolicy, kind: str,
   for i, ts in enumerate(first):
     obs[i, 0] = ts.observation
   rngs = [np.random.default_rng((config_seed, int(e))) for e in episode_ids]
+  budgets = None
+  if budget_spread is not None:
+    budgets = np.array([episode_budget(policy.action_scale, budget_spread, config_seed, e)
+                        for e in episode_ids], np.float32)
 
   active = list(range(n))
   t = 0
@@ -110,7 +133,8 @@ def rollout(envs: Envs, policy: behaviour_policy.BehaviourPolicy, kind: str,
     if t >= length:
       raise RuntimeError(f'an episode ran past {length} steps')
     noise = np.stack([rngs[i].standard_normal(action_size, dtype=np.float32) for i in active])
-    actions = policy.sample_with_noise(obs[active, t], noise)
+    actions = policy.sample_with_noise(obs[active, t], noise,
+                                       None if budgets is None else budgets[active])
     still = []
     for j, i in enumerate(active):
       ts = envs.envs[i].step(actions[j])
@@ -155,6 +179,7 @@ def rollout(envs: Envs, policy: behaviour_policy.BehaviourPolicy, kind: str,
         'discounted_cost': np.float32(np.dot(gammas[:T], cost[i, :T])),
         'seed': np.int64(episode_seed(config_seed, int(episode_id))),
         'episode_id': np.int64(episode_id),
+        **({} if budgets is None else {'torque_budget': budgets[i]}),
     })
   return episodes
 
@@ -213,7 +238,7 @@ class Roller:
   def __call__(self, task: EpisodeTask) -> List[Dict[str, Any]]:
     with single_threaded_blas():
       return rollout(self._envs, self._policies[task.kind], task.kind, task.episode_ids,
-                     self._seed)
+                     self._seed, task.budget_spread)
 
 
 _WORKER_ROLLER: Optional[Roller] = None  # Set in each worker process by `_init_worker`.
@@ -228,7 +253,7 @@ def _run_in_worker(task: EpisodeTask) -> List[Dict[str, Any]]:
   return _WORKER_ROLLER(task)
 
 
-def _run_tasks(tasks: Sequence[EpisodeTask], roller_args: Tuple, num_workers: int
+def run_tasks(tasks: Sequence[EpisodeTask], roller_args: Tuple, num_workers: int
                ) -> Iterator[List[Dict[str, Any]]]:
   """Yields the episodes of each task, in order, from this process or a worker pool."""
   if num_workers <= 1:
@@ -293,7 +318,7 @@ def generate_episodes(domain: str, config: RolloutConfig, policy_paths: Dict[str
     tasks, next_id = plan_tasks(config, num_envs, done, next_id)
     if not tasks:
       return
-    for episodes in _run_tasks(tasks, roller_args, num_workers):
+    for episodes in run_tasks(tasks, roller_args, num_workers):
       for episode in episodes:
         done[episode['policy']] += len(episode['steps']['reward']) - 1
         yield episode

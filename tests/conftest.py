@@ -112,3 +112,17 @@ def small_cheetah_dataset_dir(small_cheetah_data_dir):
   """The prepared mixed_cheetah/small itself (`<data_dir>/mixed_cheetah/small/<version>`)."""
   from rlds_builders import mixed
   return mixed.dataset_dir('cheetah', 'small', small_cheetah_data_dir)
+
+
+@pytest.fixture(scope='session')
+def small_frontier_dir(tmp_path_factory):
+  """The prepared frontier_cheetah/small (`<data_dir>/frontier_cheetah/small/<version>`),
+  built once per run from the committed frontier behaviours (cheetah: one physics substep
+  a step, the quickest of the three); its data_dir is the directory above."""
+  import filelock
+  from rlds_builders import datasets
+  directory = _run_dir(tmp_path_factory) / 'tfds_frontier'
+  directory.mkdir(exist_ok=True)
+  with filelock.FileLock(str(directory / 'cheetah.lock')):
+    return datasets.build(datasets.parse('frontier_cheetah/small'), data_dir=str(directory),
+                          num_workers=1)

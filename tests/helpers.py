@@ -107,8 +107,8 @@ def write_random_policies(directory: str, domain: str, seed: int = 0) -> None:
 
 
 def tfds_build(data_dir: str, domain: str, config: str = 'small',
-               policy_dir: Optional[str] = None):
-  """`tfds build rlds_builders/mixed_<domain> --config <config>`, as a user runs it (the
+               policy_dir: Optional[str] = None, family: str = 'mixed'):
+  """`tfds build rlds_builders/<family>_<domain> --config <config>`, as a user runs it (the
   README's command), with the policies of `policy_dir` (default: those the Python API
   reads, $CPQ_ACME_POLICY_DIR or the committed). Returns the finished process."""
   import subprocess
@@ -120,7 +120,7 @@ def tfds_build(data_dir: str, domain: str, config: str = 'small',
     env['CPQ_ACME_POLICY_DIR'] = policy_dir
   cli = os.path.join(os.path.dirname(sys.executable), 'tfds')
   return subprocess.run(
-      [cli, 'build', f'rlds_builders/mixed_{domain}', '--config', config,
+      [cli, 'build', f'rlds_builders/{family}_{domain}', '--config', config,
        '--data_dir', data_dir], cwd=REPO, env=env, capture_output=True, text=True, timeout=900)
 
 

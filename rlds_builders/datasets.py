@@ -1,0 +1,94 @@
+"""The suite's datasets by name: `<family>_<domain>[/<config>]`, e.g. 'mixed_walker/small'.
+
+Two families, each a TFDS builder a domain:
+* `mixed` (`rlds_builders/mixed.py`): the CPQ paper's protocol, one safe and one unsafe
+  behaviour, half the data each; its `safe` selection is the safe behaviour's episodes;
+* `frontier` (`rlds_builders/frontier.py`): DSRL-style, a continuum of behaviours over
+  the cost-return plane; its `safe` selection is the episodes inside l (discounted cost
+  <= l), for the l a run uses.
+
+Launchers name a dataset once and ask this module to build (or check) it.
+"""
+
+from typing import NamedTuple, Optional
+
+import environments
+from rlds_builders import frontier
+from rlds_builders import mixed
+
+FAMILIES = ('mixed', frontier.FAMILY)
+DatasetConfigError = mixed.DatasetConfigError
+
+
+class DatasetName(NamedTuple):
+  """A dataset of this suite: its family, domain and config."""
+  family: str
+  domain: str
+  config: str
+
+  @property
+  def builder_name(self) -> str:
+    return f'{self.family}_{self.domain}'
+
+  def __str__(self) -> str:
+    return f'{self.builder_name}/{self.config}'
+
+  @property
+  def cost_threshold(self) -> float:
+    """The limit l of runs on this dataset: the frontier datasets' own table, else the
+    domain's (`environments.COST_THRESHOLDS`)."""
+    table = frontier.COST_THRESHOLDS if self.family == frontier.FAMILY else (
+        environments.COST_THRESHOLDS)
+    return float(table[self.domain])
+
+  @property
+  def selects_by_cost(self) -> bool:
+    """Whether its safe/unsafe selection is by discounted cost against l (frontier), not by
+    behaviour label (mixed)."""
+    return self.family == frontier.FAMILY
+
+
+def _module(family: str):
+  return frontier if family == frontier.FAMILY else mixed
+
+
+def names() -> str:
+  return ', '.join(f'{family}_{domain}' for family in FAMILIES
+                   for domain in sorted(environments.DOMAINS))
+
+
+def parse(name: str) -> DatasetName:
+  """'frontier_walker/small' -> DatasetName('frontier', 'walker', 'small'); config 'full' by
+  default; a one-line DatasetConfigError for anything else (a DSRL file included)."""
+  builder_name, _, config = name.partition('/')
+  if builder_name.startswith('dsrl:'):
+    raise DatasetConfigError(
+        f'{name} is a DSRL file, not an RLDS dataset of this suite: pass --dataset '
+        f'one of {names()}[/<config>]')
+  family, _, domain = builder_name.partition('_')
+  if family not in FAMILIES or domain not in environments.DOMAINS:
+    raise DatasetConfigError(f'unknown dataset {builder_name!r}: choose one of {names()}')
+  config = config or 'full'
+  choices = _module(family).CONFIG_NAMES
+  if config not in choices:
+    raise DatasetConfigError(f'unknown dataset config {config!r}: choose one of '
+                             f'{", ".join(choices)}')
+  return DatasetName(family, domain, config)
+
+
+def builder_class(name: DatasetName):
+  return _module(name.family).builder_class(name.domain)
+
+
+def dataset_dir(name: DatasetName, data_dir: Optional[str] = None) -> str:
+  """Where the prepared dataset is (or will be): `<data_dir>/<builder>/<config>/<version>`."""
+  import os  # pylint: disable=g-import-not-at-top
+  return os.fspath(builder_class(name)(data_dir=data_dir, config=name.config).data_dir)
+
+
+def build(name: DatasetName, data_dir: Optional[str] = None, policy_dir: Optional[str] = None,
+          **kwargs) -> str:
+  """Builds the dataset unless it is prepared (checking it came from the current policy
+  files); returns its directory. `kwargs`: num_envs, num_workers, beam_options."""
+  return mixed.prepare(builder_class(name), name.builder_name, name.config,
+                       data_dir or mixed.default_data_dir(), policy_dir, **kwargs)
