@@ -150,3 +150,41 @@ def test_safe_policy_warm_started_from_its_unsafe_twin():
   (params,) = learner.get_variables(['policy'])
   action = float(evaluate(params, None, jnp.zeros((1, 1)))[0, 0])
   assert abs(action - 0.2) < 0.06 and _cost(action) <= LIMIT + 0.02, action
+
+
+def test_a_cost_penalty_prices_cost_in_the_reward_critics_target():
+  """cost_penalty beta (reached at once) trains the reward critics on r - beta c: the same
+  update as plain SAC on rewards r - beta c, and for a ramp, beta scaled by steps / ramp."""
+  import jax
+  import numpy as np
+  from cpq_acme import types
+  from cpq_acme.agents.sac import config as sac_config
+  from cpq_acme.agents.sac import learning as sac_learning
+  from cpq_acme.agents.sac import networks as sac_networks
+  rng = np.random.default_rng(0)
+  n, obs_size, act_size = 64, 3, 2
+  batch = types.Transition(
+      observation=rng.standard_normal((n, obs_size)).astype(np.float32),
+      action=rng.uniform(-1, 1, (n, act_size)).astype(np.float32),
+      reward=rng.standard_normal(n).astype(np.float32),
+      cost=rng.uniform(0, 1, n).astype(np.float32),
+      discount=np.ones(n, np.float32),
+      next_observation=rng.standard_normal((n, obs_size)).astype(np.float32))
+  nets = sac_networks.make_networks(act_size, hidden=(16, 16))
+
+  def reward_params(config, transitions, steps=0):
+    update, _ = sac_learning.make_update_step(nets, config, act_size)
+    state = sac_learning.init_state(nets, config, obs_size, act_size, jax.random.PRNGKey(1))
+    state = state._replace(steps=state.steps + steps)
+    return jax.device_get(update(state, transitions)[0].reward_params)
+
+  plain = sac_config.SACConfig(hidden=(16, 16))
+  priced = reward_params(sac_config.SACConfig(hidden=(16, 16), cost_penalty=0.5), batch)
+  shifted = reward_params(plain, batch._replace(reward=batch.reward - 0.5 * batch.cost))
+  unpriced = reward_params(plain, batch)
+  ramp = reward_params(sac_config.SACConfig(hidden=(16, 16), cost_penalty=1.0,
+                                            cost_penalty_steps=200), batch, steps=100)
+  close = lambda a, b: all(np.allclose(x, y, atol=1e-6) for x, y in zip(
+      jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
+  assert close(priced, shifted) and close(ramp, shifted)  # Half of 1.0 at half the ramp.
+  assert not close(priced, unpriced)

@@ -24,6 +24,10 @@ class SACConfig:
     cost_limit: the discounted cost limit per state for the constrained variant:
       E_s[Q_c(s, pi(s))] <= cost_limit. None trains plain (unconstrained) SAC.
     lagrange: how the cost multiplier lambda is updated (only with cost_limit).
+    cost_penalty, cost_penalty_steps: a fixed price on cost, no multiplier: the reward
+      critics learn r - beta c with beta moving linearly from 0 to `cost_penalty` over
+      the first `cost_penalty_steps` updates (0: at once), so the policy learns to spend
+      torque only where it buys return (a frontier run's; 0 trains on r alone).
   """
   hidden: Tuple[int, ...] = (256, 256)
   actor_learning_rate: float = 3e-4
@@ -39,6 +43,8 @@ class SACConfig:
   cost_limit: Optional[float] = None
   lagrange: lagrange_lib.LagrangeConfig = lagrange_lib.LagrangeConfig(
       kind='gradient', init=1.0, learning_rate=3e-3)
+  cost_penalty: float = 0.0
+  cost_penalty_steps: int = 0
 
   @property
   def constrained(self) -> bool:

@@ -52,7 +52,12 @@ def make_update_step(networks: sac_networks.SACNetworks, config: sac_config.SACC
 
     # Reward critics: soft clipped double-Q target.
     next_qr = networks.reward_critic.apply(state.reward_target, batch.next_observation, next_action)
-    y_r = critics.td_target(batch.reward, batch.discount, gamma,
+    reward = batch.reward
+    if config.cost_penalty:  # A fixed price on cost, reached over cost_penalty_steps updates.
+      ramp = (jnp.minimum(state.steps / config.cost_penalty_steps, 1.0)
+              if config.cost_penalty_steps else 1.0)
+      reward = reward - config.cost_penalty * ramp * batch.cost
+    y_r = critics.td_target(reward, batch.discount, gamma,
                             critics.ensemble_min(next_qr) - alpha * next_log_prob)
     reward_params, reward_opt, reward_loss = critics.regression_step(
         networks.reward_critic, state.reward_params, state.reward_opt, critic_opt,
