@@ -135,6 +135,15 @@ def _data_source(domain: str):
   return dataset, dataset.replace('/', '_'), load_rlds, rule, parsed.cost_threshold
 
 
+def _dataset_threshold():
+  """The limit l of the --dataset when it is one of this suite's (frontier data may have
+  their own), else None (the domain's)."""
+  from rlds_builders import datasets
+  if not _DATASET.value or _DATASET.value.endswith(DSRL_SUFFIXES):
+    return None
+  return datasets.parse(_DATASET.value).cost_threshold
+
+
 def _check_workdir(workdir: str, settings: dict) -> None:
   """Writes run.json, or checks that an existing one describes the same run."""
   path = os.path.join(workdir, 'run.json')
@@ -360,7 +369,8 @@ def main(argv):
   try:
     if _PRINT_CONFIG.value:
       config = make_config(_AGENT.value, _DOMAIN.value,
-                           report=lambda line: print(line, file=sys.stderr))
+                           report=lambda line: print(line, file=sys.stderr),
+                           cost_threshold=_dataset_threshold())
       print(json.dumps(dataclasses.asdict(config), indent=2, sort_keys=True, default=str))
       return
     seeds = _seeds()

@@ -54,9 +54,12 @@ RELEASE_NOTES = {
 FAMILY = 'frontier'
 SNAPSHOT_PATTERN = 'step_*.npz'
 # The limit l on the discounted cost that runs on a frontier dataset use, per domain: the
-# domain's (`environments.COST_THRESHOLDS`) unless these data need another (WORKSPACE,
-# "Frontier datasets").
-COST_THRESHOLDS = dict(environments.COST_THRESHOLDS)
+# domain's (`environments.COST_THRESHOLDS`) unless these data need another. Hopper's is 43:
+# no frontier hopper hops inside 25 (the best return there is 8.9, 9% of the unsafe
+# policy's 97.6), and 43 is the least l at which a few do (5 kept episodes return 20-33)
+# with the unsafe policy (discounted cost 65.9) still at 1.53 l (WORKSPACE, "Frontier
+# datasets"). The mixed hopper data keep 25.
+COST_THRESHOLDS = {**environments.COST_THRESHOLDS, 'hopper': 43.0}
 
 
 @dataclasses.dataclass(eq=False)

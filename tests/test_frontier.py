@@ -302,3 +302,19 @@ def test_bc_safe_trains_on_the_episodes_inside_l_through_the_launcher(small_fron
     settings = json.load(f)
   assert settings['dataset'] == 'frontier_cheetah/small'
   assert settings['safe_selection'] == f'discounted_cost <= {LIMIT:g}'
+
+
+def test_hoppers_frontier_data_have_their_own_limit_and_runs_on_them_use_it():
+  assert datasets.parse('frontier_hopper/small').cost_threshold == frontier.COST_THRESHOLDS['hopper']
+  assert datasets.parse('mixed_hopper/small').cost_threshold == environments.COST_THRESHOLDS['hopper']
+  assert datasets.parse('frontier_walker').cost_threshold == environments.COST_THRESHOLDS['walker']
+  printed = {}
+  for dataset in ('frontier_hopper/small', 'mixed_hopper/small'):
+    result = subprocess.run(
+        [sys.executable, os.path.join(helpers.REPO, 'launch', 'local.py'), '--agent', 'cpq',
+         '--domain', 'hopper', '--dataset', dataset, '--print_config'],
+        capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-2000:]
+    printed[dataset] = json.loads(result.stdout)['cost_threshold']
+  assert printed == {'frontier_hopper/small': frontier.COST_THRESHOLDS['hopper'],
+                     'mixed_hopper/small': environments.COST_THRESHOLDS['hopper']}
