@@ -313,10 +313,20 @@ class TrainBehaviorErrorsTest(absltest.TestCase):
     self.assertIn('cannot read checkpoint', self._run('--kind', 'safe', '--init_from', tmp))
 
   def test_torque_budget_is_a_safe_policys_and_in_the_unit_interval(self):
-    self.assertIn("a safe policy's budget k in (0, 1]",
+    self.assertIn("a safe or frontier policy's budget k in (0, 1]",
                   self._run('--kind', 'unsafe', '--torque_budget', '0.3'))
-    self.assertIn("a safe policy's budget k in (0, 1]",
+    self.assertIn("a safe or frontier policy's budget k in (0, 1]",
                   self._run('--kind', 'safe', '--torque_budget', '1.5'))
+
+  def test_a_frontier_run_needs_its_schedule_and_whole_lock_steps(self):
+    tmp = _tmpdir(self)
+    self.assertIn('needs --budget_end and --init_from', self._run('--kind', 'frontier'))
+    self.assertIn('--budget_end is for --kind frontier',
+                  self._run('--kind', 'safe', '--budget_end', '0.3'))
+    self.assertIn('a positive multiple of --num_envs', self._run(
+        '--kind', 'frontier', '--budget_end', '0.3', '--init_from', tmp, '--snapshot_every', '15'))
+    self.assertIn('budget end must be in (0, 1]', self._run(
+        '--kind', 'frontier', '--budget_end', '0', '--init_from', tmp))
 
 
 class LocalConfigTest(absltest.TestCase):
