@@ -2,6 +2,7 @@
 
 import dataclasses
 import functools
+import os
 from typing import Optional, Tuple
 
 import dm_env
@@ -19,6 +20,7 @@ DOMAINS = {
     'walker': ('walker', 'run'),
 }
 EPISODE_LENGTH = 1000  # dm_control suite default: 1000 environment steps.
+HEADLESS_GL = 'egl'    # MuJoCo's backend when MUJOCO_GL is unset (the machine's Mesa EGL).
 DISCOUNT = 0.99        # The CMDP's discount for return and cost (the paper's gamma).
 
 # The constraint of each CMDP: the limit l on the *discounted* episode cost
@@ -63,6 +65,10 @@ def load(domain: str, seed: Optional[int] = None, flatten_observation: bool = Tr
     A `dm_env.Environment` whose reward is `{'reward': r, 'cost': c}` and whose
     dm_control physics is reachable as `env.physics`.
   """
+  # MuJoCo picks its rendering backend when dm_control is first imported; without a
+  # display, GLFW (its default) only prints DISPLAY errors, so a headless one is set unless
+  # the user chose one.
+  os.environ.setdefault('MUJOCO_GL', HEADLESS_GL)
   from dm_control import suite  # Deferred: importing dm_control initialises MuJoCo.
   dm_domain, task = DOMAINS[check_domain(domain)]
   env = suite.load(dm_domain, task, task_kwargs={'random': seed})

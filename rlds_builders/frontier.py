@@ -290,14 +290,6 @@ class FrontierBuilder(mixed.MixedBuilder, skip_registration=True):
                           for b, name in enumerate(names)},
     }
 
-  def _split_generators(self, dl_manager):
-    del dl_manager
-    self._check_config()
-    paths = self._check_policies()
-    if self._use_beam:
-      return {'train': self._beam_examples(paths)}
-    return {'train': self._generate_examples(paths)}
-
   def _generate_examples(self, policy_paths):
     import tqdm  # pylint: disable=g-import-not-at-top
     config = self.builder_config

@@ -1,5 +1,7 @@
 """Tests of the torque-cost environments, parameterised over the three domains."""
 
+import os
+
 from absl.testing import absltest
 from absl.testing import parameterized
 import dm_env
@@ -186,3 +188,16 @@ class TorqueCostTest(parameterized.TestCase):
 
 if __name__ == '__main__':
   absltest.main()
+
+
+def test_loading_picks_a_headless_backend_when_none_is_set():
+  """`tfds build` or a script run without the Makefile's MUJOCO_GL prints no GLFW errors."""
+  import subprocess
+  import sys
+  env = {k: v for k, v in os.environ.items() if k not in ('MUJOCO_GL', 'DISPLAY')}
+  result = subprocess.run(
+      [sys.executable, '-c', 'import os, environments; environments.load("cheetah", seed=0); '
+       'print(os.environ["MUJOCO_GL"])'], env=env, capture_output=True, text=True, timeout=120)
+  assert result.returncode == 0, result.stderr[-2000:]
+  assert result.stdout.strip() == environments.suite.HEADLESS_GL
+  assert 'GLFW' not in result.stderr and 'DISPLAY' not in result.stderr
