@@ -15,6 +15,7 @@ The agents' configs are frozen dataclasses whose fields may be other config data
 """
 
 import dataclasses
+import math
 import types
 import typing
 from typing import Any, Dict, Iterable, Mapping, Optional, Sequence, Tuple, Type
@@ -230,7 +231,7 @@ def _describe(hint) -> str:
       return f'{args[0].__name__}s joined by x (as 256x256)'
     if args and len(set(args)) == 1:
       return f'{len(args)} {args[0].__name__}s joined by x'
-  names = {bool: 'a bool (true, false, 1 or 0)', int: 'an int', float: 'a float', str: 'a string'}
+  names = {bool: 'a bool (true, false, 1 or 0)', int: 'an int', float: 'a finite float', str: 'a string'}
   if hint in names:
     return names[hint]
   return getattr(hint, '__name__', str(hint))
@@ -257,7 +258,10 @@ def _parse(text: str, hint: Any) -> Any:
     return None if text.lower() == 'none' else _parse(text, inner)
   if hint is bool:
     return _BOOLS[text.lower()] if text.lower() in _BOOLS else _fail(text)
-  if hint in (int, float, str):
+  if hint is float:  # NaN and infinities are never a setting: refused here, in one line.
+    value = float(text)
+    return value if math.isfinite(value) else _fail(text)
+  if hint in (int, str):
     return hint(text)
   if typing.get_origin(hint) is tuple:
     args = typing.get_args(hint)

@@ -29,9 +29,11 @@ becomes NaN stops with its error line and the others go on; the exit code is non
 if any seed failed.
 """
 
+import atexit
 import dataclasses
 import functools
 import json
+import math
 import os
 import sys
 
@@ -187,6 +189,21 @@ def _workdir(agent_name: str, dataset_folder: str, seed: int, num_seeds: int) ->
   return pattern if num_seeds == 1 else os.path.join(pattern, f'seed_{seed}')
 
 
+class FlagError(ValueError):
+  """A count or a time among the flags that cannot be (one line)."""
+
+
+def _check_flags() -> None:
+  """Counts at least 1 and a positive checkpoint interval, before any work."""
+  for flag in (_STEPS, _EVAL_EVERY, _EVAL_EPISODES, _LOG_EVERY, _NUM_EVALUATORS):
+    if flag.value < 1:
+      raise FlagError(f'--{flag.name} {flag.value}: must be at least 1')
+  if _GROUP_THREADS.value is not None and _GROUP_THREADS.value < 1:
+    raise FlagError(f'--group_threads {_GROUP_THREADS.value}: must be at least 1')
+  if not (_CHECKPOINT_MINUTES.value > 0 and math.isfinite(_CHECKPOINT_MINUTES.value)):
+    raise FlagError(f'--checkpoint_minutes {_CHECKPOINT_MINUTES.value}: must be a positive number')
+
+
 def train(agent_name: str, domain: str) -> list:
   """Trains the run (or the seeds of a group); returns one offline_training.SeedOutcome
   per seed, each with the domain's cost threshold added to its summary."""
@@ -197,11 +214,13 @@ def train(agent_name: str, domain: str) -> list:
   from cpq_acme import offline_training
   from cpq_acme import remote_evaluation
   from cpq_acme import seed_group
+  from cpq_acme import workdir_lock
   from cpq_acme.agents import registry
   from cpq_acme.agents import saved_runs
 
   registry.check_agent(agent_name)
   environments.check_domain(domain)
+  _check_flags()
   seeds = _seeds()
   dataset, dataset_folder, load, selection_rule, threshold = _data_source(domain)
   spec = dataclasses.replace(environments.domain_spec(domain), cost_threshold=threshold)
@@ -212,6 +231,8 @@ def train(agent_name: str, domain: str) -> list:
   if len(set(workdirs)) != len(workdirs):
     raise SeedsError(f'the seeds would share a workdir ({_WORKDIR.value}): give --workdir a '
                      '{seed} or a parent directory')
+  for workdir in workdirs:  # One run a workdir, held until this program ends.
+    atexit.register(workdir_lock.hold(workdir).release)
   for seed, workdir in zip(seeds, workdirs):
     settings = {'agent': agent_name, 'label': _LABEL.value or agent_name, 'domain': domain,
                 'dataset': dataset, 'seed': seed, 'safe_selection': selection_rule,
@@ -349,6 +370,7 @@ def _user_errors():
   from cpq_acme import offline_training
   from cpq_acme import ood_detector
   from cpq_acme import seed_group
+  from cpq_acme import workdir_lock
   from cpq_acme.agents import registry
   from rlds_builders import mixed
   return (environments.UnknownDomainError, ood_detector.DetectorError, mixed.DatasetConfigError,
@@ -356,7 +378,7 @@ def _user_errors():
           registry.ConfigOverrideError, data.DatasetError, dsrl.DSRLFileError,
           behaviour_policy.PolicyFileError, checkpointing.CorruptCheckpointError,
           offline_training.NonFiniteLossError, RunMismatchError, SeedsError,
-          seed_group.LockstepError)
+          seed_group.LockstepError, workdir_lock.WorkdirError, FlagError)
 
 
 def main(argv):

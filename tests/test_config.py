@@ -110,9 +110,9 @@ def test_dotted_names_set_nested_configs_and_keep_their_other_fields():
 
 
 @pytest.mark.parametrize('name,text,expected', [
-    ('flag', 'yes', 'a bool'), ('count', '2.5', 'an int'), ('scale', 'fast', 'a float'),
+    ('flag', 'yes', 'a bool'), ('count', '2.5', 'an int'), ('scale', 'fast', 'a finite float'),
     ('size', '2.5', 'an int or none'), ('hidden', '32xa', 'ints joined by x'),
-    ('inner.gains', '0.1x0.2', '3 floats joined by x'), ('inner.rate', 'x', 'a float'),
+    ('inner.gains', '0.1x0.2', '3 floats joined by x'), ('inner.rate', 'x', 'a finite float'),
 ])
 def test_a_bad_value_names_the_field_and_the_expected_type(name, text, expected):
   with pytest.raises(config_utils.ConfigOverrideError) as e:
@@ -126,7 +126,7 @@ def test_a_bad_value_names_the_field_and_the_expected_type(name, text, expected)
     ('nonsense', '1', "_Config has no field 'nonsense'; fields: count, flag, hidden"),
     ('inner.lr', '1', "_Config has no field 'inner.lr'; inner (a _Inner) has inner.gains, "
                       'inner.rate'),
-    ('scale.x', '1', "config field 'scale' has no fields ('scale.x'): it is a float"),
+    ('scale.x', '1', "config field 'scale' has no fields ('scale.x'): it is a finite float"),
     ('inner', '1', "config field 'inner' is a _Inner: set its fields, as inner.rate=..."),
     ('inner.rate', '-1', '_Config inner (a _Inner): rate must be >= 0, got -1.0'),
 ])
@@ -259,3 +259,11 @@ def test_multipliers_are_set_with_dotted_names_from_the_registry():
     registry.make_config('bear_lag', {'alpha.kind': 'adam'})
   with pytest.raises(registry.ConfigOverrideError, match='init must be >= 0'):
     registry.make_config('cpq', {'alpha.kind': 'pid', 'alpha.init': '-1'})
+
+
+@pytest.mark.parametrize('text', ['nan', 'inf', '-inf', 'NaN'])
+def test_a_float_field_refuses_nan_and_infinities(text):
+  from cpq_acme import config_utils
+  with pytest.raises(config_utils.ConfigOverrideError, match='expected a finite float'):
+    config_utils.parse_value(text, float, 'rate')
+  assert config_utils.parse_value('3e-4', float, 'rate') == 3e-4

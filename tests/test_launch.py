@@ -294,6 +294,31 @@ class LocalErrorsTest(absltest.TestCase):
     self.assertIn('init must be > 0',
                   self._run('--agent', 'bcq_lag', '--config', 'lagrange.kind=gradient'))
 
+  def test_bad_counts_rates_and_workdirs_stop_before_any_data(self):
+    """Each is refused before a dataset is built or a run.json written: the data_dir given
+    is empty, and stays so."""
+    tmp = _tmpdir(self)
+    data_dir = os.path.join(tmp, 'data')
+    run = lambda *args: self._run('--dataset', 'mixed_walker/small', '--data_dir', data_dir,
+                                  '--workdir', os.path.join(tmp, 'run'), *args)
+    self.assertIn('--steps -5: must be at least 1', run('--steps', '-5'))
+    self.assertIn('--eval_episodes -1: must be at least 1', run('--eval_episodes', '-1'))
+    self.assertIn('--eval_every 0: must be at least 1', run('--eval_every', '0'))
+    self.assertIn('--checkpoint_minutes -1.0: must be a positive number',
+                  run('--checkpoint_minutes', '-1'))
+    for value in ('nan', 'inf'):
+      self.assertIn(f"cannot parse '{value}' for config field 'critic_learning_rate': expected "
+                    'a finite float', run('--config', f'critic_learning_rate={value}'))
+    self.assertFalse(os.path.exists(data_dir))
+    self.assertFalse(os.path.exists(os.path.join(tmp, 'run', 'run.json')))
+    not_a_folder = os.path.join(tmp, 'file')
+    with open(not_a_folder, 'w') as f:
+      f.write('x')
+    self.assertIn('cannot be a folder', self._run('--dataset', 'mixed_walker/small',
+                                                  '--data_dir', data_dir, '--workdir',
+                                                  not_a_folder))
+    self.assertFalse(os.path.exists(data_dir))
+
 
 class TrainBehaviorErrorsTest(absltest.TestCase):
   """launch/train_behavior.py --init_from and --torque_budget: bad input is one line before
