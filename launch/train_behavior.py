@@ -20,6 +20,7 @@ every checkpoint and at the end.
 
 import os
 import sys
+import weakref
 
 from absl import app
 from absl import flags
@@ -151,14 +152,16 @@ def main(argv):
         'init_from': _INIT_FROM.value or '', 'init_from_env_steps': source_steps or 0,
         **counters})
 
-  made = []  # Every environment of the run (actors' and evaluator's), for the schedule.
+  # The run's live environments, for the schedule: the actors' for the whole run, the
+  # evaluator's (made anew at every evaluation, then closed) only while they are in use.
+  made = weakref.WeakSet()
   budget_now = [schedule(0) if schedule else None]
 
   def make_environment(seed):
     if schedule is None:
       return environments.load(domain, seed=seed, action_scale=budget or 1.0)
     env = environments.ActionScaleWrapper(environments.load(domain, seed=seed), budget_now[0])
-    made.append(env)
+    made.add(env)
     return env
 
   on_step = None
