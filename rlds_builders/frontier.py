@@ -266,11 +266,6 @@ class FrontierBuilder(mixed.MixedBuilder, skip_registration=True):
     })
     return paths
 
-  def _num_workers_for(self, groups: int) -> int:
-    if self._num_workers is not None:
-      return self._num_workers
-    return max(1, min(os.cpu_count() or 1, groups // 2))
-
   def _record(self, behaviour: np.ndarray, costs: np.ndarray, returns: np.ndarray,
               kept: flattening.Flattening, names: List[str]) -> None:
     """In metadata.json: every candidate's (behaviour, discounted cost, return, kept), for

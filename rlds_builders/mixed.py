@@ -330,12 +330,17 @@ class MixedBuilder(tfds.core.GeneratorBasedBuilder, skip_registration=True):
     self.info.metadata['counts'] = counts
     return transform
 
+  def _num_workers_for(self, groups: int) -> int:
+    """The rollout processes for `groups` groups of episodes: the builder's `num_workers`,
+    else one a core, with at least 2 groups each to pay for its start."""
+    if self._num_workers is not None:
+      return self._num_workers
+    return max(1, min(os.cpu_count() or 1, groups // 2))
+
   def _generate_examples(self, policy_paths):
-    num_workers = self._num_workers
-    if num_workers is None:  # One a core, with at least 2 groups each to pay for its start.
-      groups = 2 * -(-self.builder_config.transitions_per_policy
-                     // (environments.EPISODE_LENGTH * self._num_envs))
-      num_workers = max(1, min(os.cpu_count() or 1, groups // 2))
+    groups = 2 * -(-self.builder_config.transitions_per_policy
+                   // (environments.EPISODE_LENGTH * self._num_envs))
+    num_workers = self._num_workers_for(groups)
     counts = {kind: {'episodes': 0, 'transitions': 0} for kind in KINDS}
     self.info.metadata['counts'] = counts  # Written with dataset_info after generation.
     for episode in rollouts.generate_episodes(self.DOMAIN, self.builder_config, policy_paths,
