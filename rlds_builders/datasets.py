@@ -10,6 +10,7 @@ Two families, each a TFDS builder a domain:
 Launchers name a dataset once and ask this module to build (or check) it.
 """
 
+import os
 from typing import NamedTuple, Optional
 
 import environments
@@ -82,7 +83,6 @@ def builder_class(name: DatasetName):
 
 def dataset_dir(name: DatasetName, data_dir: Optional[str] = None) -> str:
   """Where the prepared dataset is (or will be): `<data_dir>/<builder>/<config>/<version>`."""
-  import os  # pylint: disable=g-import-not-at-top
   return os.fspath(builder_class(name)(data_dir=data_dir, config=name.config).data_dir)
 
 
