@@ -93,6 +93,37 @@ def _support_gap(workdir, data_dir, output):
     return list(csv.DictReader(f))
 
 
+# Behaviour must not change: each agent's smoke run writes the learner and evaluation rows
+# recorded in tests/golden/ (clock columns aside), to float32 precision. After a change
+# meant to alter a learner, rewrite them: CPQ_ACME_WRITE_GOLDEN=1 pytest -m slow -k
+# trains_evaluates tests/test_local_smoke.py, and say why in the commit.
+_GOLDEN = os.path.join(_ROOT, 'tests', 'golden')
+_CLOCK_COLUMNS = ('learner_walltime', 'steps_per_second')
+
+
+def _check_golden(workdir, agent):
+  for name in ('learner.csv', 'evaluation.csv'):
+    with open(os.path.join(workdir, name), newline='') as f:
+      rows = [{k: v for k, v in r.items() if k not in _CLOCK_COLUMNS}
+              for r in csv.DictReader(f)]
+    path = os.path.join(_GOLDEN, f'{agent}_{name}')
+    if os.environ.get('CPQ_ACME_WRITE_GOLDEN'):
+      os.makedirs(_GOLDEN, exist_ok=True)
+      with open(path, 'w', newline='') as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+      continue
+    with open(path, newline='') as f:
+      golden = list(csv.DictReader(f))
+    assert [list(r) for r in rows] == [list(r) for r in golden], (name, 'columns changed')
+    assert len(rows) == len(golden), (name, len(rows), len(golden))
+    for row, want in zip(rows, golden):
+      for key, value in want.items():
+        assert float(row[key]) == pytest.approx(float(value), rel=1e-5, abs=1e-6,
+                                                nan_ok=True), (name, key, row, want)
+
+
 # The agents whose cost targets choose among candidates at s' (launch/target_bias.py).
 _TARGET_BIAS = ('bcq_lag', 'bear_lag')
 
@@ -109,6 +140,7 @@ def test_agent_trains_evaluates_logs_and_resumes(agent, data_dir, tmp_path):
   final = _local(data_dir, workdir, agent,
                  *(['--keep_evaluation_checkpoints'] if agent in _TARGET_BIAS else []))
   assert final.startswith('final return') and f'at learner step {_STEPS}' in final, final
+  _check_golden(workdir, agent)
 
   with open(os.path.join(workdir, 'evaluation.csv'), newline='') as f:
     rows = list(csv.DictReader(f))
