@@ -20,7 +20,7 @@ _POLICY_DIR = flags.DEFINE_string(
     'policy_dir', os.path.join(_ROOT, 'rlds_builders', 'behaviour_policies'), 'Policy files.')
 _PATTERN = flags.DEFINE_string(
     'policy_path', '{policy_dir}/{domain}_{kind}.npz',
-    'Where each policy file is; v2 runs: rlds_builders/behaviour_policies/v2/{domain}_{kind}/policy.npz.')
+    'Where each policy file is; the committed ones: rlds_builders/behaviour_policies/{domain}_{kind}.npz.')
 _OUTPUT = flags.DEFINE_string('output', os.path.join(_ROOT, 'results', 'behaviour_policies.csv'),
                               'CSV table to write.')
 _SEED = flags.DEFINE_integer('seed', 20_000, 'Seed of the evaluation episodes.')

@@ -19,7 +19,7 @@ for spec in ${SPECS:-cheetah:0.2,0.3 walker:0.2,0.3 hopper:0.15,0.25}; do
   .venv/bin/python launch/sweep_safe_limits.py --domain "$d" --torque_budgets "$k" \
     --steps "${STEPS:-40000}" --num_cpus 2 --tag warm \
     --init_from "rlds_builders/behaviour_policies/v2/${d}_unsafe" \
-    --unsafe_policy "rlds_builders/behaviour_policies/v2/${d}_unsafe/policy.npz" \
+    --unsafe_policy "rlds_builders/behaviour_policies/${d}_unsafe.npz" \
     > "runs/behaviour_v2/sweep/${d}_budget_warm.log" 2>&1
   echo "$(date -Is) $d budget sweep exit $?"
 done
