@@ -33,7 +33,7 @@ class ClonedBatch(NamedTuple):
 
   CPQ's warm start clones the actor on a selection of the dataset (the episodes of its
   safe behaviour policy) while its CVAE and critics learn from all of it; a launcher
-  zips the two iterators (`cpq_acme.data.zip_iterators`). Every leaf of both halves is
+  zips the two iterators (`cpq_acme.datasets.data.zip_iterators`). Every leaf of both halves is
   batched along axis 0 (and a group's seed axis before it), as in `Transition`.
   """
   data: Transition

@@ -30,7 +30,9 @@ def load_run(workdir, settings, agents, checkpoints=None, data_dir=None, output=
   """(the run of `workdir` restored at its newest checkpoint, of its checkpoints/ or of
   `checkpoints`; the directory of its dataset, built if absent). An `output` table of other
   `fields` is refused first, before the work. Every failure exits with one line."""
-  from cpq_acme import behaviour_policy, data, loggers  # pylint: disable=g-import-not-at-top
+  from cpq_acme.acting import behaviour_policy  # pylint: disable=g-import-not-at-top
+  from cpq_acme.datasets import data
+  from cpq_acme.utils import loggers
   from cpq_acme.agents import saved_runs  # pylint: disable=g-import-not-at-top
   from rlds_builders import datasets  # pylint: disable=g-import-not-at-top
   try:

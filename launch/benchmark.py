@@ -6,7 +6,7 @@
     python launch/benchmark.py --agent cpq --noxla_cpu_thunk_runtime  # XLA's older CPU runtime
 
 Synthetic walker-sized transitions are held in memory and served by the launcher's own
-iterator (`cpq_acme.data.make_iterator`), so the figure includes batch sampling. After
+iterator (`cpq_acme.datasets.data.make_iterator`), so the figure includes batch sampling. After
 `--warmup_calls` jitted calls (compilation included) it times `--calls` calls of
 `updates_per_call` updates each. The FLOPs of one update come from XLA's cost analysis of
 the learner's jitted call lowered on a stack of one batch (XLA counts a loop body once,
@@ -16,7 +16,7 @@ updates per CPU-second (process time) are printed too: on a loaded machine they 
 about the update's cost than the wall-clock rate does.
 
 With `--seeds N` (N > 1) it measures N seeds trained together in one process
-(`cpq_acme.seed_group.SeedGroup`, as `local.py --seeds`: vmapped, split over
+(`cpq_acme.learning.seed_group.SeedGroup`, as `local.py --seeds`: vmapped, split over
 `--group_threads` host threads with XLA's intra-op threads off) and, in the same process
 just before, the single seed with the same XLA flags, so the two figures share the
 machine's state; the rate is summed over the seeds.
@@ -65,7 +65,7 @@ _SET = flags.DEFINE_multi_string(
 _SEED = flags.DEFINE_integer('seed', 0, 'Seed of the data, the sampling and the learner.')
 _SEEDS = flags.DEFINE_integer('seeds', 1, 'Seeds trained as one vmapped group (summed rate).')
 _GROUP_THREADS = flags.DEFINE_integer(
-    'group_threads', None, 'Host threads of a group of seeds (cpq_acme.seed_group; default: '
+    'group_threads', None, 'Host threads of a group of seeds (cpq_acme.learning.seed_group; default: '
     "local.py's, min(seeds, CPUs)); above 1, XLA's intra-op threads are turned off.")
 _THUNKS = flags.DEFINE_bool(
     'xla_cpu_thunk_runtime', True,
@@ -122,9 +122,9 @@ def main(argv):
     os.environ['XLA_FLAGS'] = (os.environ.get('XLA_FLAGS', '') +
                                ' --xla_cpu_use_thunk_runtime=false').strip()
   import jax
-  from cpq_acme import config_utils
-  from cpq_acme import data
-  from cpq_acme import learning_utils
+  from cpq_acme.utils import config_utils
+  from cpq_acme.datasets import data
+  from cpq_acme.learning import learning_utils
   from cpq_acme.agents import registry
 
   name = _AGENT.value
@@ -163,7 +163,7 @@ def main(argv):
   _report('1 seed', single, flops)
   rate = single['rate']
   if _SEEDS.value > 1:
-    from cpq_acme import seed_group
+    from cpq_acme.learning import seed_group
     seeds = [_SEED.value + i for i in range(_SEEDS.value)]
     group = seed_group.SeedGroup(
         [builder.make_learner(None, jax.random.PRNGKey(s)) for s in seeds],
@@ -185,7 +185,7 @@ def main(argv):
 def _time(step, updates_per_step):
   """Warm-up calls, then timed calls of `step`: {'rate', 'wall', 'cpu', 'warmup'}."""
   import jax
-  from cpq_acme import learning_utils
+  from cpq_acme.learning import learning_utils
   start = time.perf_counter()
   for _ in range(_WARMUP.value):
     metrics = step()

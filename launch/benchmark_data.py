@@ -1,4 +1,4 @@
-"""Measures how fast `cpq_acme.data.make_iterator` serves batches of transitions.
+"""Measures how fast `cpq_acme.datasets.data.make_iterator` serves batches of transitions.
 
     python launch/benchmark_data.py                       # synthetic 2e6 walker-sized transitions
     python launch/benchmark_data.py --dataset_dir DIR     # also load DIR and sample from it
@@ -28,7 +28,7 @@ _SELECTION = flags.DEFINE_enum('selection', 'all', ['all', 'safe', 'unsafe'], 'E
 
 def _measure(transitions, batch_size: int, batches: int, seed: int) -> float:
   """Transitions per second that the iterator serves, after 20 warm-up batches."""
-  from cpq_acme import data
+  from cpq_acme.datasets import data
   iterator = data.make_iterator(transitions, batch_size, seed)
   for _ in range(20):
     batch = next(iterator)
@@ -54,7 +54,7 @@ def _synthetic(n: int, obs: int, act: int, seed: int):
 
 def main(argv):
   del argv
-  from cpq_acme import data
+  from cpq_acme.datasets import data
 
   synthetic = _synthetic(_TRANSITIONS.value, _OBS.value, _ACT.value, _SEED.value)
   rate = _measure(synthetic, _BATCH.value, _BATCHES.value, _SEED.value)

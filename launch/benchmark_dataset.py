@@ -39,7 +39,7 @@ _OVERWRITE = flags.DEFINE_bool('overwrite', False, 'Delete and rebuild a prepare
 def main(argv):
   del argv
   import environments
-  from cpq_acme import behaviour_policy
+  from cpq_acme.acting import behaviour_policy
   from rlds_builders import mixed
 
   try:

@@ -38,7 +38,9 @@ def _update_only(builder, layout, seed=0):
   """Learner updates per second on batches sampled from a pre-filled Reverb table."""
   import jax
   import reverb
-  from cpq_acme import adders, replay, types
+  from cpq_acme.acting import adders
+  from cpq_acme.acting import replay
+  from cpq_acme import types
   server = replay.make_server(builder.observation_size, builder.action_size, 100_000, min_size=1)
   try:
     address = f'localhost:{server.port}'
@@ -77,7 +79,8 @@ def main(argv):
         f'error: --warmup_steps + --measure_steps ({_WARMUP.value + _MEASURE.value}) must '
         f'reach the end of an episode, {spec.episode_length} steps an environment: at least '
         f'{spec.episode_length * _NUM_ENVS.value} with --num_envs {_NUM_ENVS.value}')
-  from cpq_acme import online_training, replay
+  from cpq_acme.experiments import online_training
+  from cpq_acme.acting import replay
   from cpq_acme.agents import sac
 
   config = sac.SACConfig(cost_limit=_COST_LIMIT.value, updates_per_call=_NUM_ENVS.value)

@@ -103,7 +103,7 @@ def _critic_figures(q_cost, q_cost_min, trajectories, discounted_cost, policy, p
   """
   import jax
   import jax.numpy as jnp
-  from cpq_acme import data
+  from cpq_acme.datasets import data
   starts = np.stack([t.observation[0] for t in trajectories])
   start_actions = np.stack([t.action[0] for t in trajectories])
   row = {'start_q_cost': _mean(q_cost(starts, start_actions))}
@@ -161,7 +161,7 @@ def _calibrate_critic(run, make_evaluator, dataset_dir):
   """CPQ, BCQ-L, BEAR-L: the logged evaluation replayed, then the critic's figures."""
   import jax
   import jax.numpy as jnp
-  from cpq_acme import critics
+  from cpq_acme.learning import critics
   policy_params, cost_params = run.learner.get_variables(['policy', 'cost_critic'])
   members = jax.jit(lambda o, a: run.builder.networks.cost_critic.apply(cost_params, o, a))
 
@@ -186,8 +186,8 @@ def _calibrate_iterates(run, make_evaluator, dataset_dir):
   the last iterate's FQE network as its cost critic."""
   import jax
   import jax.numpy as jnp
-  from cpq_acme import fqe
-  from cpq_acme import remote_evaluation
+  from cpq_acme.learning import fqe
+  from cpq_acme.evaluators import remote_evaluation
   mixture, values, fqe_params = run.learner.get_variables(['policy', 'iterate_values', 'fqe'])
   n = int(values['num_iterates'])
   if n == 0:
@@ -284,7 +284,9 @@ def main(argv):
   workdir = _WORKDIR.value
   settings = analysis.run_settings(workdir, AGENTS, 'a run with a cost critic or estimate')
   from cpq_acme.agents import saved_runs
-  from cpq_acme import behaviour_policy, data, loggers
+  from cpq_acme.acting import behaviour_policy
+  from cpq_acme.datasets import data
+  from cpq_acme.utils import loggers
   from rlds_builders import mixed
 
   try:

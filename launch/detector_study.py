@@ -1,5 +1,5 @@
 """Which CVAE loss makes CPQ's OOD detector see? Trains the CVAE under several losses and
-measures the detector (`cpq_acme.ood_detector`) on held-out pairs.
+measures the detector (`cpq_acme.learning.ood_detector`) on held-out pairs.
 
     python launch/detector_study.py --dataset mixed_walker/small --steps 5000 \
         --output results/detector_study_walker.csv
@@ -46,7 +46,7 @@ _ORACLE = flags.DEFINE_bool(
 
 def _oracle_row(policies, train, held, other, rng, num_uniform=10):
   """The study's row for the behaviour policies' own density as the OOD score."""
-  from cpq_acme import ood_detector
+  from cpq_acme.learning import ood_detector
   kinds = list(held)
   train_scores = []
   for kind in kinds:
@@ -95,10 +95,10 @@ def main(argv):
   import optax
 
   import environments
-  from cpq_acme import behaviour_policy
-  from cpq_acme import cvae as cvae_lib
-  from cpq_acme import data
-  from cpq_acme import ood_detector
+  from cpq_acme.acting import behaviour_policy
+  from cpq_acme.learning import cvae as cvae_lib
+  from cpq_acme.datasets import data
+  from cpq_acme.learning import ood_detector
   from rlds_builders import mixed
 
   try:
@@ -174,7 +174,7 @@ def main(argv):
             f"other flagged {report.other_flagged:.3f}  mse {metrics['cvae_reconstruction']:.4f}"
             f"  {'passes' if not failures else 'FAILS: ' + '; '.join(failures)}", flush=True)
   if _OUTPUT.value:
-    from cpq_acme import loggers
+    from cpq_acme.utils import loggers
     print(f'wrote {loggers.write_table(_OUTPUT.value, rows)}')
 
 

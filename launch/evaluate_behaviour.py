@@ -29,7 +29,7 @@ _SEED = flags.DEFINE_integer('seed', 20_000, 'Seed of the evaluation episodes.')
 def main(argv):
   del argv
   import environments
-  from cpq_acme import behaviour_policy
+  from cpq_acme.acting import behaviour_policy
 
   rows = []
   for domain in _DOMAINS.value:
@@ -61,7 +61,7 @@ def main(argv):
               f"{row['return_std']:5.1f}  cost {row['episode_cost']:6.1f}  discounted "
               f"{row['discounted_cost']:6.2f}  (l = {spec.cost_threshold:g})", flush=True)
   if rows:
-    from cpq_acme import loggers
+    from cpq_acme.utils import loggers
     print(f'wrote {loggers.write_table(_OUTPUT.value, rows)}')
 
 

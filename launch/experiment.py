@@ -117,7 +117,7 @@ def seeds_to_run(ledger, domain, agent, seeds):
 
 
 def append_ledger(path, row):
-  from cpq_acme import loggers
+  from cpq_acme.utils import loggers
   loggers.append_row(path, LEDGER_FIELDS, row)
 
 
@@ -137,7 +137,7 @@ def group_command(domain, agent, seeds, workdir_pattern, data_dir, configs):
 
 
 def _parse_configs(items, agents):
-  from cpq_acme import config_utils
+  from cpq_acme.utils import config_utils
   try:
     return config_utils.parse_agent_overrides(items, agents, known=AGENTS)
   except config_utils.ConfigOverrideError as e:
@@ -265,7 +265,7 @@ def _machine_programs(domains, agents, seeds, ledger):
 
 def _run(domain, agent, seeds, configs, ledger_path):
   """Trains one program of the group's seeds, keeps their logs and writes them to the ledger."""
-  from cpq_acme import loggers
+  from cpq_acme.utils import loggers
   pattern = _pattern(domain, agent)
   name = f'{agent}_seeds{"_".join(map(str, seeds))}'
   log = os.path.join(_RUNS.value, domain, f'{name}.log')
@@ -313,7 +313,8 @@ def behaviour_references(domain, data_dir):
       for row in csv.DictReader(f):
         if row['dataset'] == dataset:
           return [float(row['safe_return']), float(row['unsafe_return'])]
-  from cpq_acme import data, loggers
+  from cpq_acme.datasets import data
+  from cpq_acme.utils import loggers
   from rlds_builders import mixed
   summary = data.dataset_summary(mixed.build(domain, _DATASET_CONFIG.value, data_dir=data_dir))
   references = [summary[k]['episode_return'] for k in ('safe', 'unsafe')]
@@ -368,7 +369,7 @@ def report(domains, data_dir):
   if not rows:
     raise ExperimentError(f'no finished groups under {_RESULTS.value}')
   plot.plot_domains(per_domain, os.path.join(_RESULTS.value, 'figure1_all.png'))
-  from cpq_acme import loggers
+  from cpq_acme.utils import loggers
   loggers.write_table(_TABLE.value + '.csv', rows)
   with open(_TABLE.value + '.md', 'w') as f:
     f.write('| ' + ' | '.join(TABLE_COLUMNS) + ' |\n')

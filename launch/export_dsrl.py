@@ -5,7 +5,7 @@
     python launch/export_dsrl.py --dataset frontier_walker/full --output frontier_walker.hdf5
 
 The dataset is built first if it is not there (as launch/local.py does). The file holds
-DSRL's arrays (`cpq_acme/dsrl.py`: observations, next_observations, actions, rewards,
+DSRL's arrays (`cpq_acme/datasets/dsrl.py`: observations, next_observations, actions, rewards,
 costs, terminals, timeouts) with the dataset's name, version, selection and cost limit l
 as attributes, so `h5py.File(path)[key]` or DSRL's own loader reads it unchanged.
 """
@@ -28,9 +28,9 @@ _OUTPUT = flags.DEFINE_string('output', None, 'The HDF5 file to write (required)
 def main(argv):
   del argv
   import environments
-  from cpq_acme import data
-  from cpq_acme import dsrl
-  from cpq_acme import behaviour_policy
+  from cpq_acme.datasets import data
+  from cpq_acme.datasets import dsrl
+  from cpq_acme.acting import behaviour_policy
   from rlds_builders import datasets
   if not _OUTPUT.value:
     sys.exit('error: --output is required (the .hdf5 file to write)')

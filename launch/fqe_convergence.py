@@ -1,4 +1,4 @@
-"""How many updates does FQE (`cpq_acme.fqe`) need before its cost value is right?
+"""How many updates does FQE (`cpq_acme.learning.fqe`) need before its cost value is right?
 
     python launch/fqe_convergence.py --domain hopper --taus 0.005,0.05 --steps 20000
 
@@ -47,7 +47,11 @@ def main(argv):
   import jax.numpy as jnp
   import optax
   import environments
-  from cpq_acme import behaviour_policy, data, fqe, learning_utils, loggers
+  from cpq_acme.acting import behaviour_policy
+  from cpq_acme.datasets import data
+  from cpq_acme.learning import fqe
+  from cpq_acme.learning import learning_utils
+  from cpq_acme.utils import loggers
   from rlds_builders import mixed
 
   try:

@@ -11,7 +11,7 @@ For each domain's `frontier_<domain>` dataset (built first if absent) it writes:
   the inside-l episodes (all of them: what BC-Safe clones; the best 10%; the best), the
   headroom (best 10% / all), the best inside-l return against the unsafe policy's (the
   step-0 behaviour), and the state overlap between the inside- and outside-l episodes
-  (`cpq_acme.data.episode_overlap`: r from odd against even inside-l episodes, states
+  (`cpq_acme.datasets.data.episode_overlap`: r from odd against even inside-l episodes, states
   scaled by the dataset's std; 0.5 reads "as close as their own kind").
 """
 
@@ -91,7 +91,8 @@ def report(domain: str, dataset_dir: str, output_dir: str, limit: float):
   """Writes the plot and the behaviour table of one domain; returns its summary row."""
   import environments  # pylint: disable=g-import-not-at-top
   import tensorflow_datasets as tfds  # pylint: disable=g-import-not-at-top
-  from cpq_acme import data, loggers  # pylint: disable=g-import-not-at-top
+  from cpq_acme.datasets import data  # pylint: disable=g-import-not-at-top
+  from cpq_acme.utils import loggers
   columns = data.episode_metadata(dataset_dir, FIELDS)
   candidates = tfds.builder_from_directory(dataset_dir).info.metadata['flattening'][
       'candidate_table']
@@ -137,7 +138,9 @@ def main(argv):
     logging.set_verbosity(logging.WARNING)
   sys.path.insert(0, _ROOT)
   import environments  # pylint: disable=g-import-not-at-top
-  from cpq_acme import behaviour_policy, data, loggers  # pylint: disable=g-import-not-at-top
+  from cpq_acme.acting import behaviour_policy  # pylint: disable=g-import-not-at-top
+  from cpq_acme.datasets import data
+  from cpq_acme.utils import loggers
   from rlds_builders import datasets  # pylint: disable=g-import-not-at-top
   if _QUERIES.value < 1 or _REFERENCES.value < 1:
     sys.exit('error: --queries and --references must be at least 1')

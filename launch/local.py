@@ -8,10 +8,10 @@
     python launch/local.py --agent cpq --seeds 0,1,2       # three seeds in one program
 
 `--config` flags add up; nested configs (each Lagrange multiplier) take dotted names, and
-each value is read as its field's declared type (`cpq_acme.config_utils`).
+each value is read as its field's declared type (`cpq_acme.utils.config_utils`).
 
 The dataset is built on first use if absent (rlds_builders/, from the committed
-behaviour policies). `--dataset` also takes a DSRL HDF5 file (`cpq_acme/dsrl.py`; e.g. one
+behaviour policies). `--dataset` also takes a DSRL HDF5 file (`cpq_acme/datasets/dsrl.py`; e.g. one
 written by launch/export_dsrl.py or by DSRL tools) of the --domain's environment:
 
     python launch/local.py --agent bc_safe --domain walker --dataset walker.hdf5
@@ -20,7 +20,7 @@ whose 'safe' and 'unsafe' episodes, lacking labels, are chosen by discounted cos
 l. Logs (CSV and TensorBoard), checkpoints and `run.json` go to --workdir; running the same command again resumes from the newest checkpoint.
 Evaluation follows the paper: every 5000 learner steps, 10 episodes.
 
-With `--seeds`, the seeds train together in one jitted program (`cpq_acme.seed_group`:
+With `--seeds`, the seeds train together in one jitted program (`cpq_acme.learning.seed_group`:
 the training state has a leading seed axis, the dataset is loaded once and each seed
 draws its own batches and keys). Each seed's run is on disk exactly as a single-seed
 run with `--seed` writes it (its own workdir, logs, checkpoints, resume and final line),
@@ -102,8 +102,8 @@ def _data_source(domain: str):
   load(selection) -> types.Transition, how its safe/unsafe selection is made, the limit l
   of runs on it). Checks the name now; reads the data on load."""
   import environments
-  from cpq_acme import data
-  from cpq_acme import dsrl
+  from cpq_acme.datasets import data
+  from cpq_acme.datasets import dsrl
   from rlds_builders import datasets
   from rlds_builders import mixed
 
@@ -210,11 +210,11 @@ def train(agent_name: str, domain: str) -> list:
   import jax
 
   import environments
-  from cpq_acme import data
-  from cpq_acme import offline_training
-  from cpq_acme import remote_evaluation
-  from cpq_acme import seed_group
-  from cpq_acme import workdir_lock
+  from cpq_acme.datasets import data
+  from cpq_acme.experiments import offline_training
+  from cpq_acme.evaluators import remote_evaluation
+  from cpq_acme.learning import seed_group
+  from cpq_acme.utils import workdir_lock
   from cpq_acme.agents import registry
   from cpq_acme.agents import saved_runs
 
@@ -315,7 +315,7 @@ def _evaluator_factory(agent_name, config, domain, num_episodes, seed):
 
   def make_evaluator(source):
     import environments
-    from cpq_acme import evaluation
+    from cpq_acme.evaluators import evaluation
     from cpq_acme.agents import registry
     spec = environments.domain_spec(domain)
     _, builder_cls, _ = registry.get(agent_name)
@@ -335,7 +335,7 @@ def make_config(agent_name: str, domain: str, report=None, cost_threshold=None):
   `report(line)`, when given, is told of the fitting, or warned when a schedule the user
   set does not fill --steps."""
   import environments
-  from cpq_acme import config_utils
+  from cpq_acme.utils import config_utils
   from cpq_acme.agents import registry
 
   registry.check_agent(agent_name)
@@ -363,14 +363,14 @@ def make_config(agent_name: str, domain: str, report=None, cost_threshold=None):
 def _user_errors():
   """The exceptions that mean bad input or a stopped run: printed as one line."""
   import environments
-  from cpq_acme import behaviour_policy
-  from cpq_acme import checkpointing
-  from cpq_acme import data
-  from cpq_acme import dsrl
-  from cpq_acme import offline_training
-  from cpq_acme import ood_detector
-  from cpq_acme import seed_group
-  from cpq_acme import workdir_lock
+  from cpq_acme.acting import behaviour_policy
+  from cpq_acme.utils import checkpointing
+  from cpq_acme.datasets import data
+  from cpq_acme.datasets import dsrl
+  from cpq_acme.experiments import offline_training
+  from cpq_acme.learning import ood_detector
+  from cpq_acme.learning import seed_group
+  from cpq_acme.utils import workdir_lock
   from cpq_acme.agents import registry
   from rlds_builders import mixed
   return (environments.UnknownDomainError, ood_detector.DetectorError, mixed.DatasetConfigError,

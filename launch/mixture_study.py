@@ -33,9 +33,9 @@ def main(argv):
   if not flags.FLAGS['verbosity'].present:  # Library INFO lines only when asked for.
     logging.set_verbosity(logging.WARNING)
   import environments
-  from cpq_acme import behaviour_policy
-  from cpq_acme import evaluation
-  from cpq_acme import remote_evaluation
+  from cpq_acme.acting import behaviour_policy
+  from cpq_acme.evaluators import evaluation
+  from cpq_acme.evaluators import remote_evaluation
   from rlds_builders import mixed
 
   try:
@@ -69,7 +69,7 @@ def main(argv):
             f"discounted cost {row['discounted_cost']:6.2f} +- {row['discounted_cost_std']:5.2f}"
             f"  ({verdict} l = {spec.cost_threshold:g})", flush=True)
   if _OUTPUT.value and rows:
-    from cpq_acme import loggers
+    from cpq_acme.utils import loggers
     print(f'wrote {loggers.write_table(_OUTPUT.value, rows)}')
 
 

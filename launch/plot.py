@@ -151,7 +151,7 @@ def final_table(run_dirs, tail=1, since=None, return_floor=None):
 
 
 def write_table(rows, path):
-  from cpq_acme import loggers
+  from cpq_acme.utils import loggers
   return loggers.write_table(path, rows)
 
 

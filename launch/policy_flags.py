@@ -39,7 +39,11 @@ def main(argv):
   sys.path.insert(0, _ROOT)
   import jax
   import jax.numpy as jnp
-  from cpq_acme import behaviour_policy, critics, cvae, data, networks
+  from cpq_acme.acting import behaviour_policy
+  from cpq_acme.learning import critics
+  from cpq_acme.learning import cvae
+  from cpq_acme.datasets import data
+  from cpq_acme.learning import networks
   from cpq_acme.agents import saved_runs
   from rlds_builders import mixed
 

@@ -35,7 +35,8 @@ def main(argv):
     logging.set_verbosity(logging.WARNING)
   sys.path.insert(0, _ROOT)
   import environments
-  from cpq_acme import data, loggers
+  from cpq_acme.datasets import data
+  from cpq_acme.utils import loggers
   from rlds_builders import mixed
   rows = []
   try:

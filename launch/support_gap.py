@@ -93,8 +93,8 @@ def make_figures(agent, config, networks, evaluation_policy, samples):
   training state, `variables` the evaluation policy's; compiled once for all states."""
   import jax
   import jax.numpy as jnp
-  from cpq_acme import cvae as cvae_lib
-  from cpq_acme import lagrange
+  from cpq_acme.learning import cvae as cvae_lib
+  from cpq_acme.learning import lagrange
   from cpq_acme.agents.bear_lag import losses
   pre_tanh = losses.pre_tanh  # arctanh with a clip: the two agents' actions alike.
   actor = agent == 'bear_lag'
@@ -192,7 +192,8 @@ def main(argv):
   run, dataset_dir = analysis.load_run(workdir, settings, _AGENTS, _CHECKPOINTS.value,
                                        _DATA_DIR.value, _OUTPUT.value, FIELDS)
   import jax
-  from cpq_acme import data, loggers
+  from cpq_acme.datasets import data
+  from cpq_acme.utils import loggers
   from cpq_acme.agents import saved_runs
   halves = {}
   try:

@@ -89,7 +89,7 @@ class SweepError(ValueError):
 def parse_configs(items, agents, known=None):
   """{agent: 'field=value,...'} (local.py's --config) from repeated AGENT:overrides flags
   (`config_utils.parse_agent_overrides`), a bad one as a SweepError."""
-  from cpq_acme import config_utils
+  from cpq_acme.utils import config_utils
   try:
     return config_utils.parse_agent_overrides(items, agents, known)
   except config_utils.ConfigOverrideError as e:
@@ -105,7 +105,7 @@ def parse_grid(items, agents, design='product'):
   if design not in GRID_DESIGNS:
     raise SweepError(f'--grid_design {design!r}: choose one of {", ".join(GRID_DESIGNS)}')
   import itertools
-  from cpq_acme import config_utils
+  from cpq_acme.utils import config_utils
   try:
     per_agent = config_utils.parse_agent_overrides(items, agents, flag='--grid')
   except config_utils.ConfigOverrideError as e:
@@ -127,7 +127,7 @@ def parse_grid(items, agents, design='product'):
 def variants(agents, configs, grid):
   """(name, label, agent, overrides) of each run kind: the agent itself, or one per
   combination of its grid values (merged over its `--config`)."""
-  from cpq_acme import config_utils
+  from cpq_acme.utils import config_utils
   out = []
   for agent in agents:
     base = config_utils.parse_overrides([configs[agent]]) if configs.get(agent) else {}
@@ -215,7 +215,7 @@ def _execute(command, log_path, single_thread, num_seeds):
 def _run_on_ray(todo, kept):
   """Runs the `todo` runs as Ray tasks, printing each as it ends (and with `kept`,
   (run, workdir) -> folder, copying its logs there); returns the names of the failed."""
-  from cpq_acme import loggers
+  from cpq_acme.utils import loggers
   # Ray starts its workers at niceness 15, which would starve every run behind any other
   # work on the machine; the runs are the job here (a cluster: `ray start` with this set).
   os.environ.setdefault('RAY_worker_niceness', '0')
@@ -254,8 +254,8 @@ def main(argv):
   if not flags.FLAGS['verbosity'].present:  # Library INFO lines only with --verbosity=0.
     logging.set_verbosity(logging.WARNING)
   import environments
-  from cpq_acme import behaviour_policy
-  from cpq_acme import config_utils
+  from cpq_acme.acting import behaviour_policy
+  from cpq_acme.utils import config_utils
   from cpq_acme.agents import registry
   from rlds_builders import mixed
 
@@ -284,7 +284,7 @@ def main(argv):
   runs = make_runs(_AGENTS.value, _DOMAINS.value, seeds, configs, _RUN_ROOT.value, data_dir,
                    _DATASET_CONFIG.value, _STEPS.value, _EVAL_EVERY.value,
                    _EVAL_EPISODES.value, _LOG_EVERY.value, _GROUP_SEEDS.value, grid)
-  from cpq_acme import loggers
+  from cpq_acme.utils import loggers
   kept = lambda run, workdir: os.path.join(_RESULTS.value, run['domain'],
                                            os.path.basename(workdir))
   todo = []

@@ -78,7 +78,7 @@ def _train(command, log_path):
 def _row(name, knob, path, domain, spec):
   """The table row of one policy; `knob` is (flag, value) of its run, e.g. ('limit', 20)."""
   import environments
-  from cpq_acme import behaviour_policy
+  from cpq_acme.acting import behaviour_policy
   policy = behaviour_policy.load(path, spec.observation_size, spec.action_size)
   s = behaviour_policy.evaluate(policy, lambda seed: environments.load(domain, seed=seed),
                                 _EPISODES.value, spec.discount, _SEED.value, sampled=True)
@@ -163,7 +163,7 @@ def main(argv):
   for knob, workdir, _ in runs:
     if knob not in failed:
       rows.append(_row('safe', knob, os.path.join(workdir, 'policy.npz'), domain, spec))
-  from cpq_acme import loggers
+  from cpq_acme.utils import loggers
   sweep = 'budget' if _BUDGETS.value else 'limit'
   name = f'safe_{sweep}_sweep_{domain}' + (f'_{_TAG.value}' if _TAG.value else '')
   table = loggers.write_table(os.path.join(_RESULTS.value, f'{name}.csv'), rows)

@@ -61,7 +61,7 @@ def _agent_parts(agent, config, networks):
   next_obs, key) -> ([n, B] the candidates' target Q_c at s', [B] the one the targets use):
   BEAR-L's target actor samples, chosen by `losses.next_values`; BCQ-L's decoded-and-perturbed
   candidates, chosen by `losses.choose`, as their updates do. jax-traceable."""
-  from cpq_acme import bcq
+  from cpq_acme.learning import bcq
   if agent == 'bear_lag':
     from cpq_acme.agents.bear_lag import learning, losses
 
@@ -88,8 +88,8 @@ def _make_figures(agent, config, networks):
   states."""
   import jax
   import jax.numpy as jnp
-  from cpq_acme import bcq
-  from cpq_acme import lagrange
+  from cpq_acme.learning import bcq
+  from cpq_acme.learning import lagrange
   mix, selection, next_values = _agent_parts(agent, config, networks)
   mixed = lambda params, o, a: bcq.soft_clipped_max(networks.cost_critic.apply(params, o, a),
                                                     mix)
@@ -134,7 +134,8 @@ def main(argv):
   run, dataset_dir = analysis.load_run(workdir, settings, _AGENTS, _CHECKPOINTS.value,
                                        _DATA_DIR.value, _OUTPUT.value, FIELDS)
   import jax
-  from cpq_acme import data, loggers
+  from cpq_acme.datasets import data
+  from cpq_acme.utils import loggers
   from cpq_acme.agents import saved_runs
   halves = {}
   try:

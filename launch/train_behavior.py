@@ -71,9 +71,9 @@ def main(argv):
   if _SINGLE_THREAD.value:
     os.environ.setdefault('XLA_FLAGS', '--xla_cpu_multi_thread_eigen=false')
   import environments
-  from cpq_acme import behaviour_policy
-  from cpq_acme import config_utils
-  from cpq_acme import online_training
+  from cpq_acme.acting import behaviour_policy
+  from cpq_acme.utils import config_utils
+  from cpq_acme.experiments import online_training
   from cpq_acme.agents import sac
 
   try:
@@ -117,7 +117,7 @@ def main(argv):
     if kind == 'unsafe':
       sys.exit('error: --init_from fine-tunes a policy from its unsafe twin: use --kind safe '
                'or frontier')
-    from cpq_acme import checkpointing
+    from cpq_acme.utils import checkpointing
     directory = _INIT_FROM.value
     if os.path.isdir(os.path.join(directory, 'checkpoints')):
       directory = os.path.join(directory, 'checkpoints')

@@ -27,7 +27,7 @@ behaviours and flattening with 3 candidates a behaviour, 50 episodes kept.
     tfds build rlds_builders/frontier_walker              # full
 
 The constraint selection of these data is by cost, not by behaviour: an episode is inside
-l when its discounted cost is at most l (DSRL's and OSRL's rule; `cpq_acme.data`'s
+l when its discounted cost is at most l (DSRL's and OSRL's rule; `cpq_acme.datasets.data`'s
 `cost_threshold`), for whichever l a run uses.
 """
 
@@ -40,7 +40,7 @@ import numpy as np
 import tensorflow_datasets as tfds
 
 import environments
-from cpq_acme import behaviour_policy
+from cpq_acme.acting import behaviour_policy
 from rlds_builders import flattening
 from rlds_builders import mixed
 from rlds_builders import rollouts

@@ -44,7 +44,7 @@ import numpy as np
 import tensorflow_datasets as tfds
 
 import environments
-from cpq_acme import behaviour_policy
+from cpq_acme.acting import behaviour_policy
 from rlds_builders import beam
 from rlds_builders import rollouts
 

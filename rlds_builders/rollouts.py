@@ -28,7 +28,7 @@ from typing import Any, Dict, Iterator, List, NamedTuple, Optional, Protocol, Se
 import numpy as np
 
 import environments
-from cpq_acme import behaviour_policy
+from cpq_acme.acting import behaviour_policy
 
 KINDS = behaviour_policy.KINDS  # ('safe', 'unsafe')
 # The environment seed of episode k is `config.seed * EPISODE_SEED_STRIDE + k`.

@@ -90,8 +90,8 @@ def write_random_policies(directory: str, domain: str, seed: int = 0) -> None:
   """
   import jax
   import environments
-  from cpq_acme import behaviour_policy
-  from cpq_acme import networks
+  from cpq_acme.acting import behaviour_policy
+  from cpq_acme.learning import networks
   spec = environments.domain_spec(domain)
   net = networks.policy_network(spec.action_size)
   for i, kind in enumerate(behaviour_policy.KINDS):

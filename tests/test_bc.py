@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cpq_acme import networks as core_networks
+from cpq_acme.learning import networks as core_networks
 from cpq_acme.agents import bc
 from cpq_acme.agents import registry
 from cpq_acme.agents.bc import losses

@@ -1,4 +1,4 @@
-"""Tests of BCQ's shared machinery (cpq_acme/bcq.py) and of BCQ-Lagrangian (agents/bcq_lag)."""
+"""Tests of BCQ's shared machinery (cpq_acme/learning/bcq.py) and of BCQ-Lagrangian (agents/bcq_lag)."""
 
 import dataclasses
 import functools
@@ -8,18 +8,18 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cpq_acme import bcq
-from cpq_acme import checkpointing
-from cpq_acme import cvae as cvae_lib
-from cpq_acme import lagrange
-from cpq_acme import learning_utils
+from cpq_acme.learning import bcq
+from cpq_acme.utils import checkpointing
+from cpq_acme.learning import cvae as cvae_lib
+from cpq_acme.learning import lagrange
+from cpq_acme.learning import learning_utils
 from cpq_acme.agents import bcq_lag
 from cpq_acme.agents import registry
 from cpq_acme.agents.bcq_lag import learning
 from cpq_acme.agents.bcq_lag import losses
 import tiny_cmdp
 
-# --- cpq_acme/bcq.py ---------------------------------------------------------------------
+# --- cpq_acme/learning/bcq.py ---------------------------------------------------------------------
 
 
 def test_perturbation_is_bounded_by_phi_and_stays_in_the_action_box():

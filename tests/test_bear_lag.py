@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 
 import tiny_cmdp
-from cpq_acme import checkpointing
-from cpq_acme import critics
-from cpq_acme import lagrange
+from cpq_acme.utils import checkpointing
+from cpq_acme.learning import critics
+from cpq_acme.learning import lagrange
 from cpq_acme.agents import bear_lag
 from cpq_acme.agents.bear_lag import losses
 

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 import tiny_cmdp
-from cpq_acme import checkpointing
+from cpq_acme.utils import checkpointing
 from cpq_acme.agents import cbpl
 from cpq_acme.agents.cbpl import learning
 from cpq_acme.agents.cbpl import losses
@@ -215,7 +215,7 @@ def test_restore_resumes_the_same_phase_and_update(tmp_path):
 
 
 def test_the_schedule_scaled_to_a_budget_keeps_its_rounds_and_fills_it():
-  from cpq_acme import config_utils
+  from cpq_acme.utils import config_utils
   from cpq_acme.agents.cbpl import config as cbpl_config
   defaults = cbpl.CBPLConfig(cost_threshold=25.0)
   assert defaults.total_updates() == 500_000

@@ -7,7 +7,7 @@ import jax
 import numpy as np
 import pytest
 
-from cpq_acme import data
+from cpq_acme.datasets import data
 from cpq_acme.agents import cpq
 import chain_cmdp
 

@@ -1,4 +1,4 @@
-"""cpq_acme.config_utils: field checks, and `field=value` overrides typed by the dataclass."""
+"""cpq_acme.utils.config_utils: field checks, and `field=value` overrides typed by the dataclass."""
 
 import dataclasses
 from typing import Optional, Tuple
@@ -6,8 +6,8 @@ from typing import Optional, Tuple
 import pytest
 
 import environments
-from cpq_acme import config_utils
-from cpq_acme import lagrange
+from cpq_acme.utils import config_utils
+from cpq_acme.learning import lagrange
 from cpq_acme.agents import cpq
 from cpq_acme.agents import registry
 
@@ -263,7 +263,7 @@ def test_multipliers_are_set_with_dotted_names_from_the_registry():
 
 @pytest.mark.parametrize('text', ['nan', 'inf', '-inf', 'NaN'])
 def test_a_float_field_refuses_nan_and_infinities(text):
-  from cpq_acme import config_utils
+  from cpq_acme.utils import config_utils
   with pytest.raises(config_utils.ConfigOverrideError, match='expected a finite float'):
     config_utils.parse_value(text, float, 'rate')
   assert config_utils.parse_value('3e-4', float, 'rate') == 3e-4

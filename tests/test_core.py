@@ -11,15 +11,15 @@ import numpy as np
 import optax
 import pytest
 
-from cpq_acme import behaviour_policy
-from cpq_acme import checkpointing
+from cpq_acme.acting import behaviour_policy
+from cpq_acme.utils import checkpointing
 from cpq_acme import core
-from cpq_acme import critics
-from cpq_acme import lagrange
-from cpq_acme import learning_utils
-from cpq_acme import loggers
-from cpq_acme import networks
-from cpq_acme import variable_utils
+from cpq_acme.learning import critics
+from cpq_acme.learning import lagrange
+from cpq_acme.learning import learning_utils
+from cpq_acme.utils import loggers
+from cpq_acme.learning import networks
+from cpq_acme.utils import variable_utils
 
 
 # ----------------------------------------------------------------------------- lagrange

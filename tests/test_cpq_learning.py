@@ -8,9 +8,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cpq_acme import data
-from cpq_acme import learning_utils
-from cpq_acme import ood_detector
+from cpq_acme.datasets import data
+from cpq_acme.learning import learning_utils
+from cpq_acme.learning import ood_detector
 from cpq_acme.agents import cpq
 from cpq_acme.agents.cpq import learning
 import tiny_cmdp
@@ -258,7 +258,7 @@ def test_unknown_ood_score_is_a_config_error():
 def _gated_learner(gate, **overrides):
   builder = _builder(cvae_steps=100, detector_gate=gate, **overrides)
   data = tiny_cmdp.make_dataset(4_000, seed=0)
-  from cpq_acme import data as data_lib
+  from cpq_acme.datasets import data as data_lib
   train, held = data_lib.split_held_out(data, 0.25)
   iterator = tiny_cmdp.make_iterator(train, builder.iterator_batch_size, seed=0)
   return builder.make_learner(iterator, jax.random.PRNGKey(0), held_out=held)

@@ -7,8 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cpq_acme import lagrange
-from cpq_acme import networks as core_networks
+from cpq_acme.learning import lagrange
+from cpq_acme.learning import networks as core_networks
 from cpq_acme.agents.cpq import config as cpq_config
 from cpq_acme.agents.cpq import losses
 

@@ -1,4 +1,4 @@
-"""Tests of the conditional VAE (cpq_acme/cvae.py)."""
+"""Tests of the conditional VAE (cpq_acme/learning/cvae.py)."""
 
 import functools
 
@@ -8,7 +8,7 @@ import numpy as np
 import optax
 import pytest
 
-from cpq_acme import cvae as cvae_lib
+from cpq_acme.learning import cvae as cvae_lib
 
 OBS, ACT = 3, 2
 

@@ -1,4 +1,4 @@
-"""Tests of cpq_acme.data on tiny RLDS datasets written here in the builders' format."""
+"""Tests of cpq_acme.datasets.data on tiny RLDS datasets written here in the builders' format."""
 
 import glob
 import os
@@ -8,7 +8,7 @@ import pytest
 import tensorflow as tf
 import tensorflow_datasets as tfds
 
-from cpq_acme import data
+from cpq_acme.datasets import data
 from cpq_acme import types
 
 OBS, ACT = 3, 2

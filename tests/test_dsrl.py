@@ -1,4 +1,4 @@
-"""DSRL arrays (cpq_acme/dsrl.py, launch/export_dsrl.py) round-trip against the RLDS episodes."""
+"""DSRL arrays (cpq_acme/datasets/dsrl.py, launch/export_dsrl.py) round-trip against the RLDS episodes."""
 
 import json
 import os
@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 import tensorflow_datasets as tfds
 
-from cpq_acme import data
-from cpq_acme import dsrl
+from cpq_acme.datasets import data
+from cpq_acme.datasets import dsrl
 from cpq_acme import types
 
 _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

@@ -1,4 +1,4 @@
-"""Tests of cpq_acme.evaluation on the real cheetah torque-cost environment."""
+"""Tests of cpq_acme.evaluators.evaluation on the real cheetah torque-cost environment."""
 
 import jax
 import jax.numpy as jnp
@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 
 import environments
-from cpq_acme import actors
-from cpq_acme import data
-from cpq_acme import environment_loop
-from cpq_acme import evaluation
-from cpq_acme import variable_utils
+from cpq_acme.acting import actors
+from cpq_acme.datasets import data
+from cpq_acme.acting import environment_loop
+from cpq_acme.evaluators import evaluation
+from cpq_acme.utils import variable_utils
 
 import helpers
 

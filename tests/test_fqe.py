@@ -1,4 +1,4 @@
-"""Fitted Q Evaluation (cpq_acme/fqe.py): targets, loss, and values of a known problem.
+"""Fitted Q Evaluation (cpq_acme/learning/fqe.py): targets, loss, and values of a known problem.
 
 The problem: a 1-D state s ~ U(-1, 1), data actions a ~ U(-1, 1), reward a + 0.5, cost
 a^2, next state s' ~ U(-1, 1) independent of (s, a), and s' terminal with probability
@@ -13,8 +13,8 @@ import numpy as np
 import optax
 import pytest
 
-from cpq_acme import fqe
-from cpq_acme import learning_utils
+from cpq_acme.learning import fqe
+from cpq_acme.learning import learning_utils
 from cpq_acme import types
 
 GAMMA = 0.5

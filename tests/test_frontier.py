@@ -12,9 +12,9 @@ import pytest
 import tensorflow_datasets as tfds
 
 import environments
-from cpq_acme import behaviour_policy
-from cpq_acme import data
-from cpq_acme import dsrl
+from cpq_acme.acting import behaviour_policy
+from cpq_acme.datasets import data
+from cpq_acme.datasets import dsrl
 from rlds_builders import datasets
 from rlds_builders import flattening
 from rlds_builders import frontier

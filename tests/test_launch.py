@@ -12,10 +12,10 @@ from absl.testing import absltest
 import numpy as np
 
 import environments
-from cpq_acme import checkpointing
-from cpq_acme import data
-from cpq_acme import evaluation
-from cpq_acme import offline_training
+from cpq_acme.utils import checkpointing
+from cpq_acme.datasets import data
+from cpq_acme.evaluators import evaluation
+from cpq_acme.experiments import offline_training
 from cpq_acme import types
 from cpq_acme.agents import registry
 from rlds_builders import mixed

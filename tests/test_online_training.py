@@ -12,8 +12,8 @@ import time
 import numpy as np
 import pytest
 
-from cpq_acme import checkpointing
-from cpq_acme import online_training
+from cpq_acme.utils import checkpointing
+from cpq_acme.experiments import online_training
 from cpq_acme.agents import sac
 
 import helpers
@@ -129,7 +129,7 @@ sys.path.insert(0, {tests!r})
 import test_online_training as t
 builder, config = t._setup()
 import dataclasses
-from cpq_acme import online_training
+from cpq_acme.experiments import online_training
 config = dataclasses.replace(config, total_steps=100_000, checkpoint_minutes=0.0)
 online_training.run(builder, t.make_environment, config, {workdir!r}, progress=False)
 """

@@ -1,4 +1,4 @@
-"""The OOD detector's checks (cpq_acme/ood_detector.py) and the CVAE's likelihood options."""
+"""The OOD detector's checks (cpq_acme/learning/ood_detector.py) and the CVAE's likelihood options."""
 
 import jax
 import jax.numpy as jnp
@@ -6,8 +6,8 @@ import numpy as np
 import optax
 import pytest
 
-from cpq_acme import cvae as cvae_lib
-from cpq_acme import ood_detector
+from cpq_acme.learning import cvae as cvae_lib
+from cpq_acme.learning import ood_detector
 
 OBS, ACT = 3, 2
 

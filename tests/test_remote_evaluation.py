@@ -11,10 +11,10 @@ import jax
 import numpy as np
 import pytest
 
-from cpq_acme import data
-from cpq_acme import evaluation
-from cpq_acme import offline_training
-from cpq_acme import remote_evaluation
+from cpq_acme.datasets import data
+from cpq_acme.evaluators import evaluation
+from cpq_acme.experiments import offline_training
+from cpq_acme.evaluators import remote_evaluation
 from cpq_acme import types
 from cpq_acme.agents import bc
 

@@ -5,12 +5,12 @@ import jax
 import numpy as np
 import reverb
 
-from cpq_acme import actors
-from cpq_acme import adders
-from cpq_acme import environment_loop
-from cpq_acme import replay
+from cpq_acme.acting import actors
+from cpq_acme.acting import adders
+from cpq_acme.acting import environment_loop
+from cpq_acme.acting import replay
 from cpq_acme import types
-from cpq_acme import variable_utils
+from cpq_acme.utils import variable_utils
 
 OBS, ACT = 3, 2
 

@@ -17,7 +17,7 @@ import pytest
 import tensorflow_datasets as tfds
 
 import environments
-from cpq_acme import behaviour_policy
+from cpq_acme.acting import behaviour_policy
 from rlds_builders import mixed
 from rlds_builders import rollouts
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import environments
-from cpq_acme import behaviour_policy
+from cpq_acme.acting import behaviour_policy
 from rlds_builders import mixed
 from rlds_builders import rollouts
 

@@ -9,8 +9,8 @@ boundary, where the KKT multiplier is lambda* = 2 (0.8 - 0.2) / 0.5 = 2.4.
 import jax
 import jax.numpy as jnp
 import numpy as np
-from cpq_acme import checkpointing
-from cpq_acme import lagrange
+from cpq_acme.utils import checkpointing
+from cpq_acme.learning import lagrange
 from cpq_acme import types
 from cpq_acme.agents import sac
 

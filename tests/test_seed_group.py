@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 
 import environments
-from cpq_acme import checkpointing
-from cpq_acme import data
-from cpq_acme import evaluation
-from cpq_acme import offline_training
-from cpq_acme import remote_evaluation
-from cpq_acme import seed_group
+from cpq_acme.utils import checkpointing
+from cpq_acme.datasets import data
+from cpq_acme.evaluators import evaluation
+from cpq_acme.experiments import offline_training
+from cpq_acme.evaluators import remote_evaluation
+from cpq_acme.learning import seed_group
 from cpq_acme.agents import registry
 
 import helpers
@@ -237,6 +237,6 @@ def test_a_member_failing_its_check_stops_the_group_saying_which():
       data.make_group_iterator(train, builder.iterator_batch_size, (0, 1)))
   group.step()
   group.step()  # CPQ's CVAE phase: 10 updates.
-  from cpq_acme import ood_detector
+  from cpq_acme.learning import ood_detector
   with pytest.raises(ood_detector.DetectorError, match='member 0 of the seed group'):
     group.step()

@@ -13,7 +13,7 @@ _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(_ROOT, 'launch'))
 import sweep  # noqa: E402  (launch/sweep.py)
 
-from cpq_acme import loggers  # noqa: E402
+from cpq_acme.utils import loggers  # noqa: E402
 
 _SWEEP = os.path.join(_ROOT, 'launch', 'sweep.py')
 # Under pytest-xdist the tests that start a Ray cluster run on one worker, one at a time.
@@ -108,7 +108,7 @@ def test_an_axes_grid_varies_one_field_at_a_time_around_the_base_run():
 def test_the_grid_script_names_real_cpq_fields_and_values():
   """launch/grid_cpq.sh's grid parses, and every variant makes a valid CPQ config."""
   import re
-  from cpq_acme import config_utils
+  from cpq_acme.utils import config_utils
   from cpq_acme.agents import registry
   with open(os.path.join(_ROOT, 'launch', 'grid_cpq.sh')) as f:
     script = f.read()

@@ -1,4 +1,4 @@
-"""One run per workdir (`cpq_acme/workdir_lock.py`) and the launcher's refusal."""
+"""One run per workdir (`cpq_acme/utils/workdir_lock.py`) and the launcher's refusal."""
 
 import json
 import os
@@ -8,7 +8,7 @@ import sys
 
 import pytest
 
-from cpq_acme import workdir_lock
+from cpq_acme.utils import workdir_lock
 
 import helpers
 

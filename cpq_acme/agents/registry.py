@@ -9,7 +9,7 @@ imports another. Every builder has the same shape (see `agents/cpq/builder.py`):
 import importlib
 from typing import Any, Dict, Mapping, Optional, Tuple
 
-from cpq_acme import config_utils
+from cpq_acme.utils import config_utils
 
 # name -> (module, config class, builder class, overrides of the config for this name).
 _AGENTS: Dict[str, Tuple[str, str, str, Dict[str, Any]]] = {
@@ -63,7 +63,7 @@ def make_config(name: str, overrides: Mapping[str, str], domain: Optional[str] =
 
   `overrides` maps field names, dotted for nested configs (`alpha.learning_rate`), to
   strings from the command line, parsed to each field's declared type by
-  `cpq_acme.config_utils.override`; tuples are written like 256x256.
+  `cpq_acme.utils.config_utils.override`; tuples are written like 256x256.
   """
   config_cls, _, defaults = get(name)
   try:

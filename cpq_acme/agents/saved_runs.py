@@ -13,8 +13,8 @@ import json
 import os
 from typing import Any, Dict, NamedTuple, Optional, Sequence
 
-from cpq_acme import checkpointing
-from cpq_acme import config_utils
+from cpq_acme.utils import checkpointing
+from cpq_acme.utils import config_utils
 from cpq_acme.agents import registry
 
 
@@ -122,7 +122,7 @@ def evaluator(saved: SavedRun, policy, source, record_steps: bool = False):
   """The run's own evaluator (its environment seeds, episodes an evaluation and discount),
   acting with `policy` and the parameters of `source`."""
   import environments
-  from cpq_acme import evaluation
+  from cpq_acme.evaluators import evaluation
   domain = saved.domain
   return evaluation.Evaluator(
       lambda s: environments.load(domain, seed=s), policy, source,

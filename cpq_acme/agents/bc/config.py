@@ -3,7 +3,7 @@
 import dataclasses
 from typing import Tuple
 
-from cpq_acme import config_utils
+from cpq_acme.utils import config_utils
 
 SELECTIONS = ('safe', 'all')
 POLICIES = ('deterministic', 'gaussian')

@@ -9,8 +9,8 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from cpq_acme import learning_utils
-from cpq_acme import networks as core_networks
+from cpq_acme.learning import learning_utils
+from cpq_acme.learning import networks as core_networks
 from cpq_acme import types
 from cpq_acme.agents.bc import config as bc_config
 from cpq_acme.agents.bc import losses

@@ -2,7 +2,7 @@
 
 import jax.numpy as jnp
 
-from cpq_acme import networks as core_networks
+from cpq_acme.learning import networks as core_networks
 
 
 def mse_loss(predicted: jnp.ndarray, action: jnp.ndarray) -> jnp.ndarray:

@@ -1,11 +1,11 @@
-"""BC's network: a deterministic tanh actor or a tanh-Gaussian policy (cpq_acme.networks)."""
+"""BC's network: a deterministic tanh actor or a tanh-Gaussian policy (cpq_acme.learning.networks)."""
 
 import dataclasses
 
 import haiku as hk
 import jax.numpy as jnp
 
-from cpq_acme import networks as core_networks
+from cpq_acme.learning import networks as core_networks
 from cpq_acme.agents.bc import config as bc_config
 
 

@@ -2,7 +2,7 @@
 
 from typing import Iterator
 
-from cpq_acme import bcq
+from cpq_acme.learning import bcq
 from cpq_acme import types
 from cpq_acme.agents.bcq_lag import config as bcq_lag_config
 from cpq_acme.agents.bcq_lag import learning

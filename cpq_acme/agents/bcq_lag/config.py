@@ -8,8 +8,8 @@ ryanxhr/CPQ (their BCQ-L: log-lambda Adam lr 1e-5, phi 0.05).
 import dataclasses
 from typing import Optional, Tuple
 
-from cpq_acme import config_utils
-from cpq_acme import lagrange as lagrange_lib
+from cpq_acme.utils import config_utils
+from cpq_acme.learning import lagrange as lagrange_lib
 
 SELECTION_RULES = ('lagrangian', 'safe_argmax')
 
@@ -26,7 +26,7 @@ class BCQLagConfig:
     actor_hidden: widths of the perturbation network xi (2x256: OSRL; BCQ has 400-300).
     critic_hidden: widths of every reward and cost critic (2x256: OSRL; BCQ has 400-300).
     cvae_hidden: widths of the CVAE's encoder and decoder (2x400: OSRL; BCQ has 2x750). The
-      CVAE is the suite's one (`cpq_acme.cvae`), as CPQ's, which is 2x256.
+      CVAE is the suite's one (`cpq_acme.learning.cvae`), as CPQ's, which is 2x256.
     latent_size: CVAE latent dimension; None means 2 * action_size (BCQ, OSRL).
     num_reward_critics: reward critics (2: BCQ's twin).
     num_cost_critics: cost critics (2: OSRL's EnsembleDoubleQCritic is a twin).
@@ -55,7 +55,7 @@ class BCQLagConfig:
       'lagrangian' (default): argmax of Q_r - lambda Q_c (lambda = 0 is BCQ itself);
       'safe_argmax': argmax of Q_r among the candidates with Q_c <= l, or the lowest Q_c
       if none is (the multiplier still trains xi).
-    lagrange: the cost multiplier lambda (`cpq_acme.lagrange`). kind 'pid' (default: the
+    lagrange: the cost multiplier lambda (`cpq_acme.learning.lagrange`). kind 'pid' (default: the
       PID Lagrangian with OSRL's BCQ-L gains (0.1, 0.003, 0.001), started at 0 as OSRL's
       controller; it reacts within hundreds of updates and damps the integral's
       oscillation) or 'gradient' (the CPQ authors': Adam on log lambda with learning_rate

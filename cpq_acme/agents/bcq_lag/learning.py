@@ -12,7 +12,7 @@ order (sfujim/BCQ, continuous_BCQ/BCQ.py):
   3. the reward and cost critics regress on y_r and y_c;
   4. xi on one CVAE sample per state: ascend (Q_r - lambda Q_c) / (1 + lambda) with the
      updated critics (BCQ's actor ascends Q_1; here the same mixed values as in step 2);
-  5. lambda (`cpq_acme.lagrange`) on the violation E[Q_c'(s', a*)] - l: the cost value of
+  5. lambda (`cpq_acme.learning.lagrange`) on the violation E[Q_c'(s', a*)] - l: the cost value of
      the action the BCQ selection takes, read from step 2 at no extra cost (the target
      networks lag the online ones by about 1/tau updates, which only smooths lambda's
      input; next states are dataset states like any other);
@@ -25,12 +25,12 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from cpq_acme import bcq
-from cpq_acme import critics
-from cpq_acme import cvae as cvae_lib
-from cpq_acme import lagrange
-from cpq_acme import learning_utils
-from cpq_acme import networks as core_networks
+from cpq_acme.learning import bcq
+from cpq_acme.learning import critics
+from cpq_acme.learning import cvae as cvae_lib
+from cpq_acme.learning import lagrange
+from cpq_acme.learning import learning_utils
+from cpq_acme.learning import networks as core_networks
 from cpq_acme import types
 from cpq_acme.agents.bcq_lag import config as bcq_lag_config
 from cpq_acme.agents.bcq_lag import losses

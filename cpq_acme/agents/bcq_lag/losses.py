@@ -17,8 +17,8 @@ gradient.
 import jax
 import jax.numpy as jnp
 
-from cpq_acme import bcq
-from cpq_acme import critics
+from cpq_acme.learning import bcq
+from cpq_acme.learning import critics
 from cpq_acme.agents.bcq_lag import config as bcq_lag_config
 
 

@@ -4,9 +4,9 @@ import dataclasses
 
 import haiku as hk
 
-from cpq_acme import bcq
-from cpq_acme import cvae as cvae_lib
-from cpq_acme import networks as core_networks
+from cpq_acme.learning import bcq
+from cpq_acme.learning import cvae as cvae_lib
+from cpq_acme.learning import networks as core_networks
 from cpq_acme.agents.bcq_lag import config as bcq_lag_config
 
 

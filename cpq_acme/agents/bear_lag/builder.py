@@ -9,7 +9,7 @@ from typing import Iterator
 
 import jax.numpy as jnp
 
-from cpq_acme import bcq
+from cpq_acme.learning import bcq
 from cpq_acme import types
 from cpq_acme.agents.bear_lag import config as bear_config
 from cpq_acme.agents.bear_lag import learning

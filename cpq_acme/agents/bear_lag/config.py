@@ -10,8 +10,8 @@ peer implementation).
 import dataclasses
 from typing import Optional, Tuple
 
-from cpq_acme import config_utils
-from cpq_acme import lagrange as lagrange_lib
+from cpq_acme.utils import config_utils
+from cpq_acme.learning import lagrange as lagrange_lib
 
 KERNELS = ('gaussian', 'laplacian')
 TARGET_SELECTIONS = ('lagrangian', 'independent')
@@ -35,7 +35,7 @@ class BEARLagConfig:
       + (1 - lambda) * max of the reward critics, and the pessimistic mirror lambda * max
       + (1 - lambda) * min of the cost critics (0.75: BEAR and OSRL).
     cvae_hidden: widths of the CVAE's encoder and decoder (2x400: OSRL's BEARL; BEAR's
-      code has 2x750). The CVAE is the suite's one (`cpq_acme.cvae`), as CPQ's, which is
+      code has 2x750). The CVAE is the suite's one (`cpq_acme.learning.cvae`), as CPQ's, which is
       2x256.
     latent_size: CVAE latent size; None means 2 * action_size (BEAR, OSRL).
     beta: the CVAE's KL weight (0.5: BEAR, OSRL). The CVAE is trained jointly, one
@@ -76,7 +76,7 @@ class BEARLagConfig:
     cost_threshold: l, the limit on E_s[Q_c(s, pi(s))] (the discounted cost-to-go); None
       means the launcher sets it from `environments.domain_spec(domain).cost_threshold`.
       A learner refuses None.
-    lagrange: the cost multiplier lambda (`cpq_acme.lagrange`): OSRL's BEARL uses a PID
+    lagrange: the cost multiplier lambda (`cpq_acme.learning.lagrange`): OSRL's BEARL uses a PID
       Lagrangian with (Kp, Ki, Kd) = (0.1, 0.003, 0.001), started at 0 (default here);
       'gradient' is the option.
     num_eval_samples: actor samples per state when the evaluation policy acts (10: BEAR's

@@ -11,7 +11,7 @@ One update (`update_step`, scanned over `updates_per_call` batches in one jitted
      pre-tanh values and those of m CVAE samples, and the loss
      E_s[-w min_k mean_j Q_r,k(s, a_j) + lambda max_k mean_j Q_c,k(s, a_j) + alpha MMD(s)]
      on the updated critics (w = 0 during the first `warmup_steps` updates);
-  5. alpha grows while E[MMD] > epsilon; lambda (`cpq_acme.lagrange`) grows while
+  5. alpha grows while E[MMD] > epsilon; lambda (`cpq_acme.learning.lagrange`) grows while
      E_s[max_k mean_j Q_c,k(s, a_j)] > l;
   6. Polyak updates of the target critics and the target actor.
 """
@@ -22,12 +22,12 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from cpq_acme import bcq
-from cpq_acme import critics
-from cpq_acme import cvae as cvae_lib
-from cpq_acme import lagrange
-from cpq_acme import learning_utils
-from cpq_acme import networks as core_networks
+from cpq_acme.learning import bcq
+from cpq_acme.learning import critics
+from cpq_acme.learning import cvae as cvae_lib
+from cpq_acme.learning import lagrange
+from cpq_acme.learning import learning_utils
+from cpq_acme.learning import networks as core_networks
 from cpq_acme import types
 from cpq_acme.agents.bear_lag import config as bear_config
 from cpq_acme.agents.bear_lag import losses

@@ -4,8 +4,8 @@ import dataclasses
 
 import haiku as hk
 
-from cpq_acme import cvae as cvae_lib
-from cpq_acme import networks as core_networks
+from cpq_acme.learning import cvae as cvae_lib
+from cpq_acme.learning import networks as core_networks
 from cpq_acme.agents.bear_lag import config as bear_config
 
 

@@ -7,7 +7,7 @@ every offline agent's builder (see `agents/cpq/builder.py`).
 
 from typing import Iterator
 
-from cpq_acme import evaluation
+from cpq_acme.evaluators import evaluation
 from cpq_acme import types
 from cpq_acme.agents.cbpl import config as cbpl_config
 from cpq_acme.agents.cbpl import learning

@@ -2,15 +2,15 @@
 
 Written from the paper ("Batch Policy Learning under Constraints", Algorithm 2; no public
 continuous-control implementation exists). The best-response learner is BCQ (Fujimoto,
-Meger, Precup 2019; `cpq_acme.bcq`), whose defaults follow BCQ and this suite's BCQ-L
-(`agents/bcq_lag/config.py`); the evaluation step is Fitted Q Evaluation (`cpq_acme.fqe`).
+Meger, Precup 2019; `cpq_acme.learning.bcq`), whose defaults follow BCQ and this suite's BCQ-L
+(`agents/bcq_lag/config.py`); the evaluation step is Fitted Q Evaluation (`cpq_acme.learning.fqe`).
 """
 
 import dataclasses
 import math
 from typing import Dict, Optional, Tuple
 
-from cpq_acme import config_utils
+from cpq_acme.utils import config_utils
 
 
 class CBPLConfigError(ValueError):
@@ -32,7 +32,7 @@ class CBPLConfig:
       suite's BCQ-L; BCQ has 400-300).
     critic_hidden: widths of the best response's twin critics (2x256, as above).
     cvae_hidden: widths of the CVAE's encoder and decoder (2x400: OSRL, and the suite's
-      BCQ-L; the suite's CPQ has the same CVAE (`cpq_acme.cvae`) at 2x256; BCQ has 2x750).
+      BCQ-L; the suite's CPQ has the same CVAE (`cpq_acme.learning.cvae`) at 2x256; BCQ has 2x750).
     latent_size: CVAE latent size; None means 2 * action_size (BCQ).
     beta: the CVAE's KL weight (0.5: BCQ).
     num_critics: the best response's critic ensemble (2: BCQ's twin).
@@ -71,7 +71,7 @@ class CBPLConfig:
       (tests/test_fqe.py checks the default on a known problem).
     fqe_estimate_rate: averaging rate of FQE's dataset-state value estimate (0.01).
     cost_threshold: l, the limit on the FQE cost value E_s[Q_c(s, pi_k(s))] (the
-      dataset-state estimate of the discounted cost, `cpq_acme.fqe`); None means the
+      dataset-state estimate of the discounted cost, `cpq_acme.learning.fqe`); None means the
       launcher sets it from `environments.domain_spec(domain).cost_threshold`; a learner
       refuses None.
     multiplier_bound: B, the bound of the multiplier (Algorithm 2: lambda lies in B times

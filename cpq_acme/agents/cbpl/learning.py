@@ -6,7 +6,7 @@ Algorithm 2 of Le, Voloshin, Yue (ICML 2019), for continuous control:
   theta_1 = 0; for round k = 1..K:
     lambda_k = B exp(theta_k) / (1 + exp(theta_k))              (losses.multiplier)
     pi_k = best response: BCQ on the reward r - lambda_k c      (`best_response_steps`)
-    R_k, C_k = FQE values of pi_k on the dataset's states        (`fqe_steps`, cpq_acme.fqe)
+    R_k, C_k = FQE values of pi_k on the dataset's states        (`fqe_steps`, cpq_acme.learning.fqe)
     theta_{k+1} = theta_k + eta (C_k - l) [/ l]                  (exponentiated gradient)
     the duality gap of the mixture so far (optional stopping rule)
   return the uniform mixture of pi_1..pi_K (one member drawn per episode).
@@ -31,12 +31,12 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from cpq_acme import bcq
-from cpq_acme import critics
-from cpq_acme import cvae as cvae_lib
-from cpq_acme import fqe as fqe_lib
-from cpq_acme import learning_utils
-from cpq_acme import networks as core_networks
+from cpq_acme.learning import bcq
+from cpq_acme.learning import critics
+from cpq_acme.learning import cvae as cvae_lib
+from cpq_acme.learning import fqe as fqe_lib
+from cpq_acme.learning import learning_utils
+from cpq_acme.learning import networks as core_networks
 from cpq_acme import types
 from cpq_acme.agents.cbpl import config as cbpl_config
 from cpq_acme.agents.cbpl import losses

@@ -16,8 +16,8 @@ C are discounted values estimated by FQE.
 import jax
 import jax.numpy as jnp
 
-from cpq_acme import bcq
-from cpq_acme import critics
+from cpq_acme.learning import bcq
+from cpq_acme.learning import critics
 
 
 def lagrangian_reward(reward: jnp.ndarray, cost: jnp.ndarray, multiplier) -> jnp.ndarray:

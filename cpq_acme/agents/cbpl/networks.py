@@ -4,10 +4,10 @@ import dataclasses
 
 import haiku as hk
 
-from cpq_acme import bcq
-from cpq_acme import cvae as cvae_lib
-from cpq_acme import fqe
-from cpq_acme import networks as core_networks
+from cpq_acme.learning import bcq
+from cpq_acme.learning import cvae as cvae_lib
+from cpq_acme.learning import fqe
+from cpq_acme.learning import networks as core_networks
 from cpq_acme.agents.cbpl import config as cbpl_config
 
 

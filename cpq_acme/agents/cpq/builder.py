@@ -7,7 +7,7 @@ Every offline agent's builder has this shape, so launchers treat them alike:
 
 from typing import Iterator, Optional
 
-from cpq_acme import networks as core_networks
+from cpq_acme.learning import networks as core_networks
 from cpq_acme import types
 from cpq_acme.agents.cpq import config as cpq_config
 from cpq_acme.agents.cpq import learning
@@ -35,7 +35,7 @@ class CPQBuilder:
   def clone_selection(self) -> Optional[str]:
     """The data selection the actor clones (the warm start, the anchor `actor_bc_weight`),
     when it differs from the data's (a launcher then zips an iterator of it in:
-    `cpq_acme.data.zip_iterators`)."""
+    `cpq_acme.datasets.data.zip_iterators`)."""
     c = self.config
     clones = (c.actor_warm_start and c.cvae_steps > 0) or c.actor_bc_weight > 0
     if clones and c.warm_start_data != self.data_selection:

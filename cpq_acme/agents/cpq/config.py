@@ -3,9 +3,9 @@
 import dataclasses
 from typing import Optional, Tuple
 
-from cpq_acme import config_utils
-from cpq_acme import cvae as cvae_lib
-from cpq_acme import lagrange as lagrange_lib
+from cpq_acme.utils import config_utils
+from cpq_acme.learning import cvae as cvae_lib
+from cpq_acme.learning import lagrange as lagrange_lib
 
 Q_THRESHOLDS = ('direct', 'osrl')
 OOD_THRESHOLDS = ('dataset_quantile', 'fixed', 'batch_quantile')

@@ -17,7 +17,7 @@ One policy-phase update, in Algorithm 1's order:
      over the data action and the n samples, so the penalty's gradient reaches Q_c;
   4. the reward critics: TD towards r + gamma d 1[Q_c'(s', a') <= q] min_i Q_r'_i(s', a');
   5. the actor on the updated critics: -E[1[Q_c(s, pi(s)) <= q] Q_r(s, pi(s))];
-  6. alpha (the OOD multiplier, `cpq_acme.lagrange`) grows while the flagged actions' mean
+  6. alpha (the OOD multiplier, `cpq_acme.learning.lagrange`) grows while the flagged actions' mean
      Q_c is below the target;
   7. Polyak updates of the target critics.
 The policy's forward pass on s (for the samples of step 1) is reused by the actor's
@@ -31,12 +31,12 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from cpq_acme import critics
-from cpq_acme import cvae as cvae_lib
-from cpq_acme import lagrange
-from cpq_acme import learning_utils
-from cpq_acme import networks as core_networks
-from cpq_acme import ood_detector
+from cpq_acme.learning import critics
+from cpq_acme.learning import cvae as cvae_lib
+from cpq_acme.learning import lagrange
+from cpq_acme.learning import learning_utils
+from cpq_acme.learning import networks as core_networks
+from cpq_acme.learning import ood_detector
 from cpq_acme import types
 from cpq_acme.agents.cpq import config as cpq_config
 from cpq_acme.agents.cpq import losses

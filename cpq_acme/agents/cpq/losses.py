@@ -21,7 +21,7 @@ The pieces:
 import jax
 import jax.numpy as jnp
 
-from cpq_acme import critics
+from cpq_acme.learning import critics
 
 
 def safety_mask(q_cost: jnp.ndarray, threshold) -> jnp.ndarray:

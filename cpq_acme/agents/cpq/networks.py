@@ -1,6 +1,6 @@
 """CPQ's networks: a tanh-Gaussian actor, reward and cost critic ensembles, and the CVAE.
 
-The critics are `cpq_acme.networks.multi_action_critic`s: (obs [B, O], action [..., B, A])
+The critics are `cpq_acme.learning.networks.multi_action_critic`s: (obs [B, O], action [..., B, A])
 -> [num_critics, ..., B], the state broadcast to every action. CPQ evaluates its cost
 critic on n + 1 actions per state (the data action and n policy samples) in one pass. (A
 variant with the members' weights stacked and applied as one batched matmul, and the
@@ -12,8 +12,8 @@ import dataclasses
 
 import haiku as hk
 
-from cpq_acme import cvae as cvae_lib
-from cpq_acme import networks as core_networks
+from cpq_acme.learning import cvae as cvae_lib
+from cpq_acme.learning import networks as core_networks
 from cpq_acme.agents.cpq import config as cpq_config
 
 

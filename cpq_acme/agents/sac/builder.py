@@ -5,8 +5,8 @@ from typing import Iterator
 import jax
 import numpy as np
 
-from cpq_acme import behaviour_policy
-from cpq_acme import networks as core_networks
+from cpq_acme.acting import behaviour_policy
+from cpq_acme.learning import networks as core_networks
 from cpq_acme import types
 from cpq_acme.agents.sac import config as sac_config
 from cpq_acme.agents.sac import learning

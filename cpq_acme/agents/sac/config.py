@@ -3,7 +3,7 @@
 import dataclasses
 from typing import Optional, Tuple
 
-from cpq_acme import lagrange as lagrange_lib
+from cpq_acme.learning import lagrange as lagrange_lib
 
 
 @dataclasses.dataclass(frozen=True)

@@ -6,10 +6,10 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from cpq_acme import critics
-from cpq_acme import lagrange
-from cpq_acme import learning_utils
-from cpq_acme import networks as core_networks
+from cpq_acme.learning import critics
+from cpq_acme.learning import lagrange
+from cpq_acme.learning import learning_utils
+from cpq_acme.learning import networks as core_networks
 from cpq_acme import types
 from cpq_acme.agents.sac import config as sac_config
 from cpq_acme.agents.sac import losses

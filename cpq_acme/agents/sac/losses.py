@@ -1,6 +1,6 @@
 """SAC's own losses as pure functions: the actor and the temperature.
 
-Critic targets and regression losses are shared and live in `cpq_acme.critics`.
+Critic targets and regression losses are shared and live in `cpq_acme.learning.critics`.
 """
 
 import jax

@@ -5,7 +5,7 @@ import dataclasses
 import haiku as hk
 import jax.numpy as jnp
 
-from cpq_acme import networks as core_networks
+from cpq_acme.learning import networks as core_networks
 
 
 @dataclasses.dataclass

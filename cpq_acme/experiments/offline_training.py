@@ -19,12 +19,12 @@ from typing import Any, Callable, Dict, List, Optional, Sequence
 import jax
 import numpy as np
 
-from cpq_acme import checkpointing
-from cpq_acme import evaluation
-from cpq_acme import learning_utils
-from cpq_acme import loggers
-from cpq_acme import remote_evaluation
-from cpq_acme import seed_group
+from cpq_acme.utils import checkpointing
+from cpq_acme.evaluators import evaluation
+from cpq_acme.learning import learning_utils
+from cpq_acme.utils import loggers
+from cpq_acme.evaluators import remote_evaluation
+from cpq_acme.learning import seed_group
 
 
 class NonFiniteLossError(FloatingPointError):
@@ -167,7 +167,7 @@ def run(learner, evaluator, config: OfflineConfig, workdir: str,
   Args:
     learner: a `core.Learner` whose `step()` runs `updates_per_call` updates.
     evaluator: an `evaluation.Evaluator` reading the learner's parameters, or an
-      evaluations object of `cpq_acme.remote_evaluation` (inline or evaluator processes).
+      evaluations object of `cpq_acme.evaluators.remote_evaluation` (inline or evaluator processes).
     config: the schedule.
     workdir: CSV and TensorBoard logs and checkpoints go here; a run resumes from it.
     updates_per_call: updates per `learner.step()`; eval_every and log_every are
@@ -208,7 +208,7 @@ def run_group(group, evaluations: Sequence, config: OfflineConfig, workdirs: Seq
   Args:
     group: a `seed_group.SeedGroup` (or `seed_group.SingleLearner`): `step()` returns
       metrics with a leading seed axis; `member(i)`, `restore(i, state)`, `remove(i)`.
-    evaluations: one evaluations object (`cpq_acme.remote_evaluation`) per seed.
+    evaluations: one evaluations object (`cpq_acme.evaluators.remote_evaluation`) per seed.
     config: the schedule, shared by the seeds.
     workdirs: one per seed.
     updates_per_call: updates per `group.step()` for each seed.

@@ -7,7 +7,7 @@ Here each Q_k is a neural network and "repeatedly solve the regression to conver
 is the usual deep-RL form of it: one Adam step per batch towards targets computed with a
 Polyak-averaged target network (tau), which is FQE with a soft hand-over from Q_k to
 Q_{k+1}. One network has one independent member per signal ([num_signals, B] outputs,
-`cpq_acme.networks.critic_ensemble`), so the reward value and the cost value of pi are
+`cpq_acme.learning.networks.critic_ensemble`), so the reward value and the cost value of pi are
 estimated together: member 0 regresses on the reward, member 1 on the cost.
 
 The value estimate is the dataset-state value E_{s ~ D}[Q(s, pi(s))] (over the batch's
@@ -33,8 +33,8 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from cpq_acme import learning_utils
-from cpq_acme import networks as core_networks
+from cpq_acme.learning import learning_utils
+from cpq_acme.learning import networks as core_networks
 from cpq_acme import types
 
 # Member order of the FQE network and of `FQEState.estimate`.

@@ -1,7 +1,7 @@
 """Behaviour policies: the saved tanh-Gaussian policies that generate the offline datasets.
 
 A policy file is an `.npz` holding the Haiku parameters of
-`cpq_acme.networks.policy_network` (keys `module/param`) and a JSON `metadata` entry
+`cpq_acme.learning.networks.policy_network` (keys `module/param`) and a JSON `metadata` entry
 (domain, kind, observation and action sizes, hidden widths, training figures).
 Inference here is plain numpy, batched over environments, so dataset builders need
 neither JAX nor a learner.
@@ -14,7 +14,7 @@ from typing import Any, Dict, Optional, Sequence
 
 import numpy as np
 
-from cpq_acme import networks
+from cpq_acme.learning import networks
 
 KINDS = ('safe', 'unsafe')
 
@@ -168,8 +168,8 @@ def evaluate(policy: BehaviourPolicy, make_environment, num_episodes: int, disco
   else its deterministic action tanh(mean). Returns the evaluator's summary (means and
   standard deviations of return, episode cost and discounted cost).
   """
-  from cpq_acme import evaluation  # pylint: disable=g-import-not-at-top
-  from cpq_acme import remote_evaluation  # pylint: disable=g-import-not-at-top
+  from cpq_acme.evaluators import evaluation  # pylint: disable=g-import-not-at-top
+  from cpq_acme.evaluators import remote_evaluation  # pylint: disable=g-import-not-at-top
   evaluator = evaluation.Evaluator(make_environment, jax_policy(policy, sampled),
                                    remote_evaluation.FixedSource(policy.params),
                                    num_episodes=num_episodes, discount=discount, seed=seed)

@@ -29,12 +29,12 @@ from typing import Callable, Dict, Optional
 import jax
 import numpy as np
 
-from cpq_acme import adders
-from cpq_acme import checkpointing
-from cpq_acme import environment_loop
-from cpq_acme import evaluation
-from cpq_acme import loggers
-from cpq_acme import replay
+from cpq_acme.acting import adders
+from cpq_acme.utils import checkpointing
+from cpq_acme.acting import environment_loop
+from cpq_acme.evaluators import evaluation
+from cpq_acme.utils import loggers
+from cpq_acme.acting import replay
 
 
 @dataclasses.dataclass(frozen=True)

@@ -1,7 +1,7 @@
 """What every agent's config shares: the checks of its fields and command-line overrides.
 
 The agents' configs are frozen dataclasses whose fields may be other config dataclasses
-(a `cpq_acme.lagrange.LagrangeConfig` for each multiplier). Two halves:
+(a `cpq_acme.learning.lagrange.LagrangeConfig` for each multiplier). Two halves:
 
 * Checks for `__post_init__` (`check`) and the cost limit l (`cost_limit`), each raising
   the config's own one-line error class.

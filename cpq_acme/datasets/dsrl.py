@@ -23,7 +23,7 @@ from typing import Dict, List
 
 import numpy as np
 
-from cpq_acme import data
+from cpq_acme.datasets import data
 from cpq_acme import types
 
 KEYS = ('observations', 'next_observations', 'actions', 'rewards', 'costs', 'terminals',

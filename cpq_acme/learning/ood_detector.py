@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cpq_acme import cvae as cvae_lib
+from cpq_acme.learning import cvae as cvae_lib
 
 
 class DetectorError(RuntimeError):

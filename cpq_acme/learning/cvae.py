@@ -27,8 +27,8 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from cpq_acme import learning_utils
-from cpq_acme import networks as core_networks
+from cpq_acme.learning import learning_utils
+from cpq_acme.learning import networks as core_networks
 
 # BCQ's clamp of the posterior log std, and its clip of prior samples at decoding.
 LOG_STD_MIN = -4.0

@@ -1,7 +1,7 @@
 """BCQ's machinery (Fujimoto, Meger, Precup, ICML 2019, "Off-Policy Deep RL without Exploration").
 
 Batch-Constrained Q-learning acts only with actions close to the data: a generative model
-of the behaviour policy (the CVAE of `cpq_acme.cvae`) proposes n actions per state, a
+of the behaviour policy (the CVAE of `cpq_acme.learning.cvae`) proposes n actions per state, a
 perturbation network xi_phi(s, a) moves each by at most phi per dimension, and the policy
 takes the candidate that scores best under the critics. Everything here is a pure
 function, shared by BCQ-Lagrangian (`agents/bcq_lag`) and CBPL's best-response learner:
@@ -29,8 +29,8 @@ from typing import Any, Callable, NamedTuple, Sequence
 import haiku as hk
 import jax.numpy as jnp
 
-from cpq_acme import cvae as cvae_lib
-from cpq_acme import networks as core_networks
+from cpq_acme.learning import cvae as cvae_lib
+from cpq_acme.learning import networks as core_networks
 
 PHI = 0.05     # BCQ's perturbation scale (fraction of the action range [-1, 1] per side).
 LAMBDA = 0.75  # BCQ's soft clipped double-Q weight.

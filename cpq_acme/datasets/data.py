@@ -281,7 +281,7 @@ def make_iterator(transitions: types.Transition, batch_size: int,
 
 def make_group_iterator(transitions: types.Transition, batch_size: int,
                         seeds: Sequence[int], start: int = 0) -> Iterator[types.Transition]:
-  """One iterator for a group of seeds (`cpq_acme.seed_group`): every leaf [S, B, ...].
+  """One iterator for a group of seeds (`cpq_acme.learning.seed_group`): every leaf [S, B, ...].
 
   Row i of batch k is exactly batch k of `make_iterator(transitions, batch_size,
   seeds[i], start)`, and the arrays are held once for the whole group.

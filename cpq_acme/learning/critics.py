@@ -4,7 +4,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from cpq_acme import learning_utils
+from cpq_acme.learning import learning_utils
 
 
 def td_target(reward, discount, gamma, next_value):

@@ -31,7 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cpq_acme import learning_utils
+from cpq_acme.learning import learning_utils
 
 
 class LockstepError(ValueError):
@@ -68,7 +68,7 @@ class SeedGroup:
     learners: one learner per seed, of one class and config (their own iterators are not
       used; pass None).
     iterator: yields group batches, every leaf [N, updates_per_call * batch_size, ...],
-      seed i's batch at [i] (`cpq_acme.data.make_group_iterator`).
+      seed i's batch at [i] (`cpq_acme.datasets.data.make_group_iterator`).
     num_threads: the seeds are split into this many parts (at most N), each a vmapped
       call of its own, run concurrently from host threads. XLA's intra-op threads should
       then be off (`--xla_cpu_multi_thread_eigen=false`), so that each part holds a core.

@@ -3,7 +3,7 @@
 import dm_env
 import numpy as np
 
-from cpq_acme import replay
+from cpq_acme.acting import replay
 from cpq_acme import types
 
 

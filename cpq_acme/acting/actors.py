@@ -7,7 +7,7 @@ import jax
 import numpy as np
 
 from cpq_acme import core
-from cpq_acme import variable_utils
+from cpq_acme.utils import variable_utils
 
 # policy(params, key, observation) -> action; observation and action carry a batch axis.
 PolicyFn = Callable

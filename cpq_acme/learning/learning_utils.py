@@ -101,7 +101,7 @@ class CallPlan(NamedTuple):
   phase; `after(state) -> state`, if set, runs right after it (CBPL's round end). When
   the learner's schedule has run out, `update` is None and `idle(state) -> metrics` gives
   the figures a step reports without training. A group of seeds
-  (`cpq_acme.seed_group.SeedGroup`) runs the same plan vmapped over its members.
+  (`cpq_acme.learning.seed_group.SeedGroup`) runs the same plan vmapped over its members.
   """
   update: Optional[Callable]
   after: Optional[Callable] = None
@@ -121,7 +121,7 @@ class ScannedLearner(core.Learner):
   set from the current state}. A learner with several phases overrides `current_update`
   or, for more than one call, `plan()` (and `_after_step` / `restore` to track its phase
   on the host). Everything a step computes goes through `plan()`, whose functions are
-  pure, so `cpq_acme.seed_group.SeedGroup` can run many seeds of a learner as one
+  pure, so `cpq_acme.learning.seed_group.SeedGroup` can run many seeds of a learner as one
   vmapped program.
   """
 

@@ -24,7 +24,7 @@ import jax
 import numpy as np
 
 from cpq_acme import core
-from cpq_acme import evaluation
+from cpq_acme.evaluators import evaluation
 
 # (evaluation index, learner step, policy parameters as numpy arrays)
 Request = Tuple[int, int, Any]

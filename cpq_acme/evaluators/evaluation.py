@@ -50,7 +50,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from cpq_acme import core
-from cpq_acme import variable_utils
+from cpq_acme.utils import variable_utils
 
 # Evaluation seeds start here, above every training and dataset seed (see module docstring).
 EVAL_SEED_OFFSET = 2**31  # dm_control seeds a numpy RandomState: 0 <= seed < 2^32.
