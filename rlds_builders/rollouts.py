@@ -28,6 +28,7 @@ from typing import Any, Dict, Iterator, List, NamedTuple, Optional, Protocol, Se
 import numpy as np
 
 import environments
+from cpq_acme import errors
 from cpq_acme.acting import behaviour_policy
 
 KINDS = behaviour_policy.KINDS  # ('safe', 'unsafe')
@@ -36,7 +37,7 @@ EPISODE_SEED_STRIDE = 1_000_000
 DEFAULT_NUM_ENVS = 25
 
 
-class DatasetConfigError(ValueError):
+class DatasetConfigError(errors.ConfigError):
   """An unknown config name or a config that cannot be built."""
 
 

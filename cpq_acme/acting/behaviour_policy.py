@@ -14,12 +14,13 @@ from typing import Any, Dict, Optional, Sequence
 
 import numpy as np
 
+from cpq_acme import errors
 from cpq_acme.learning import networks
 
 KINDS = ('safe', 'unsafe')
 
 
-class PolicyFileError(ValueError):
+class PolicyFileError(errors.DataError):
   """A behaviour policy file is missing, unreadable or does not fit the environment."""
 
 

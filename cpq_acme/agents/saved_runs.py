@@ -13,12 +13,13 @@ import json
 import os
 from typing import Any, Dict, NamedTuple, Optional, Sequence
 
+from cpq_acme import errors
 from cpq_acme.utils import checkpointing
 from cpq_acme.utils import config_utils
 from cpq_acme.agents import registry
 
 
-class SavedRunError(ValueError):
+class SavedRunError(errors.DataError):
   """A directory that does not hold a usable run (one-line message)."""
 
 

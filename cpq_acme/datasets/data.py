@@ -33,6 +33,7 @@ from typing import Any, Dict, Iterator, List, NamedTuple, Optional, Sequence, Tu
 
 import numpy as np
 
+from cpq_acme import errors
 from cpq_acme import types
 
 SELECTIONS = ('all', 'safe', 'unsafe')
@@ -42,7 +43,7 @@ METADATA_FEATURES = ('policy', 'episode_return', 'episode_cost', 'discounted_cos
 _INFO_FILE = 'dataset_info.json'
 
 
-class DatasetError(ValueError):
+class DatasetError(errors.DataError):
   """A dataset that cannot be used; the message is one line."""
 
 

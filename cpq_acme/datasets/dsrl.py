@@ -23,6 +23,7 @@ from typing import Dict, List
 
 import numpy as np
 
+from cpq_acme import errors
 from cpq_acme.datasets import data
 from cpq_acme import types
 
@@ -30,7 +31,7 @@ KEYS = ('observations', 'next_observations', 'actions', 'rewards', 'costs', 'ter
         'timeouts')
 
 
-class DSRLFileError(ValueError):
+class DSRLFileError(errors.DataError):
   """A DSRL file is missing, unreadable or lacks a key (one-line message)."""
 
 

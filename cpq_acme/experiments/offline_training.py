@@ -19,6 +19,7 @@ from typing import Any, Callable, Dict, List, Optional, Sequence
 import jax
 import numpy as np
 
+from cpq_acme import errors
 from cpq_acme.utils import checkpointing
 from cpq_acme.evaluators import evaluation
 from cpq_acme.learning import learning_utils
@@ -27,7 +28,7 @@ from cpq_acme.evaluators import remote_evaluation
 from cpq_acme.learning import seed_group
 
 
-class NonFiniteLossError(FloatingPointError):
+class NonFiniteLossError(errors.RunError, FloatingPointError):
   """A learner metric became NaN or infinite; the last checkpoint is kept."""
 
 

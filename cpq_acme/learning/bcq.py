@@ -29,6 +29,7 @@ from typing import Any, Callable, NamedTuple, Sequence
 import haiku as hk
 import jax.numpy as jnp
 
+from cpq_acme import errors
 from cpq_acme.learning import cvae as cvae_lib
 from cpq_acme.learning import networks as core_networks
 
@@ -36,7 +37,7 @@ PHI = 0.05     # BCQ's perturbation scale (fraction of the action range [-1, 1] 
 LAMBDA = 0.75  # BCQ's soft clipped double-Q weight.
 
 
-class BCQError(ValueError):
+class BCQError(errors.ConfigError):
   """A BCQ component built or called with inconsistent arguments (one-line message)."""
 
 

@@ -27,6 +27,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from cpq_acme import errors
 from cpq_acme.learning import learning_utils
 from cpq_acme.learning import networks as core_networks
 
@@ -38,7 +39,7 @@ PRIOR_CLIP = 0.5
 ACTIVE_STD = 0.9
 
 
-class CVAEError(ValueError):
+class CVAEError(errors.ConfigError):
   """Raised for a CVAE built or called with inconsistent sizes."""
 
 

@@ -23,10 +23,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from cpq_acme import errors
 from cpq_acme.learning import cvae as cvae_lib
 
 
-class DetectorError(RuntimeError):
+class DetectorError(errors.RunError):
   """The OOD detector failed its checks (one-line message)."""
 
 

@@ -31,10 +31,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from cpq_acme import errors
 from cpq_acme.learning import learning_utils
 
 
-class LockstepError(ValueError):
+class LockstepError(errors.ConfigError):
   """The learners cannot be trained as one group."""
 
 

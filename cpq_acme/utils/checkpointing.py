@@ -10,11 +10,13 @@ from typing import Any, List, Optional, Tuple
 import jax
 import numpy as np
 
+from cpq_acme import errors
+
 _PATTERN = 'ckpt_{:012d}.pkl'
 _RE = re.compile(r'ckpt_(\d{12})\.pkl$')
 
 
-class CorruptCheckpointError(RuntimeError):
+class CorruptCheckpointError(errors.RunError):
   """Raised when a checkpoint file cannot be read back."""
 
 

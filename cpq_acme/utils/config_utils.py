@@ -20,10 +20,12 @@ import types
 import typing
 from typing import Any, Dict, Iterable, Mapping, Optional, Sequence, Tuple, Type
 
+from cpq_acme import errors
+
 _BOOLS = {'true': True, '1': True, 'false': False, '0': False}
 
 
-class ConfigOverrideError(ValueError):
+class ConfigOverrideError(errors.ConfigError):
   """A config override that names no field or whose value does not parse."""
 
 

@@ -15,10 +15,12 @@ import os
 import socket
 from typing import Optional
 
+from cpq_acme import errors
+
 LOCK_FILE = 'run.lock'
 
 
-class WorkdirError(ValueError):
+class WorkdirError(errors.ConfigError):
   """A workdir that cannot be used: not a folder, or held by another run (one line)."""
 
 

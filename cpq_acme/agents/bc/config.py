@@ -3,13 +3,14 @@
 import dataclasses
 from typing import Tuple
 
+from cpq_acme import errors
 from cpq_acme.utils import config_utils
 
 SELECTIONS = ('safe', 'all')
 POLICIES = ('deterministic', 'gaussian')
 
 
-class BCConfigError(ValueError):
+class BCConfigError(errors.ConfigError):
   """A BCConfig field with an impossible value (one-line message)."""
 
 

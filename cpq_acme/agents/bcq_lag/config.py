@@ -8,13 +8,14 @@ ryanxhr/CPQ (their BCQ-L: log-lambda Adam lr 1e-5, phi 0.05).
 import dataclasses
 from typing import Optional, Tuple
 
+from cpq_acme import errors
 from cpq_acme.utils import config_utils
 from cpq_acme.learning import lagrange as lagrange_lib
 
 SELECTION_RULES = ('lagrangian', 'safe_argmax')
 
 
-class BCQLagConfigError(ValueError):
+class BCQLagConfigError(errors.ConfigError):
   """A BCQLagConfig field with an impossible value (one-line message)."""
 
 

@@ -10,6 +10,7 @@ peer implementation).
 import dataclasses
 from typing import Optional, Tuple
 
+from cpq_acme import errors
 from cpq_acme.utils import config_utils
 from cpq_acme.learning import lagrange as lagrange_lib
 
@@ -17,7 +18,7 @@ KERNELS = ('gaussian', 'laplacian')
 TARGET_SELECTIONS = ('lagrangian', 'independent')
 
 
-class BEARLagConfigError(ValueError):
+class BEARLagConfigError(errors.ConfigError):
   """A BEARLagConfig field with an impossible value (one-line message)."""
 
 

@@ -10,10 +10,11 @@ import dataclasses
 import math
 from typing import Dict, Optional, Tuple
 
+from cpq_acme import errors
 from cpq_acme.utils import config_utils
 
 
-class CBPLConfigError(ValueError):
+class CBPLConfigError(errors.ConfigError):
   """A CBPLConfig field with an impossible value (one-line message)."""
 
 

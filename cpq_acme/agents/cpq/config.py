@@ -3,6 +3,7 @@
 import dataclasses
 from typing import Optional, Tuple
 
+from cpq_acme import errors
 from cpq_acme.utils import config_utils
 from cpq_acme.learning import cvae as cvae_lib
 from cpq_acme.learning import lagrange as lagrange_lib
@@ -13,7 +14,7 @@ ACTOR_OBJECTIVES = ('paper', 'feasibility')
 WARM_START_DATA = ('safe', 'all')
 
 
-class CPQConfigError(ValueError):
+class CPQConfigError(errors.ConfigError):
   """A CPQConfig field with an impossible value (one-line message)."""
 
 
