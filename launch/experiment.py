@@ -52,15 +52,11 @@ import time
 from absl import app
 from absl import flags
 
+from cpq_acme.agents import registry
+
 _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-AGENTS = ('cpq', 'bc_safe', 'bc_all', 'bcq_lag', 'bear_lag', 'cbpl')
+AGENTS = registry.AGENTS
 DOMAINS = ('hopper', 'cheetah', 'walker')
-# Updates/s of one seed alone, from results/benchmark_learners.md on the faster 2-core machine
-# of 2026-12-15..17; --plan and --hours scale it to the speed measured on the machine at hand.
-# CBPL's is its ledger group's (hopper, 3 x 100k in 7039 s, 2026-12-18): its CVAE phase runs
-# at ~40 updates/s a seed, its best-response and FQE phases at 14-16 a seed in the group.
-_UPDATES_PER_SECOND = {'cpq': 45.0, 'bc_safe': 600.0, 'bc_all': 600.0, 'bcq_lag': 25.0,
-                       'bear_lag': 22.0, 'cbpl': 36.0}
 LEDGER_FIELDS = ('domain', 'agent', 'seeds', 'steps', 'dataset', 'finished', 'wall_seconds')
 
 _AGENTS = flags.DEFINE_list('agents', list(AGENTS), 'Agents of the grid.')
@@ -150,7 +146,7 @@ def run_hours(agent, num_seeds, steps):
   groups of the ledger, whose learning is a few minutes). Pessimistic for CPQ, whose
   CVAE phase is cheaper than its updates (its groups took 54-65 min against ~1.6 h)."""
   speedup = 1.0 if num_seeds == 1 else 1.3
-  learning = num_seeds * steps / (speedup * _UPDATES_PER_SECOND[agent])
+  learning = num_seeds * steps / (speedup * registry.updates_per_second(agent))
   evaluation = num_seeds * (steps // _EVAL_EVERY.value + 1) * _EVAL_EPISODES.value * 1.0
   return (learning + evaluation) / 3600.0
 
@@ -349,8 +345,7 @@ def _above(row):
 
 
 def report(domains, data_dir):
-  sys.path.insert(0, os.path.join(_ROOT, 'launch'))
-  import plot  # pylint: disable=g-import-not-at-top
+  from cpq_acme.analyses import plot  # pylint: disable=g-import-not-at-top
   rows, per_domain = [], {}
   for domain in domains:
     folder = os.path.join(_RESULTS.value, domain)

@@ -25,8 +25,8 @@ then held to one thread in that run, so N cores run N runs). On a cluster, `--ro
 path on every node (or shipped with Ray's runtime_env).
 
 The datasets are built first, once per domain, by this driver, so that no two runs race
-to build the same one. When every run has ended, `launch/plot.py` draws each domain's
-runs into `<results>/sweep_<domain>.png` with the table `<results>/sweep_<domain>.csv`.
+to build the same one. When every run has ended, `launch/analyses/plot.py` draws each
+domain's runs into `<results>/sweep_<domain>.png` with the table `<results>/sweep_<domain>.csv`.
 Each finished run's logs (not its checkpoints) are copied to `<results>/<domain>/<run>/`
 (`--keep_logs`): commit them, and the sweep started again on a fresh clone skips those
 runs and plots them with the rest.
@@ -309,7 +309,7 @@ def main(argv):
             for w in r['workdirs']]
     if not dirs:
       continue
-    subprocess.run([sys.executable, os.path.join(_ROOT, 'launch', 'plot.py'), *dirs,
+    subprocess.run([sys.executable, os.path.join(_ROOT, 'launch', 'analyses', 'plot.py'), *dirs,
                     '--output', os.path.join(_RESULTS.value, f'sweep_{domain}.png'),
                     '--table', os.path.join(_RESULTS.value, f'sweep_{domain}.csv'),
                     '--tail', str(_TAIL.value)], check=False)

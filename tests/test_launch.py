@@ -18,13 +18,12 @@ from cpq_acme.evaluators import evaluation
 from cpq_acme.experiments import offline_training
 from cpq_acme import types
 from cpq_acme.agents import registry
+from cpq_acme.analyses import plot
 from rlds_builders import mixed
 
 import helpers
 
 _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, os.path.join(_ROOT, 'launch'))
-import plot  # noqa: E402  (launch/plot.py)
 
 
 def _random_transitions(spec, num=2048, seed=0):

@@ -22,6 +22,24 @@ _AGENTS: Dict[str, Tuple[str, str, str, Dict[str, Any]]] = {
 }
 AGENTS = tuple(_AGENTS)
 
+# What is known of each agent beyond its code, for plots, tables and plans: its display name
+# (the paper's), its colour in every panel and figure (tab10 order; BC-Safe, the reference, is
+# drawn as a dashed magenta line), and its measured speed.
+# Updates/s of one seed alone, from results/benchmark_learners.md on the faster 2-core machine
+# of 2026-12-15..17; launch/experiment.py's --plan and --hours scale it to the speed measured on
+# the machine at hand. CBPL's is its ledger group's (hopper, 3 x 100k in 7039 s, 2026-12-18):
+# its CVAE phase runs at ~40 updates/s a seed, its best-response and FQE phases at 14-16 a seed
+# in the group.
+_FACTS: Dict[str, Dict[str, Any]] = {
+    'cpq': {'display_name': 'CPQ', 'colour': 'C0', 'updates_per_second': 45.0},
+    'bc_safe': {'display_name': 'BC-Safe', 'colour': 'magenta', 'updates_per_second': 600.0,
+                'reference': True},
+    'bc_all': {'display_name': 'BC-All', 'colour': 'C1', 'updates_per_second': 600.0},
+    'bcq_lag': {'display_name': 'BCQ-L', 'colour': 'C2', 'updates_per_second': 25.0},
+    'bear_lag': {'display_name': 'BEAR-L', 'colour': 'C3', 'updates_per_second': 22.0},
+    'cbpl': {'display_name': 'CBPL', 'colour': 'C4', 'updates_per_second': 36.0},
+}
+
 
 class UnknownAgentError(ValueError):
   """An agent name that is not one of `AGENTS`."""
@@ -38,6 +56,26 @@ def check_agent(name: str) -> str:
   if name not in _AGENTS:
     raise UnknownAgentError(f"unknown agent {name!r}: choose one of {', '.join(AGENTS)}")
   return name
+
+
+def display_name(label: str) -> str:
+  """The agent's name in plots and tables ('bcq_lag' -> 'BCQ-L'); any other label as it is."""
+  return _FACTS.get(label, {}).get('display_name', label)
+
+
+def colour(label: str) -> Optional[str]:
+  """The agent's colour in every figure (a matplotlib colour), or None for a label of no agent."""
+  return _FACTS.get(label, {}).get('colour')
+
+
+def is_reference(label: str) -> bool:
+  """Whether `label` is the reference agent (BC-Safe), drawn as a line at its final figures."""
+  return bool(_FACTS.get(label, {}).get('reference', False))
+
+
+def updates_per_second(name: str) -> float:
+  """Measured learner updates/s of one seed of agent `name` alone (provenance: `_FACTS`)."""
+  return _FACTS[check_agent(name)]['updates_per_second']
 
 
 def get(name: str):
