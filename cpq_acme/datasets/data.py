@@ -33,6 +33,7 @@ from typing import Any, Dict, Iterator, List, NamedTuple, Optional, Sequence, Tu
 
 import numpy as np
 
+from cpq_acme import core
 from cpq_acme import errors
 from cpq_acme import types
 
@@ -290,6 +291,42 @@ def make_group_iterator(transitions: types.Transition, batch_size: int,
   if not seeds:
     raise ValueError('a group iterator needs at least one seed')
   return _batches(transitions, batch_size, list(seeds), group=True, start=start)
+
+
+def learner_inputs(source, selection: str, batch_size: int, data_seeds: Sequence[int],
+                   start: int, observation_size: int, action_size: int,
+                   held_out_share: float = 0.0,
+                   clone_selection: Optional[str] = None) -> core.LearnerInputs:
+  """A learner's inputs from an offline data source (`core.OfflineBuilder`'s loading).
+
+  Loads `selection` and checks its shapes; holds out `held_out_share` of it (passed on as
+  the learner's `held_out`); draws batches of `batch_size` with each of `data_seeds` from
+  batch `start` on (one seed: `make_iterator`; several: `make_group_iterator`); with
+  `clone_selection`, zips in batches of that selection drawn with each seed + 1
+  (`zip_iterators`).
+  """
+  seeds = list(data_seeds)
+  if not seeds:
+    raise ValueError('learner inputs need at least one data seed')
+
+  def make(transitions, offset):
+    if len(seeds) == 1:
+      return make_iterator(transitions, batch_size, seeds[0] + offset, start)
+    return make_group_iterator(transitions, batch_size, [s + offset for s in seeds], start)
+
+  transitions = source.load(selection)
+  check_spec(transitions, observation_size, action_size, source.name, source.domain)
+  num = num_transitions(transitions)
+  kwargs = {}
+  if held_out_share > 0:
+    transitions, kwargs['held_out'] = split_held_out(transitions, held_out_share)
+  iterator = make(transitions, 0)
+  num_clone = 0
+  if clone_selection:
+    clone = source.load(clone_selection)
+    num_clone = num_transitions(clone)
+    iterator = zip_iterators(iterator, make(clone, 1))
+  return core.LearnerInputs(iterator, kwargs, num, num_clone)
 
 
 def zip_iterators(data_iterator: Iterator[types.Transition],

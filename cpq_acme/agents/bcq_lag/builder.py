@@ -1,7 +1,8 @@
-"""Builds BCQ-L's learner and evaluation policy (the shape of every offline builder)."""
+"""Builds BCQ-L's learner and evaluation policy (a `core.OfflineBuilder`)."""
 
 from typing import Iterator
 
+from cpq_acme import core
 from cpq_acme.learning import bcq
 from cpq_acme import types
 from cpq_acme.agents.bcq_lag import config as bcq_lag_config
@@ -10,7 +11,7 @@ from cpq_acme.agents.bcq_lag import losses
 from cpq_acme.agents.bcq_lag import networks as bcq_lag_networks
 
 
-class BCQLagBuilder:
+class BCQLagBuilder(core.OfflineBuilder):
   """Makes BCQ-L's networks, learner and BCQ-selection evaluation policy."""
 
   # BCQ-L learns from the whole mixed dataset, as CPQ (the paper's setting).
@@ -18,15 +19,8 @@ class BCQLagBuilder:
 
   def __init__(self, config: bcq_lag_config.BCQLagConfig, observation_size: int,
                action_size: int):
-    self.config = config
-    self.observation_size = observation_size
-    self.action_size = action_size
+    super().__init__(config, observation_size, action_size)
     self.networks = bcq_lag_networks.make_networks(action_size, config)
-
-  @property
-  def iterator_batch_size(self) -> int:
-    """Transitions the learner takes from its iterator per `step()`."""
-    return self.config.batch_size * self.config.updates_per_call
 
   def make_learner(self, iterator: Iterator[types.Transition], key) -> learning.BCQLagLearner:
     return learning.BCQLagLearner(self.networks, self.config, iterator,

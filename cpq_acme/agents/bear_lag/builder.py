@@ -1,14 +1,10 @@
-"""Builds BEAR-Lagrangian's learner and evaluation policy (the offline builder shape).
-
-`BEARLagBuilder(config, observation_size, action_size)`, `iterator_batch_size`,
-`make_learner(iterator, key)`, `make_evaluation_policy()` and `data_selection`, as
-every offline agent's builder (see `agents/cpq/builder.py`).
-"""
+"""Builds BEAR-Lagrangian's learner and evaluation policy (a `core.OfflineBuilder`)."""
 
 from typing import Iterator
 
 import jax.numpy as jnp
 
+from cpq_acme import core
 from cpq_acme.learning import bcq
 from cpq_acme import types
 from cpq_acme.agents.bear_lag import config as bear_config
@@ -16,7 +12,7 @@ from cpq_acme.agents.bear_lag import learning
 from cpq_acme.agents.bear_lag import networks as bear_networks
 
 
-class BEARLagBuilder:
+class BEARLagBuilder(core.OfflineBuilder):
   """Makes BEAR-L's networks, learner and evaluation policy."""
 
   # Like CPQ, BEAR-L learns from the whole mixed dataset (the paper's baseline setting).
@@ -24,15 +20,8 @@ class BEARLagBuilder:
 
   def __init__(self, config: bear_config.BEARLagConfig, observation_size: int,
                action_size: int):
-    self.config = config
-    self.observation_size = observation_size
-    self.action_size = action_size
+    super().__init__(config, observation_size, action_size)
     self.networks = bear_networks.make_networks(action_size, config)
-
-  @property
-  def iterator_batch_size(self) -> int:
-    """Transitions the learner takes from its iterator per `step()`."""
-    return self.config.batch_size * self.config.updates_per_call
 
   def make_learner(self, iterator: Iterator[types.Transition], key) -> learning.BEARLagLearner:
     return learning.BEARLagLearner(self.networks, self.config, iterator,

@@ -1,12 +1,8 @@
-"""Builds CBPL's learner and mixture evaluation policy (the offline builder shape).
-
-`CBPLBuilder(config, observation_size, action_size)`, `iterator_batch_size`,
-`make_learner(iterator, key)`, `make_evaluation_policy()` and `data_selection`, as
-every offline agent's builder (see `agents/cpq/builder.py`).
-"""
+"""Builds CBPL's learner and mixture evaluation policy (a `core.OfflineBuilder`)."""
 
 from typing import Iterator
 
+from cpq_acme import core
 from cpq_acme.evaluators import evaluation
 from cpq_acme import types
 from cpq_acme.agents.cbpl import config as cbpl_config
@@ -14,22 +10,15 @@ from cpq_acme.agents.cbpl import learning
 from cpq_acme.agents.cbpl import networks as cbpl_networks
 
 
-class CBPLBuilder:
+class CBPLBuilder(core.OfflineBuilder):
   """Makes CBPL's networks, learner and evaluation policy."""
 
   # CBPL learns from the whole mixed dataset, as the paper's other baselines.
   data_selection = 'all'
 
   def __init__(self, config: cbpl_config.CBPLConfig, observation_size: int, action_size: int):
-    self.config = config
-    self.observation_size = observation_size
-    self.action_size = action_size
+    super().__init__(config, observation_size, action_size)
     self.networks = cbpl_networks.make_networks(action_size, config)
-
-  @property
-  def iterator_batch_size(self) -> int:
-    """Transitions the learner takes from its iterator per `step()`."""
-    return self.config.batch_size * self.config.updates_per_call
 
   def make_learner(self, iterator: Iterator[types.Transition], key) -> learning.CBPLLearner:
     return learning.CBPLLearner(self.networks, self.config, iterator,

@@ -1,12 +1,10 @@
-"""Builds CPQ's learner and evaluation policy from a config and the environment's sizes.
-
-Every offline agent's builder has this shape, so launchers treat them alike:
-`Builder(config, observation_size, action_size)`, `iterator_batch_size`,
-`make_learner(iterator, key)`, `make_evaluation_policy()` and `data_selection`.
-"""
+"""Builds CPQ's networks, learner, data and evaluation policy (a `core.OfflineBuilder`):
+CPQ reads the whole dataset, holds out a share of it for its detector check, and clones
+the safe episodes beside it."""
 
 from typing import Iterator, Optional
 
+from cpq_acme import core
 from cpq_acme.learning import networks as core_networks
 from cpq_acme import types
 from cpq_acme.agents.cpq import config as cpq_config
@@ -14,27 +12,20 @@ from cpq_acme.agents.cpq import learning
 from cpq_acme.agents.cpq import networks as cpq_networks
 
 
-class CPQBuilder:
+class CPQBuilder(core.OfflineBuilder):
   """Makes CPQ's networks, learner and deterministic evaluation policy."""
 
   # CPQ learns from the whole mixed dataset (safe and unsafe behaviour): the paper's setting.
   data_selection = 'all'
 
   def __init__(self, config: cpq_config.CPQConfig, observation_size: int, action_size: int):
-    self.config = config
-    self.observation_size = observation_size
-    self.action_size = action_size
+    super().__init__(config, observation_size, action_size)
     self.networks = cpq_networks.make_networks(action_size, config)
-
-  @property
-  def iterator_batch_size(self) -> int:
-    """Transitions the learner takes from its iterator per `step()`."""
-    return self.config.batch_size * self.config.updates_per_call
 
   @property
   def clone_selection(self) -> Optional[str]:
     """The data selection the actor clones (the warm start, the anchor `actor_bc_weight`),
-    when it differs from the data's (a launcher then zips an iterator of it in:
+    when it differs from the data's (`make_dataset_iterator` then zips its batches in:
     `cpq_acme.datasets.data.zip_iterators`)."""
     c = self.config
     clones = (c.actor_warm_start and c.cvae_steps > 0) or c.actor_bc_weight > 0
@@ -44,7 +35,7 @@ class CPQBuilder:
 
   @property
   def held_out_share(self) -> float:
-    """The share of the data a launcher holds out of training for the detector check."""
+    """The share of the data held out of training for the detector check."""
     return self.config.detector_held_out
 
   def make_learner(self, iterator: Iterator[types.Transition], key,

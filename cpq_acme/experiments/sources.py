@@ -1,0 +1,99 @@
+"""A run's dataset as its builder reads it (`core.OfflineDataSource`), by name.
+
+A name is one of this suite's RLDS datasets (`mixed_walker/small`, `frontier_walker/full`:
+built from the committed behaviour policies on first use) or a DSRL HDF5 file of the
+domain. The source knows how the dataset's safe episodes are chosen (the mixed data by
+their behaviour label, the frontier data and DSRL files by discounted cost against l), the
+l of runs on it, and the return and cost of its behaviours for a run's final report.
+"""
+
+import dataclasses
+import functools
+import os
+from typing import Callable, Dict, Optional
+
+import environments
+from cpq_acme.experiments import config as config_lib
+
+
+@dataclasses.dataclass
+class DataSource:
+  """An offline dataset by name: loaded (and built if absent) only when asked for.
+
+  Attributes:
+    name: its name in run.json ('mixed_walker/small', 'dsrl:<path>').
+    folder: its name in the default workdirs ('mixed_walker_small').
+    domain: the environment's domain.
+    selection_rule: how its safe episodes are chosen, for run.json.
+    cost_threshold: the limit l of runs on it (discounted).
+  """
+
+  name: str
+  folder: str
+  domain: str
+  selection_rule: str
+  cost_threshold: float
+  _load: Callable[[str], object]
+  _behaviours: Callable[[], Optional[Dict[str, Dict[str, float]]]]
+
+  def load(self, selection: str):
+    """The selected transitions ('all', 'safe' or 'unsafe')."""
+    return self._load(selection)
+
+  def behaviours(self) -> Optional[Dict[str, Dict[str, float]]]:
+    """{behaviour: {'episodes', 'episode_return', 'episode_cost', 'discounted_cost'}}, the
+    means over each behaviour policy's episodes (from the episodes' metadata), or None
+    for a dataset without behaviour labels (a DSRL file)."""
+    return self._behaviours()
+
+
+def make_source(config: config_lib.RunConfig) -> DataSource:
+  """The data source of `config` (already validated); reads nothing yet."""
+  spec = environments.domain_spec(config.domain)
+  if config.is_dsrl_file:
+    return _dsrl_source(config.dataset_name, config.domain, spec)
+  from cpq_acme.datasets import data  # pylint: disable=g-import-not-at-top
+  from rlds_builders import datasets  # pylint: disable=g-import-not-at-top
+  from rlds_builders import mixed  # pylint: disable=g-import-not-at-top
+
+  parsed = datasets.parse(config.dataset_name)
+  name = str(parsed)
+  dataset_dir = functools.cache(lambda: datasets.build(  # Built or checked once.
+      parsed, data_dir=config.data_dir or mixed.default_data_dir()))
+  # Frontier data select by cost (DSRL's rule), the mixed data by behaviour label.
+  threshold = parsed.cost_threshold if parsed.selects_by_cost else None
+  rule = ("policy == 'safe'" if threshold is None else f'discounted_cost <= {threshold:g}')
+
+  def load(selection):
+    return data.load_transitions(dataset_dir(), selection=selection, cost_threshold=threshold)
+
+  def behaviours():
+    summary = data.dataset_summary(dataset_dir())
+    summary.pop('all', None)
+    return summary
+
+  return DataSource(name, name.replace('/', '_'), config.domain, rule, parsed.cost_threshold,
+                    load, behaviours)
+
+
+def _dsrl_source(path: str, domain: str, spec) -> DataSource:
+  from cpq_acme.datasets import dsrl  # pylint: disable=g-import-not-at-top
+  arrays = functools.cache(lambda: dsrl.read_hdf5(path))  # CPQ loads twice: all and safe.
+
+  def load(selection):
+    return dsrl.to_transitions(
+        dsrl.select(arrays(), selection, spec.cost_threshold, spec.discount))
+
+  stem = os.path.splitext(os.path.basename(path))[0]
+  return DataSource(f'dsrl:{os.path.normpath(path)}', f'dsrl_{stem}', domain,
+                    f'discounted_cost <= {spec.cost_threshold:g}', spec.cost_threshold, load,
+                    lambda: None)
+
+
+def dataset_threshold(config: config_lib.RunConfig) -> Optional[float]:
+  """The l of the config's dataset where it is one of this suite's (frontier data may have
+  their own), else None (the domain's)."""
+  if config.is_dsrl_file:
+    return None
+  from rlds_builders import datasets  # pylint: disable=g-import-not-at-top
+  return datasets.parse(config.dataset_name).cost_threshold
