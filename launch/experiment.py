@@ -5,11 +5,12 @@
     python launch/experiment.py --report               # figures and table from the results
     python launch/experiment.py --agents cpq,bc_safe --domains walker   # a part of the grid
 
-A *group* is one agent on one domain with all its seeds. It trains as one program
-(`launch/local.py --seeds 0,1,2`, the seeds vmapped), or, where that program's estimate
+A *group* is one agent on one domain with all its seeds. It trains as one program, in
+this process (`cpq_acme.experiments.run` of seeds 0,1,2, vmapped: what `launch/local.py
+--seeds 0,1,2` runs; its lines go to `runs/experiment/<domain>/<agent>_seeds0_1_2.log`), or, where that program's estimate
 exceeds --max_hours_per_run, as several programs of fewer seeds (BCQ-L and BEAR-L: seeds
 0,1 then 2), so that each run fits a working session; a seed trained in a smaller program
-is the same run as in the group (local.py derives each seed's keys alone). Runs go one
+is the same run as in the group (the run derives each seed's keys alone). Runs go one
 after another, each seed in `runs/experiment/<domain>/<agent>_seed<s>` (resuming from its
 checkpoints if it was stopped). When a run finishes, its logs (evaluation.csv,
 learner.csv, run.json of every seed) are copied to
@@ -45,12 +46,13 @@ safe behaviour's clone while it keeps the constraint.
 import csv
 import os
 import statistics
-import subprocess
 import sys
 import time
 
 from absl import app
 from absl import flags
+
+from cpq_acme import errors
 
 from cpq_acme.agents import registry
 
@@ -91,7 +93,7 @@ _HOURS = flags.DEFINE_float(
     'call\'s start (default: no limit).')
 
 
-class ExperimentError(ValueError):
+class ExperimentError(errors.ConfigError):
   """Bad flags or results (one-line message)."""
 
 
@@ -117,19 +119,15 @@ def append_ledger(path, row):
   loggers.append_row(path, LEDGER_FIELDS, row)
 
 
-def group_command(domain, agent, seeds, workdir_pattern, data_dir, configs):
-  command = [sys.executable, os.path.join(_ROOT, 'launch', 'local.py'), '--agent', agent,
-             '--domain', domain, '--seeds', ','.join(map(str, seeds)),
-             '--workdir', workdir_pattern, '--dataset', f'mixed_{domain}/{_DATASET_CONFIG.value}',
-             '--steps', str(_STEPS.value), '--eval_every', str(_EVAL_EVERY.value),
-             '--eval_episodes', str(_EVAL_EPISODES.value), '--noprogress']
-  if data_dir:
-    command += ['--data_dir', data_dir]
-  if configs.get(agent):
-    command += ['--config', configs[agent]]
-  if _KEEP_EVALUATION_CHECKPOINTS.value:
-    command += ['--keep_evaluation_checkpoints']
-  return command
+def group_config(domain, agent, seeds, workdir_pattern, data_dir, configs):
+  """The library's run config of one program of the group's `seeds`."""
+  from cpq_acme import experiments
+  return experiments.RunConfig(
+      agent=agent, domain=domain, dataset=f'mixed_{domain}/{_DATASET_CONFIG.value}',
+      data_dir=data_dir, steps=_STEPS.value, seeds=tuple(seeds), eval_every=_EVAL_EVERY.value,
+      eval_episodes=_EVAL_EPISODES.value, workdir=workdir_pattern,
+      overrides=(configs[agent],) if configs.get(agent) else (),
+      keep_evaluation_checkpoints=_KEEP_EVALUATION_CHECKPOINTS.value, progress=False)
 
 
 def _parse_configs(items, agents):
@@ -260,21 +258,31 @@ def _machine_programs(domains, agents, seeds, ledger):
 
 
 def _run(domain, agent, seeds, configs, ledger_path):
-  """Trains one program of the group's seeds, keeps their logs and writes them to the ledger."""
+  """Trains one program of the group's seeds in this process (`cpq_acme.experiments.run`),
+  its lines going to the program's log, then keeps their logs and writes them to the ledger."""
+  import contextlib
+  from cpq_acme import errors
+  from cpq_acme import experiments
   from cpq_acme.utils import loggers
   pattern = _pattern(domain, agent)
   name = f'{agent}_seeds{"_".join(map(str, seeds))}'
   log = os.path.join(_RUNS.value, domain, f'{name}.log')
   os.makedirs(os.path.dirname(log), exist_ok=True)
-  command = group_command(domain, agent, seeds, pattern, _DATA_DIR.value, configs)
+  config = group_config(domain, agent, seeds, pattern, _DATA_DIR.value, configs)
   print(f'{domain}/{agent}: seeds {seeds}, {_STEPS.value} updates; log {log}', flush=True)
   start = time.time()
-  with open(log, 'a') as f:
-    code = subprocess.call(command, stdout=f, stderr=subprocess.STDOUT)
-  if code != 0:
-    with open(log) as f:
-      last = (f.read().strip().splitlines() or [''])[-1]
-    raise ExperimentError(f'{domain}/{agent} failed (exit {code}): {last}')
+  with open(log, 'a') as f, contextlib.redirect_stdout(f), contextlib.redirect_stderr(f):
+    try:
+      outcomes = experiments.run(config, report=lambda line: print(line, flush=True))
+    except errors.UserError as e:
+      print(f'error: {e}', flush=True)
+      raise ExperimentError(f'{domain}/{agent} failed: {e}') from None
+    for outcome in outcomes:
+      if outcome.summary is not None:
+        print(f'{outcome.workdir}: {experiments.final_line(outcome.summary)}', flush=True)
+  failed = [o for o in outcomes if o.error is not None]
+  if failed:
+    raise ExperimentError(f'{domain}/{agent} failed: {failed[0].workdir}: {failed[0].error}')
   for seed in seeds:
     loggers.keep_run_logs(pattern.format(seed=seed),
                           os.path.join(_RESULTS.value, domain, f'{agent}_seed{seed}'))
@@ -395,7 +403,10 @@ def main(argv):
     if unknown:
       raise ExperimentError(f'unknown agents {unknown}: choose from {", ".join(AGENTS)}')
     domains = [environments.check_domain(d) for d in _DOMAINS.value]
-    seeds = [int(s) for s in _SEEDS.value]
+    try:
+      seeds = [int(s) for s in _SEEDS.value]
+    except ValueError as e:
+      raise ExperimentError(f'bad --seeds: {e}') from None
     configs = _parse_configs(_CONFIG.value, _AGENTS.value)
     data_dir = _DATA_DIR.value or mixed.default_data_dir()
     if _PLAN.value:
@@ -433,12 +444,14 @@ def main(argv):
     if _REPORT.value:
       report(domains, data_dir)
       return
+    if len(seeds) > 1:
+      # Before jax starts: a seed group's threads each hold a core (as local.py --seeds).
+      os.environ['XLA_FLAGS'] = (os.environ.get('XLA_FLAGS', '') +
+                                 ' --xla_cpu_multi_thread_eigen=false').strip()
     run_grid(_AGENTS.value, domains, seeds, configs)
     report(DOMAINS, data_dir)  # Every domain's committed groups, not only this call's.
-  except (ExperimentError, environments.UnknownDomainError, mixed.DatasetConfigError) as e:
+  except (errors.UserError, environments.UnknownDomainError) as e:
     sys.exit(f'error: {e}')
-  except ValueError as e:
-    sys.exit(f'error: bad --seeds: {e}')
 
 
 if __name__ == '__main__':

@@ -1,4 +1,4 @@
-"""Runs a grid of `launch/local.py` runs (agents x domains x seeds) on Ray, then plots them.
+"""Runs a grid of offline runs (agents x domains x seeds) as Ray tasks, then plots them.
 
     python launch/sweep.py --agents cpq,bcq_lag,bc_safe --domains walker --seeds 0,1,2 \
         --steps 30000 --config cpq:cvae_steps=5000
@@ -15,17 +15,18 @@ varies one field at a time instead, around the agent's own run (`--config`), whi
 runs too: for the grid above 1 + 3 + 2 = 6 runs, not 3 x 2 (more fields: the sum grows,
 not the product).
 
-Each agent and domain is one Ray task that executes the `launch/local.py --seeds ...`
-command a user would type, training its seeds in one program (`--nogroup_seeds`: one
-task a seed). Each seed has its own workdir `<root>/<domain>/<agent>_seed<seed>` (the
-task's log beside them), so a run resumes from its checkpoints when the sweep is started
-again, and finished runs return at once. Ray schedules the tasks: `--cpus_per_run` CPUs each (1 by default: XLA is
-then held to one thread in that run, so N cores run N runs). On a cluster, `--root` and
+Each agent and domain is one Ray task, in a worker process of its own, that calls
+`cpq_acme.experiments.run` with the run config `launch/local.py --seeds ...` would make,
+training its seeds in one program (`--nogroup_seeds`: one task a seed). Each seed has its
+own workdir `<root>/<domain>/<agent>_seed<seed>` (the task's log beside them), so a run
+resumes from its checkpoints when the sweep is started again, and finished runs return at
+once. Ray schedules the tasks: `--cpus_per_run` CPUs each (1 by default: XLA is then held
+to one thread in that run, so N cores run N runs). On a cluster, `--root` and
 `--data_dir` must be on storage every node sees, and the repository must be at the same
 path on every node (or shipped with Ray's runtime_env).
 
 The datasets are built first, once per domain, by this driver, so that no two runs race
-to build the same one. When every run has ended, `launch/analyses/plot.py` draws each
+to build the same one. When every run has ended, `cpq_acme.analyses.plot` draws each
 domain's runs into `<results>/sweep_<domain>.png` with the table `<results>/sweep_<domain>.csv`.
 Each finished run's logs (not its checkpoints) are copied to `<results>/<domain>/<run>/`
 (`--keep_logs`): commit them, and the sweep started again on a fresh clone skips those
@@ -33,13 +34,14 @@ runs and plots them with the rest.
 """
 
 import os
-import subprocess
 import sys
 import time
 
 from absl import app
 from absl import flags
 from absl import logging
+
+from cpq_acme import errors
 
 _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 GRID_DESIGNS = ('product', 'axes')
@@ -82,7 +84,7 @@ _GROUP_SEEDS = flags.DEFINE_bool(
     'faster on a CPU); with --nogroup_seeds each seed is a run of its own.')
 
 
-class SweepError(ValueError):
+class SweepError(errors.ConfigError):
   """Bad sweep flags (one-line message)."""
 
 
@@ -143,13 +145,15 @@ def variants(agents, configs, grid):
 
 def make_runs(agents, domains, seeds, configs, root, data_dir, dataset_config, steps,
               eval_every, eval_episodes, log_every, group_seeds=False, grid=None):
-  """The local.py commands of the grid: {'name', 'domain', 'seeds', 'workdirs', 'log',
-  'command'} each, with seed s of agent A in `<root>/<domain>/<A>_seed<s>` (of a grid
-  variant, `<A>-field=value-..._seed<s>`).
+  """The runs of the grid: {'name', 'domain', 'agent', 'seeds', 'workdirs', 'log', 'config'}
+  each, 'config' the library's `experiments.RunConfig`, with seed s of agent A in
+  `<root>/<domain>/<A>_seed<s>` (of a grid variant, `<A>-field=value-..._seed<s>`).
 
-  One command per run, or with `group_seeds` one per (domain, agent) training all the
-  seeds in one program (`local.py --seeds`); the seeds' workdirs are the same either way.
+  One run per seed, or with `group_seeds` one per (domain, agent) training all the seeds
+  in one program (the seeds of `RunConfig.seeds`); the seeds' workdirs are the same either
+  way.
   """
+  from cpq_acme import experiments
   runs = []
   for domain in domains:
     for agent, label, agent_name, overrides in variants(agents, configs, grid or {}):
@@ -158,34 +162,30 @@ def make_runs(agents, domains, seeds, configs, root, data_dir, dataset_config, s
         workdirs = [pattern.format(seed=s) for s in group]
         if group_seeds:
           name = f"{domain}/{agent}_seeds{','.join(map(str, group))}"
-          seed_flags = ['--seeds', ','.join(map(str, group)), '--workdir', pattern]
           log = os.path.join(root, domain, f"{agent}_seeds{'_'.join(map(str, group))}.log")
         else:
           name = f'{domain}/{agent}_seed{group[0]}'
-          seed_flags = ['--seed', str(group[0]), '--workdir', workdirs[0]]
           log = workdirs[0] + '.log'
-        command = [sys.executable, os.path.join(_ROOT, 'launch', 'local.py'),
-                   '--agent', agent_name, '--label', label, '--domain', domain, *seed_flags,
-                   '--dataset', f'mixed_{domain}/{dataset_config}', '--data_dir', data_dir,
-                   '--steps', str(steps), '--eval_every', str(eval_every),
-                   '--eval_episodes', str(eval_episodes), '--log_every', str(log_every),
-                   '--noprogress']
-        if overrides:
-          command += ['--config', overrides]
+        config = experiments.RunConfig(
+            agent=agent_name, domain=domain, dataset=f'mixed_{domain}/{dataset_config}',
+            data_dir=data_dir, steps=steps, seeds=tuple(group), eval_every=eval_every,
+            eval_episodes=eval_episodes, log_every=log_every,
+            workdir=pattern if group_seeds else workdirs[0],
+            overrides=(overrides,) if overrides else (), label=label, progress=False)
         runs.append({'name': name, 'domain': domain, 'agent': agent, 'seeds': group,
-                     'workdirs': workdirs, 'log': log, 'command': command})
+                     'workdirs': workdirs, 'log': log, 'config': config})
   return runs
 
 
 def check_kept_config(run, kept_dirs):
   """Raises a SweepError when a run's kept logs were made with another agent config than
-  its command would train with now (`local.py --print_config`): a changed --config or
+  its config would train with now (`experiments.agent_config`): a changed --config or
   default must not pass stale logs off as this run's."""
+  import dataclasses
   import json
-  proc = subprocess.run(run['command'] + ['--print_config'], capture_output=True, text=True)
-  if proc.returncode != 0:
-    raise SweepError(f"{run['name']}: {(proc.stderr.strip().splitlines() or [''])[-1]}")
-  want = json.loads(proc.stdout)
+  from cpq_acme import experiments
+  want = json.loads(json.dumps(dataclasses.asdict(experiments.agent_config(run['config'])),
+                               default=str))
   for directory in kept_dirs:
     with open(os.path.join(directory, 'run.json')) as f:
       have = json.loads(json.dumps(json.load(f).get('config', {}), default=str))
@@ -195,21 +195,25 @@ def check_kept_config(run, kept_dirs):
                        f"config ({', '.join(diff)}); move them away to run it again")
 
 
-def _execute(command, log_path, single_thread, num_seeds):
-  """Runs one local.py command (inside a Ray task); returns (exit code, its last lines:
-  the final line of each seed, or the error)."""
-  env = dict(os.environ)
-  if single_thread:
-    env.setdefault('XLA_FLAGS', '--xla_cpu_multi_thread_eigen=false')
+def _execute(config, log_path):
+  """Runs one `experiments.RunConfig` (inside a Ray task, its own worker process), its lines
+  to `log_path`; returns (0 or 1, the final line of each seed, or the error)."""
+  import contextlib
+  from cpq_acme import errors
+  from cpq_acme import experiments
   os.makedirs(os.path.dirname(log_path), exist_ok=True)
-  with open(log_path, 'a') as log:
-    proc = subprocess.run(command, stdout=subprocess.PIPE, stderr=log, text=True, env=env)
-    log.write(proc.stdout)
-  lines = proc.stdout.strip().splitlines()[-num_seeds:] or ['']
-  if proc.returncode != 0:
-    with open(log_path) as f:
-      lines = f.read().strip().splitlines()[-1:] or ['']
-  return proc.returncode, lines
+  with open(log_path, 'a') as log, contextlib.redirect_stdout(log), \
+      contextlib.redirect_stderr(log):
+    try:
+      outcomes = experiments.run(config, report=lambda line: print(line, flush=True))
+    except errors.UserError as e:
+      print(f'error: {e}', flush=True)
+      return 1, [f'error: {e}']
+    lines = [f'error: {o.error}' if o.error is not None else experiments.final_line(o.summary)
+             for o in outcomes]
+    for outcome, line in zip(outcomes, lines):
+      print(f'{outcome.workdir}: {line}', flush=True)
+  return int(any(o.error is not None for o in outcomes)), lines
 
 
 def _run_on_ray(todo, kept):
@@ -222,9 +226,13 @@ def _run_on_ray(todo, kept):
   import ray
   ray.init(address=_ADDRESS.value, num_cpus=None if _ADDRESS.value else _NUM_CPUS.value,
            include_dashboard=False, logging_level='warning')
-  execute = ray.remote(num_cpus=_CPUS_PER_RUN.value)(_execute)
-  single = _CPUS_PER_RUN.value <= 1
-  pending = {execute.remote(r['command'], r['log'], single, len(r['seeds'])): r for r in todo}
+  # A run a worker process (max_calls=1: its memory and XLA flags are its own); with one
+  # CPU a run, XLA is held to one thread, so N cores run N runs.
+  env_vars = ({'XLA_FLAGS': '--xla_cpu_multi_thread_eigen=false'}
+              if _CPUS_PER_RUN.value <= 1 else {})
+  execute = ray.remote(num_cpus=_CPUS_PER_RUN.value, max_calls=1,
+                       runtime_env={'env_vars': env_vars})(_execute)
+  pending = {execute.remote(r['config'], r['log']): r for r in todo}
   print(f'{len(todo)} runs on Ray ({ray.cluster_resources().get("CPU", 0):g} CPUs, '
         f'{_CPUS_PER_RUN.value:g} a run); logs beside each workdir under {_RUN_ROOT.value}',
         flush=True)
@@ -233,16 +241,14 @@ def _run_on_ray(todo, kept):
     done, _ = ray.wait(list(pending), num_returns=1)
     run = pending.pop(done[0])
     code, lines = ray.get(done[0])
-    status = 'ok' if code == 0 else f'FAILED (exit {code})'
     elapsed = f'[{len(todo) - len(pending)}/{len(todo)}, {(time.time() - start) / 60:.1f} min]'
     if code == 0:
       for seed, workdir, line in zip(run['seeds'], run['workdirs'], lines):
         if kept:
           loggers.keep_run_logs(workdir, kept(run, workdir))
-        line = line.split(': ', 1)[1] if line.startswith(workdir + ': ') else line
         print(f"{elapsed} {run['domain']}/{run['agent']}_seed{seed}: ok: {line}", flush=True)
     else:
-      print(f"{elapsed} {run['name']}: {status}: {lines[-1]}", flush=True)
+      print(f"{elapsed} {run['name']}: FAILED: {lines[-1]}", flush=True)
       failed.append(run['name'])
   ray.shutdown()
   return failed
@@ -254,9 +260,10 @@ def main(argv):
   if not flags.FLAGS['verbosity'].present:  # Library INFO lines only with --verbosity=0.
     logging.set_verbosity(logging.WARNING)
   import environments
-  from cpq_acme.acting import behaviour_policy
-  from cpq_acme.utils import config_utils
+  from cpq_acme import errors
   from cpq_acme.agents import registry
+  from cpq_acme.analyses import plot
+  from cpq_acme.utils import config_utils
   from rlds_builders import mixed
 
   data_dir = _DATA_DIR.value or mixed.default_data_dir()
@@ -265,7 +272,10 @@ def main(argv):
       registry.check_agent(agent)
     for domain in _DOMAINS.value:
       environments.check_domain(domain)
-    seeds = [int(s) for s in _SEEDS.value]
+    try:
+      seeds = [int(s) for s in _SEEDS.value]
+    except ValueError as e:
+      raise SweepError(f'bad --seeds: {e}') from None
     configs = parse_configs(_CONFIG.value, _AGENTS.value, known=registry.AGENTS)
     grid = parse_grid(_GRID.value, _AGENTS.value, _GRID_DESIGN.value)
     for _, _, agent, overrides in variants(_AGENTS.value, configs, grid):
@@ -274,12 +284,8 @@ def main(argv):
     for domain in _DOMAINS.value:
       print(f'dataset mixed_{domain}/{_DATASET_CONFIG.value}: '
             f'{mixed.build(domain, _DATASET_CONFIG.value, data_dir=data_dir)}', flush=True)
-  except (SweepError, registry.UnknownAgentError, registry.AgentNotAvailableError,
-          registry.ConfigOverrideError, environments.UnknownDomainError, mixed.DatasetConfigError,
-          behaviour_policy.PolicyFileError) as e:
+  except (errors.UserError, environments.UnknownDomainError) as e:
     sys.exit(f'error: {e}')
-  except ValueError as e:
-    sys.exit(f'error: bad --seeds: {e}')
 
   runs = make_runs(_AGENTS.value, _DOMAINS.value, seeds, configs, _RUN_ROOT.value, data_dir,
                    _DATASET_CONFIG.value, _STEPS.value, _EVAL_EVERY.value,
@@ -297,7 +303,7 @@ def main(argv):
               f"{os.path.dirname(kept(run, run['workdirs'][0]))}), skipped", flush=True)
       else:
         todo.append(run)
-  except SweepError as e:
+  except errors.UserError as e:
     sys.exit(f'error: {e}')
 
   failed = _run_on_ray(todo, kept if _KEEP_LOGS.value else None) if todo else []
@@ -309,10 +315,13 @@ def main(argv):
             for w in r['workdirs']]
     if not dirs:
       continue
-    subprocess.run([sys.executable, os.path.join(_ROOT, 'launch', 'analyses', 'plot.py'), *dirs,
-                    '--output', os.path.join(_RESULTS.value, f'sweep_{domain}.png'),
-                    '--table', os.path.join(_RESULTS.value, f'sweep_{domain}.csv'),
-                    '--tail', str(_TAIL.value)], check=False)
+    try:
+      found = plot.find_runs(dirs)
+      print(f"wrote {plot.plot(found, os.path.join(_RESULTS.value, f'sweep_{domain}.png'))}")
+      rows = plot.final_table(found, _TAIL.value)
+      print(f"wrote {plot.write_table(rows, os.path.join(_RESULTS.value, f'sweep_{domain}.csv'))}")
+    except errors.UserError as e:
+      print(f'{domain}: no figure: {e}', flush=True)
   if failed:
     sys.exit(f"error: {len(failed)} of {len(runs)} runs failed: {', '.join(failed)} "
              '(see their .log files; run the sweep again to resume them)')

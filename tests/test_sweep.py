@@ -1,4 +1,5 @@
-"""launch/sweep.py: a grid of local.py runs on a local Ray, resumable, plotted at the end."""
+"""launch/sweep.py: a grid of runs (`cpq_acme.experiments.run`) as tasks on a local Ray,
+resumable, plotted at the end."""
 
 import csv
 import json
@@ -39,28 +40,33 @@ def test_configs_are_per_agent_and_merged():
     sweep.parse_configs(['cpq:cvae_steps=10,beta'], ['cpq'])
 
 
-def test_one_local_py_command_a_run():
+def test_one_run_config_a_run():
   runs = sweep.make_runs(['cpq', 'bc_safe'], ['walker', 'cheetah'], [0, 1],
                          {'cpq': 'cvae_steps=10'}, '/r', '/d', 'small', 100, 50, 2, 10)
   assert len(runs) == 8
   assert len({w for r in runs for w in r['workdirs']}) == 8
   cpq = next(r for r in runs if r['name'] == 'cheetah/cpq_seed1')
   assert cpq['workdirs'] == ['/r/cheetah/cpq_seed1']
-  command = cpq['command']
-  assert command[1].endswith(os.path.join('launch', 'local.py'))
-  assert command[command.index('--dataset') + 1] == 'mixed_cheetah/small'
-  assert command[command.index('--config') + 1] == 'cvae_steps=10'
-  assert '--config' not in next(r for r in runs if r['name'] == 'walker/bc_safe_seed0')['command']
+  config = cpq['config']
+  assert (config.agent, config.domain, config.seeds) == ('cpq', 'cheetah', (1,))
+  assert config.dataset == 'mixed_cheetah/small' and config.data_dir == '/d'
+  assert (config.steps, config.eval_every, config.eval_episodes, config.log_every) == (
+      100, 50, 2, 10)
+  assert config.overrides == ('cvae_steps=10',)
+  assert config.workdirs('unused') == ('/r/cheetah/cpq_seed1',)
+  assert next(r for r in runs if r['name'] == 'walker/bc_safe_seed0')['config'].overrides == ()
+  for run in runs:
+    run['config'].validate()
 
 
-def test_grouped_seeds_are_one_command_with_the_same_workdirs():
+def test_grouped_seeds_are_one_run_with_the_same_workdirs():
   runs = sweep.make_runs(['cpq', 'bc_safe'], ['walker'], [0, 1, 2], {}, '/r', '/d', 'small',
                          100, 50, 2, 10, group_seeds=True)
   assert [r['name'] for r in runs] == ['walker/cpq_seeds0,1,2', 'walker/bc_safe_seeds0,1,2']
   assert runs[0]['workdirs'] == [f'/r/walker/cpq_seed{s}' for s in (0, 1, 2)]
-  command = runs[0]['command']
-  assert command[command.index('--seeds') + 1] == '0,1,2'
-  assert command[command.index('--workdir') + 1] == '/r/walker/cpq_seed{seed}'
+  config = runs[0]['config']
+  assert config.seeds == (0, 1, 2) and config.workdir == '/r/walker/cpq_seed{seed}'
+  assert list(config.workdirs('unused')) == runs[0]['workdirs']
 
 
 def test_a_grid_runs_every_combination_as_a_labelled_variant():
@@ -74,12 +80,10 @@ def test_a_grid_runs_every_combination_as_a_labelled_variant():
   first = runs[0]
   assert first['workdirs'] == [f'/r/walker/cpq-actor_bc_weight=0.03-ood_quantile=0.95_seed{s}'
                                for s in (0, 1)]
-  command = first['command']
-  assert command[command.index('--agent') + 1] == 'cpq'
-  assert command[command.index('--label') + 1] == 'cpq[actor_bc_weight=0.03,ood_quantile=0.95]'
+  config = first['config']
+  assert config.agent == 'cpq' and config.label == 'cpq[actor_bc_weight=0.03,ood_quantile=0.95]'
   # The grid's value replaces --config's; the other fields stay.
-  assert command[command.index('--config') + 1] == (
-      'cvae_steps=10,actor_bc_weight=0.03,ood_quantile=0.95')
+  assert config.overrides == ('cvae_steps=10,actor_bc_weight=0.03,ood_quantile=0.95',)
   assert runs[-1]['workdirs'] == ['/r/walker/bc_safe_seed0', '/r/walker/bc_safe_seed1']
   for bad, message in ((['cpq:beta'], 'is not field=value'), (['cpq:beta=0.1|'], 'empty value'),
                        (['bc_all:beta=1|2'], '--grid names .bc_all., which is not in --agents'),
@@ -98,7 +102,7 @@ def test_an_axes_grid_varies_one_field_at_a_time_around_the_base_run():
   assert [r['workdirs'][0] for r in runs] == [
       '/r/walker/cpq_seed0', '/r/walker/cpq-ood_quantile=0.9_seed0',
       '/r/walker/cpq-ood_quantile=0.99_seed0', '/r/walker/cpq-ood_cost_target=1.5_seed0']
-  configs = [r['command'][r['command'].index('--config') + 1] for r in runs]
+  configs = [r['config'].overrides[0] for r in runs]
   assert configs == ['cvae_steps=10', 'cvae_steps=10,ood_quantile=0.9',
                      'cvae_steps=10,ood_quantile=0.99', 'cvae_steps=10,ood_cost_target=1.5']
   with pytest.raises(sweep.SweepError, match='--grid_design .latin.'):

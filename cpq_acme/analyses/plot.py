@@ -16,6 +16,7 @@ import os
 
 import numpy as np
 
+from cpq_acme import errors
 from cpq_acme.agents import registry
 
 # For labels of no agent (a sweep's variants), in turn: those of no agent in the figure first.
@@ -23,7 +24,7 @@ _PALETTE = tuple(f'C{i}' for i in range(10)) + ('navy', 'darkgoldenrod', 'teal',
                                                 'black', 'lime')
 
 
-class PlotError(ValueError):
+class PlotError(errors.DataError):
   """No runs found, or runs that cannot be drawn together."""
 
 
