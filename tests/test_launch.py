@@ -69,9 +69,9 @@ def _tmpdir(test):
 
 
 def _one_line_error(test, script, args, env=None, noprogress=True):
-  """Runs launch/<script> [--noprogress] ARGS; asserts a non-zero exit whose stderr ends in
-  one `error: ...` line without a traceback, and returns that line. `noprogress=False`
-  for the diagnosis scripts, which draw no progress bar."""
+  """Runs launch/<script> (a path under launch/) [--noprogress] ARGS; asserts a non-zero
+  exit whose stderr ends in one `error: ...` line without a traceback, and returns that line.
+  `noprogress=False` for the diagnosis scripts, which draw no progress bar."""
   proc = subprocess.run(
       [sys.executable, os.path.join(_ROOT, 'launch', script),
        *(['--noprogress'] if noprogress else []), *args],
@@ -300,10 +300,10 @@ class LocalErrorsTest(absltest.TestCase):
     data_dir = os.path.join(tmp, 'data')
     run = lambda *args: self._run('--dataset', 'mixed_walker/small', '--data_dir', data_dir,
                                   '--workdir', os.path.join(tmp, 'run'), *args)
-    self.assertIn('--steps -5: must be at least 1', run('--steps', '-5'))
-    self.assertIn('--eval_episodes -1: must be at least 1', run('--eval_episodes', '-1'))
-    self.assertIn('--eval_every 0: must be at least 1', run('--eval_every', '0'))
-    self.assertIn('--checkpoint_minutes -1.0: must be a positive number',
+    self.assertIn('steps -5: must be at least 1', run('--steps', '-5'))
+    self.assertIn('eval_episodes -1: must be at least 1', run('--eval_episodes', '-1'))
+    self.assertIn('eval_every 0: must be at least 1', run('--eval_every', '0'))
+    self.assertIn('checkpoint_minutes -1.0: must be a positive number',
                   run('--checkpoint_minutes', '-1'))
     for value in ('nan', 'inf'):
       self.assertIn(f"cannot parse '{value}' for config field 'critic_learning_rate': expected "
@@ -455,17 +455,17 @@ class CriticCalibrationTest(absltest.TestCase):
 
 
 class CheckpointReadersTest(absltest.TestCase):
-  """launch/target_bias.py and launch/support_gap.py read BEAR-L and BCQ-L checkpoints."""
+  """launch/analyses/target_bias.py and support_gap.py read BEAR-L and BCQ-L checkpoints."""
 
   def test_a_run_that_is_not_bear_lag_or_bcq_lag_or_has_no_checkpoint_is_one_line(self):
-    for script in ('target_bias.py', 'support_gap.py'):
+    for script in ('analyses/target_bias.py', 'analyses/support_gap.py'):
       workdir = _tmpdir(self)
       run = lambda *args, s=script, w=workdir: _one_line_error(
           self, s, ['--workdir', w, *args], noprogress=False)
-      self.assertIn('holds no run.json of a BEAR-L or BCQ-L run', run())
+      self.assertIn('holds no run.json of a BCQ-L or BEAR-L run', run())
       with open(os.path.join(workdir, 'run.json'), 'w') as f:
         json.dump({'agent': 'cpq'}, f)
-      self.assertIn("a run of 'cpq'; this reads runs of bear_lag, bcq_lag", run())
+      self.assertIn("a run of 'cpq'; this reads runs of bcq_lag, bear_lag", run())
       with open(os.path.join(workdir, 'run.json'), 'w') as f:
         json.dump({'agent': 'bear_lag', 'domain': 'cheetah', 'dataset': 'mixed_cheetah/full',
                    'seed': 0, 'config': {'cost_threshold': 35.0}}, f)
@@ -480,7 +480,7 @@ class DetectorStudyTest(absltest.TestCase):
 
   def test_settings_parse_with_an_optional_latent_size(self):
     # In a process of its own: its flags would clash with other launch scripts' here.
-    code = ('import json, sys; sys.path.insert(0, "launch"); import detector_study as d; '
+    code = ('import json, sys; sys.path.insert(0, "launch/analyses"); import detector_study as d; '
             'print(json.dumps([d._parse(s) for s in ("gaussian:1:0.1", "gaussian:2:0.1:0:4", '
             '"mse:0.5")]))')
     proc = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
@@ -493,7 +493,8 @@ class DetectorStudyTest(absltest.TestCase):
     self.assertEqual(mse['decoder_std'], 1.0)
     for args, error in ((['--settings', 'gaussian:1:0.1:0:4:9'], 'error: bad setting'),
                         (['--dataset', 'dsrl:/data/walker.hdf5'], 'is a DSRL file, not an RLDS')):
-      self.assertIn(error, _one_line_error(self, 'detector_study.py', args, noprogress=False))
+      self.assertIn(error, _one_line_error(self, 'analyses/detector_study.py', args,
+                                           noprogress=False))
 
 
 if __name__ == '__main__':

@@ -1,0 +1,136 @@
+"""cpq_acme.experiments: the run config refuses every bad field before any work, the agent
+config is a function call away, and a run called in-process gives its final evaluation
+beside the dataset's behaviours."""
+
+import dataclasses
+import os
+
+import pytest
+
+from cpq_acme import errors
+from cpq_acme import experiments
+
+
+def _config(tmp_path, **fields):
+  base = dict(agent='bc_safe', domain='cheetah', dataset='mixed_cheetah/small',
+              data_dir=str(tmp_path / 'data'), workdir=str(tmp_path / 'run'), steps=10)
+  return experiments.RunConfig(**{**base, **fields})
+
+
+@pytest.mark.parametrize('fields, message', [
+    ({'agent': 'dqn'}, "unknown agent 'dqn'"),
+    ({'domain': 'moon'}, "unknown domain 'moon'"),
+    ({'steps': -5}, 'steps -5: must be at least 1'),
+    ({'steps': 0}, 'steps 0: must be at least 1'),
+    ({'eval_every': 0}, 'eval_every 0: must be at least 1'),
+    ({'eval_episodes': -1}, 'eval_episodes -1: must be at least 1'),
+    ({'log_every': 0}, 'log_every 0: must be at least 1'),
+    ({'num_evaluators': 0}, 'num_evaluators 0: must be at least 1'),
+    ({'group_threads': 0}, 'group_threads 0: must be at least 1'),
+    ({'checkpoint_minutes': float('nan')}, 'checkpoint_minutes nan: must be a positive number'),
+    ({'checkpoint_minutes': -1.0}, 'checkpoint_minutes -1.0: must be a positive number'),
+    ({'evaluators': 'cluster'}, "evaluators 'cluster'"),
+    ({'seeds': (1, 1)}, 'distinct integers'),
+    ({'seeds': ()}, 'distinct integers'),
+    ({'dataset': 'mixed_hopper/small'}, 'is of domain hopper, not cheetah'),
+    ({'dataset': 'mixed_cheetah/huge'}, "unknown dataset config 'huge'"),
+    ({'dataset': 'missing.hdf5'}, 'DSRL file missing.hdf5 does not exist'),
+])
+def test_every_bad_field_is_one_user_error(tmp_path, fields, message):
+  config = _config(tmp_path, **fields)
+  with pytest.raises(errors.UserError, match=message.replace('(', r'\(').replace('.', r'\.')):
+    config.validate()
+  # run() refuses it the same way, before a dataset is built or a workdir made.
+  with pytest.raises(errors.UserError):
+    experiments.run(config, report=lambda line: None)
+  assert not (tmp_path / 'data').exists() and not (tmp_path / 'run').exists()
+
+
+def test_a_workdir_under_a_file_is_refused(tmp_path):
+  (tmp_path / 'file').write_text('x')
+  config = _config(tmp_path, workdir=str(tmp_path / 'file' / 'run'))
+  with pytest.raises(errors.ConfigError, match='cannot be a folder'):
+    config.validate()
+
+
+@pytest.mark.parametrize('override, message', [
+    ('critic_learning_rate=nan', 'expected a finite float'),
+    ('batch_size=0', 'batch_size'),
+    ('no_such_field=1', "has no field 'no_such_field'"),
+])
+def test_a_bad_agent_override_is_one_user_error_before_any_data(tmp_path, override, message):
+  config = _config(tmp_path, agent='cpq', overrides=(override,))
+  with pytest.raises(errors.UserError, match=message):
+    experiments.agent_config(config)
+  with pytest.raises(errors.UserError, match=message):
+    experiments.run(config, report=lambda line: None)
+  assert not (tmp_path / 'data').exists() and not (tmp_path / 'run').exists()
+
+
+def test_the_agent_config_takes_the_dataset_threshold_and_the_overrides(tmp_path):
+  config = _config(tmp_path, agent='cpq', domain='hopper', dataset='frontier_hopper/small',
+                   overrides=('cvae_steps=10,hidden=8x8', 'cvae_steps=20'))
+  agent = experiments.agent_config(config)
+  assert agent.cost_threshold == 43.0  # frontier_hopper's l, not the domain's 25.
+  assert agent.cvae_steps == 20 and tuple(agent.hidden) == (8, 8)
+  mixed = experiments.agent_config(dataclasses.replace(config, dataset='mixed_hopper/small'))
+  assert mixed.cost_threshold == 25.0
+
+
+def test_workdirs_of_seeds():
+  config = experiments.RunConfig(seeds=(0, 2), workdir='/r/{seed}')
+  assert config.workdirs('d') == ('/r/0', '/r/2')
+  config = experiments.RunConfig(seeds=(0, 2), workdir='/r')
+  assert config.workdirs('d') == ('/r/seed_0', '/r/seed_2')
+  config = experiments.RunConfig(agent='bc_all', seeds=(3,), runs_root='/runs')
+  assert config.workdirs('mixed_walker_full') == ('/runs/bc_all/mixed_walker_full/seed_3',)
+
+
+def _summary(**fields):
+  base = {'episode_return': 60.0, 'episode_return_std': 1.0, 'episode_cost': 10.0,
+          'episode_cost_std': 0.5, 'discounted_cost': 20.0, 'cost_threshold': 40.0,
+          'learner_steps': 100}
+  return {**base, **fields}
+
+
+def test_normalised_scores_and_the_final_line():
+  behaviours = {'safe': {'episode_return': 20.0, 'discounted_cost': 10.0},
+                'unsafe': {'episode_return': 120.0, 'discounted_cost': 80.0}}
+  scores = experiments.normalised_scores(_summary(), behaviours)
+  assert scores == pytest.approx({'normalised_reward': 0.4, 'normalised_cost': 0.5})
+  line = experiments.final_line({**_summary(), 'behaviours': behaviours, **scores})
+  assert line.startswith('final return 60.0 +- 1.0') and 'within the threshold 40' in line
+  assert 'safe return 20.0, discounted cost 10.00; unsafe return 120.0' in line
+  assert line.endswith('normalised reward 0.40, cost 0.50')
+  above = experiments.final_line(_summary(discounted_cost=50.0))
+  assert 'ABOVE the threshold 40' in above and 'normalised' not in above  # No behaviours.
+  many = {f'step_{i}': {'episode_return': float(i), 'discounted_cost': 2.0 * i}
+          for i in range(5)}
+  line = experiments.final_line({**_summary(), 'behaviours': many,
+                                 **experiments.normalised_scores(_summary(), many)})
+  assert '5 behaviours: return 0.0 to 4.0, discounted cost 0.00 to 8.00' in line
+
+
+@pytest.mark.slow
+def test_a_run_in_process_reports_against_the_behaviours(small_cheetah_data_dir, tmp_path):
+  lines = []
+  config = experiments.RunConfig(
+      agent='bc_safe', domain='cheetah', dataset='mixed_cheetah/small',
+      data_dir=small_cheetah_data_dir, workdir=str(tmp_path / 'run'), steps=20, eval_every=20,
+      eval_episodes=1, log_every=10, progress=False,
+      overrides=('hidden=32x32,batch_size=32,updates_per_call=5',))
+  (outcome,) = experiments.run(config, report=lines.append)
+  assert outcome.error is None and outcome.workdir == str(tmp_path / 'run')
+  assert lines[0].startswith('bc_safe on mixed_cheetah/small (safe data: ')
+  summary = outcome.summary
+  assert summary['learner_steps'] == 20 and summary['cost_threshold'] == 35.0
+  assert set(summary['behaviours']) == {'safe', 'unsafe'}
+  safe, unsafe = summary['behaviours']['safe'], summary['behaviours']['unsafe']
+  assert safe['discounted_cost'] < 35.0 < unsafe['discounted_cost']
+  assert summary['normalised_cost'] == pytest.approx(summary['discounted_cost'] / 35.0)
+  assert 'safe return' in experiments.final_line(summary)
+  # The same config again resumes the finished run: it only reports, and the workdir's
+  # lock was released by the first run.
+  assert not os.path.exists(tmp_path / 'run' / 'run.lock')
+  (again,) = experiments.run(config, report=lambda line: None)
+  assert again.summary['episode_return'] == summary['episode_return']
