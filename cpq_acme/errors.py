@@ -25,3 +25,13 @@ class DataError(UserError, ValueError):
 class RunError(UserError, RuntimeError):
   """A run that cannot start or go on: its workdir is held or holds another run, its
   checkpoint is corrupt, its loss became non-finite."""
+
+
+def check_domain(domain: str) -> str:
+  """`environments.check_domain`, an unknown name raised as a ConfigError: the
+  environments layer sits below the core and keeps its own `UnknownDomainError`."""
+  import environments  # pylint: disable=g-import-not-at-top
+  try:
+    return environments.check_domain(domain)
+  except environments.UnknownDomainError as e:
+    raise ConfigError(str(e)) from None

@@ -402,7 +402,7 @@ def main(argv):
     unknown = [a for a in _AGENTS.value if a not in AGENTS]
     if unknown:
       raise ExperimentError(f'unknown agents {unknown}: choose from {", ".join(AGENTS)}')
-    domains = [environments.check_domain(d) for d in _DOMAINS.value]
+    domains = [errors.check_domain(d) for d in _DOMAINS.value]
     try:
       seeds = [int(s) for s in _SEEDS.value]
     except ValueError as e:
@@ -450,7 +450,7 @@ def main(argv):
                                  ' --xla_cpu_multi_thread_eigen=false').strip()
     run_grid(_AGENTS.value, domains, seeds, configs)
     report(DOMAINS, data_dir)  # Every domain's committed groups, not only this call's.
-  except (errors.UserError, environments.UnknownDomainError) as e:
+  except errors.UserError as e:
     sys.exit(f'error: {e}')
 
 

@@ -30,7 +30,7 @@ def main(argv):
   import environments
   from cpq_acme.datasets import data
   from cpq_acme.datasets import dsrl
-  from cpq_acme.acting import behaviour_policy
+  from cpq_acme import errors
   from rlds_builders import datasets
   if not _OUTPUT.value:
     sys.exit('error: --output is required (the .hdf5 file to write)')
@@ -42,8 +42,7 @@ def main(argv):
     threshold = name.cost_threshold if name.selects_by_cost else None
     episodes = data.load_episodes(dataset_dir, selection=_SELECTION.value,
                                   cost_threshold=threshold)
-  except (environments.UnknownDomainError, datasets.DatasetConfigError, data.DatasetError,
-          behaviour_policy.PolicyFileError) as e:
+  except errors.UserError as e:
     sys.exit(f'error: {e}')
   arrays = dsrl.to_arrays(episodes)
   spec = environments.domain_spec(domain)

@@ -271,7 +271,7 @@ def main(argv):
     for agent in _AGENTS.value:
       registry.check_agent(agent)
     for domain in _DOMAINS.value:
-      environments.check_domain(domain)
+      errors.check_domain(domain)
     try:
       seeds = [int(s) for s in _SEEDS.value]
     except ValueError as e:
@@ -284,7 +284,7 @@ def main(argv):
     for domain in _DOMAINS.value:
       print(f'dataset mixed_{domain}/{_DATASET_CONFIG.value}: '
             f'{mixed.build(domain, _DATASET_CONFIG.value, data_dir=data_dir)}', flush=True)
-  except (errors.UserError, environments.UnknownDomainError) as e:
+  except errors.UserError as e:
     sys.exit(f'error: {e}')
 
   runs = make_runs(_AGENTS.value, _DOMAINS.value, seeds, configs, _RUN_ROOT.value, data_dir,

@@ -76,9 +76,10 @@ def main(argv):
   from cpq_acme.experiments import online_training
   from cpq_acme.agents import sac
 
+  from cpq_acme import errors
   try:
-    domain = environments.check_domain(_DOMAIN.value)
-  except environments.UnknownDomainError as e:
+    domain = errors.check_domain(_DOMAIN.value)
+  except errors.UserError as e:
     sys.exit(f'error: {e}')
   kind = _KIND.value
   workdir = _WORKDIR.value or os.path.join(_ROOT, 'runs', 'behaviour', f'{domain}_{kind}')

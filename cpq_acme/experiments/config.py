@@ -89,10 +89,7 @@ class RunConfig:
     import environments  # pylint: disable=g-import-not-at-top
     from cpq_acme.agents import registry  # pylint: disable=g-import-not-at-top
     registry.check_agent(self.agent)
-    try:
-      environments.check_domain(self.domain)
-    except environments.UnknownDomainError as e:
-      raise errors.ConfigError(str(e)) from None
+    errors.check_domain(self.domain)
     for name in ('steps', 'eval_every', 'eval_episodes', 'log_every', 'num_evaluators'):
       value = getattr(self, name)
       if not isinstance(value, int) or value < 1:

@@ -47,10 +47,7 @@ def agent_config(config: config_lib.RunConfig, report: Optional[Report] = None,
   from cpq_acme.utils import config_utils  # pylint: disable=g-import-not-at-top
 
   registry.check_agent(config.agent)
-  try:
-    environments.check_domain(config.domain)
-  except environments.UnknownDomainError as e:
-    raise errors.ConfigError(str(e)) from None
+  errors.check_domain(config.domain)
   if cost_threshold is None:
     cost_threshold = sources.dataset_threshold(config)
   overrides = config_utils.parse_overrides(list(config.overrides))
