@@ -19,12 +19,14 @@ function, shared by BCQ-Lagrangian (`agents/bcq_lag`) and CBPL's best-response l
   and reads rewards and costs at that same candidate.
 * `make_policy`: the jittable action selection policy(params, key, obs [B, O]) -> [B, A]
   for any rule `choose(choice_params, obs, candidates [n, B, A]) -> indices [B]`.
+* `BCQConfig`: BCQ's hyperparameters, the fields that BCQ-L's and CBPL's configs inherit.
 
 Shapes: B states, n candidates per state, A action dimensions, an ensemble axis first
 for critic outputs ([K, n, B]).
 """
 
-from typing import Any, Callable, NamedTuple, Sequence
+import dataclasses
+from typing import Any, Callable, NamedTuple, Optional, Sequence, Tuple, Type
 
 import haiku as hk
 import jax.numpy as jnp
@@ -32,6 +34,7 @@ import jax.numpy as jnp
 from cpq_acme import errors
 from cpq_acme.learning import cvae as cvae_lib
 from cpq_acme.learning import networks as core_networks
+from cpq_acme.utils import config_utils
 
 PHI = 0.05     # BCQ's perturbation scale (fraction of the action range [-1, 1] per side).
 LAMBDA = 0.75  # BCQ's soft clipped double-Q weight.
@@ -158,3 +161,59 @@ def make_policy(cvae: cvae_lib.CVAE, perturbation: hk.Transformed,
     return take_actions(candidates, choose(params.choice, obs, candidates))
 
   return policy
+
+
+@dataclasses.dataclass(frozen=True)
+class BCQConfig:
+  """BCQ's hyperparameters: the fields of every agent config built on BCQ (BCQ-L, CBPL).
+
+  Each default says where it comes from. Sources: BCQ = github sfujim/BCQ,
+  continuous_BCQ/BCQ.py; OSRL = github liuzuxin/OSRL, osrl/algorithms/bcql.py and
+  examples/configs/bcql_configs.py; the CPQ authors = github ryanxhr/CPQ.
+
+  Attributes:
+    actor_hidden: widths of the perturbation network xi (2x256: OSRL; BCQ has 400-300).
+    critic_hidden: widths of every critic (2x256: OSRL; BCQ has 400-300).
+    cvae_hidden: widths of the CVAE's encoder and decoder (2x400: OSRL; BCQ has 2x750). The
+      CVAE is the suite's one (`cpq_acme.learning.cvae`), as CPQ's, which is 2x256.
+    latent_size: CVAE latent dimension; None means 2 * action_size (BCQ, OSRL).
+    phi: the perturbation's largest move per action dimension (0.05: BCQ, OSRL, the CPQ
+      authors).
+    lmbda: BCQ's soft clipped double Q weight in the targets (0.75: BCQ, OSRL): reward
+      values are lmbda * min + (1 - lmbda) * max over the twins (`soft_clipped_min`); cost
+      values, where higher is worse, lmbda * max + (1 - lmbda) * min (`soft_clipped_max`;
+      OSRL mixes costs towards the min, the optimistic side).
+    beta: the CVAE's KL weight (0.5: BCQ, OSRL).
+    actor_learning_rate: Adam step size of xi (1e-3: BCQ and OSRL's config).
+    critic_learning_rate: Adam step size of the critics (1e-3: BCQ and OSRL's config).
+    cvae_learning_rate: Adam step size of the CVAE (1e-3: BCQ's Adam default, OSRL).
+    batch_size: transitions per update (256: as this suite's CPQ, so the agents see the
+      same data per update; BCQ uses 100, OSRL 512).
+    discount: gamma (0.99: BCQ, OSRL, the CMDP's).
+    tau: Polyak rate of the target critics and the target xi (0.005: BCQ, OSRL).
+    num_sampled_actions: n candidates per next state in the targets (10: BCQ, OSRL).
+    num_eval_actions: candidates per state when the policy acts (10: OSRL's
+      sample_action_num; BCQ's select_action uses 100).
+  """
+  actor_hidden: Tuple[int, ...] = (256, 256)
+  critic_hidden: Tuple[int, ...] = (256, 256)
+  cvae_hidden: Tuple[int, ...] = (400, 400)
+  latent_size: Optional[int] = None
+  phi: float = PHI
+  lmbda: float = LAMBDA
+  beta: float = 0.5
+  actor_learning_rate: float = 1e-3
+  critic_learning_rate: float = 1e-3
+  cvae_learning_rate: float = 1e-3
+  batch_size: int = 256
+  discount: float = 0.99
+  tau: float = 0.005
+  num_sampled_actions: int = 10
+  num_eval_actions: int = 10
+
+  def check_bcq_fields(self, error: Type[Exception]) -> None:
+    """Raises `error` (one line) for the first of BCQ's fields outside its range."""
+    config_utils.check(
+        self, error, at_least_one=('batch_size', 'num_sampled_actions', 'num_eval_actions'),
+        non_negative=('phi',), unit_interval=('lmbda', 'tau', 'discount'),
+        widths=('actor_hidden', 'critic_hidden', 'cvae_hidden'))

@@ -2,8 +2,9 @@
 
 Written from the paper ("Batch Policy Learning under Constraints", Algorithm 2; no public
 continuous-control implementation exists). The best-response learner is BCQ (Fujimoto,
-Meger, Precup 2019; `cpq_acme.learning.bcq`), whose defaults follow BCQ and this suite's BCQ-L
-(`agents/bcq_lag/config.py`); the evaluation step is Fitted Q Evaluation (`cpq_acme.learning.fqe`).
+Meger, Precup 2019; `cpq_acme.learning.bcq`), whose fields and defaults are
+`bcq.BCQConfig`'s, as BCQ-L's; the evaluation step is Fitted Q Evaluation
+(`cpq_acme.learning.fqe`).
 """
 
 import dataclasses
@@ -12,6 +13,7 @@ from typing import Dict, Optional, Tuple
 
 from cpq_acme import errors
 from cpq_acme.utils import config_utils
+from cpq_acme.learning import bcq
 
 
 class CBPLConfigError(errors.ConfigError):
@@ -19,7 +21,7 @@ class CBPLConfigError(errors.ConfigError):
 
 
 @dataclasses.dataclass(frozen=True)
-class CBPLConfig:
+class CBPLConfig(bcq.BCQConfig):
   """Hyperparameters of CBPL. Each default says where it comes from.
 
   The schedule: `cvae_steps` updates of the shared behaviour model, then `num_rounds`
@@ -28,26 +30,13 @@ class CBPLConfig:
   suite's training budget (`offline_training.OfflineConfig.num_steps`). Each phase is
   rounded up to whole jitted calls of `updates_per_call` updates.
 
+  The best response's hyperparameters (the widths, phi, lmbda, beta, the step sizes,
+  batch size, discount, tau, the numbers of candidates) are the fields of `bcq.BCQConfig`,
+  with its defaults, as BCQ-L's; batch_size serves every phase, num_eval_actions both FQE's
+  policy and the evaluation's.
+
   Attributes:
-    actor_hidden: widths of BCQ's perturbation network xi (2x256: OSRL's BCQ-L and the
-      suite's BCQ-L; BCQ has 400-300).
-    critic_hidden: widths of the best response's twin critics (2x256, as above).
-    cvae_hidden: widths of the CVAE's encoder and decoder (2x400: OSRL, and the suite's
-      BCQ-L; the suite's CPQ has the same CVAE (`cpq_acme.learning.cvae`) at 2x256; BCQ has 2x750).
-    latent_size: CVAE latent size; None means 2 * action_size (BCQ).
-    beta: the CVAE's KL weight (0.5: BCQ).
     num_critics: the best response's critic ensemble (2: BCQ's twin).
-    phi: BCQ's perturbation bound (0.05: BCQ, OSRL, the CPQ authors).
-    lmbda: BCQ's soft clipped double-Q weight in the targets (0.75: BCQ).
-    actor_learning_rate: Adam step size of xi (1e-3: BCQ).
-    critic_learning_rate: Adam step size of the critics (1e-3: BCQ).
-    cvae_learning_rate: Adam step size of the CVAE (1e-3: BCQ).
-    batch_size: transitions per update, in every phase (256, as the suite's agents).
-    discount: gamma (0.99: the CMDP's).
-    tau: Polyak rate of the best response's target networks (0.005: BCQ).
-    num_sampled_actions: candidates per next state in the BCQ targets (10: BCQ).
-    num_eval_actions: candidates per state when a policy acts, in FQE and at evaluation
-      (10, as the suite's BCQ-L; BCQ's select_action uses 100).
     cvae_steps: updates of the CVAE before the first round (50k, as the suite's CPQ). The
       behaviour model is the same for every round (the data do not change), so it is fitted
       once and then frozen, instead of being trained alongside every best response as BCQ
@@ -94,22 +83,7 @@ class CBPLConfig:
       it reads one flag from the device once per round.
     updates_per_call: updates run in one jitted `lax.scan` call (10, as every agent).
   """
-  actor_hidden: Tuple[int, ...] = (256, 256)
-  critic_hidden: Tuple[int, ...] = (256, 256)
-  cvae_hidden: Tuple[int, ...] = (400, 400)
-  latent_size: Optional[int] = None
-  beta: float = 0.5
   num_critics: int = 2
-  phi: float = 0.05
-  lmbda: float = 0.75
-  actor_learning_rate: float = 1e-3
-  critic_learning_rate: float = 1e-3
-  cvae_learning_rate: float = 1e-3
-  batch_size: int = 256
-  discount: float = 0.99
-  tau: float = 0.005
-  num_sampled_actions: int = 10
-  num_eval_actions: int = 10
   cvae_steps: int = 50_000
   num_rounds: int = 10
   best_response_steps: int = 35_000
@@ -126,13 +100,13 @@ class CBPLConfig:
   updates_per_call: int = 10
 
   def __post_init__(self):
+    self.check_bcq_fields(CBPLConfigError)
     config_utils.check(
         self, CBPLConfigError,
-        at_least_one=('num_critics', 'batch_size', 'num_sampled_actions', 'num_eval_actions',
-                      'num_rounds', 'best_response_steps', 'fqe_steps', 'updates_per_call'),
-        non_negative=('cvae_steps', 'phi', 'cost_threshold'),
-        widths=('actor_hidden', 'critic_hidden', 'cvae_hidden', 'fqe_hidden'),
-        unit_interval=('lmbda', 'tau', 'discount', 'fqe_tau', 'fqe_estimate_rate'))
+        at_least_one=('num_critics', 'num_rounds', 'best_response_steps', 'fqe_steps',
+                      'updates_per_call'),
+        non_negative=('cvae_steps', 'cost_threshold'), widths=('fqe_hidden',),
+        unit_interval=('fqe_tau', 'fqe_estimate_rate'))
     if self.multiplier_bound <= 0 or self.eg_learning_rate <= 0:
       raise CBPLConfigError('multiplier_bound and eg_learning_rate must be > 0, got '
                             f'{self.multiplier_bound} and {self.eg_learning_rate}')
