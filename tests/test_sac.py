@@ -173,7 +173,7 @@ def test_a_cost_penalty_prices_cost_in_the_reward_critics_target():
   nets = sac_networks.make_networks(act_size, hidden=(16, 16))
 
   def reward_params(config, transitions, steps=0):
-    update, _ = sac_learning.make_update_step(nets, config, act_size)
+    update = sac_learning.make_update_step(nets, config, act_size)
     state = sac_learning.init_state(nets, config, obs_size, act_size, jax.random.PRNGKey(1))
     state = state._replace(steps=state.steps + steps)
     return jax.device_get(update(state, transitions)[0].reward_params)

@@ -1,5 +1,5 @@
-"""What every learner uses: scanned jitted updates, batch reshaping, the gradient step,
-parameter initialisation, and the ScannedLearner base class."""
+"""What every learner uses: scanned jitted updates, batch reshaping, the optimiser set and
+the gradient step, parameter and state initialisation, and the ScannedLearner base class."""
 
 from typing import Any, Callable, Dict, Iterator, List, NamedTuple, Optional, Sequence
 
@@ -34,6 +34,28 @@ def make_scanned_update(update_step: Callable, donate: bool = False) -> Callable
 def stack_batches(batch, num: int):
   """Reshapes a batch of num * B transitions into [num, B, ...] for a scanned update."""
   return jax.tree_util.tree_map(lambda x: np.reshape(x, (num, -1) + np.shape(x)[1:]), batch)
+
+
+class Optimizers(NamedTuple):
+  """A learner's optax optimisers, one per parameter set it trains; None where it has none.
+
+  Attributes:
+    actor: the actor's (a policy, or BCQ's perturbation network xi).
+    critic: every reward and cost critic's.
+    cvae: the CVAE's.
+    fqe: Fitted Q Evaluation's network's (CBPL).
+    temperature: SAC's entropy temperature's.
+  """
+  actor: Optional[optax.GradientTransformation] = None
+  critic: Optional[optax.GradientTransformation] = None
+  cvae: Optional[optax.GradientTransformation] = None
+  fqe: Optional[optax.GradientTransformation] = None
+  temperature: Optional[optax.GradientTransformation] = None
+
+
+def adam_optimizers(**learning_rates: float) -> Optimizers:
+  """`Optimizers` of Adam at the given step sizes, e.g. adam_optimizers(actor=1e-3, critic=3e-4)."""
+  return Optimizers(**{name: optax.adam(rate) for name, rate in learning_rates.items()})
 
 
 def apply_gradients(optimizer: optax.GradientTransformation, grads, opt_state, params):
@@ -80,6 +102,16 @@ def init_params(key, observation_size: int, action_size: int, *inits: Callable):
   obs = jnp.zeros((1, observation_size), jnp.float32)
   act = jnp.zeros((1, action_size), jnp.float32)
   return [init(k, obs, act) for k, init in zip(keys, inits)], key
+
+
+def jit_init_state(init_state: Callable, networks, config, observation_size: int,
+                   action_size: int, key):
+  """`init_state(networks, config, observation_size, action_size, key)` as one jitted call.
+
+  Every offline learner makes its first training state so: one call is far faster than
+  initialising op by op.
+  """
+  return jax.jit(lambda k: init_state(networks, config, observation_size, action_size, k))(key)
 
 
 def all_finite(metrics) -> bool:

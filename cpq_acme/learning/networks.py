@@ -3,13 +3,16 @@
 Haiku appears only where networks are built: here, in the core's other network builders
 (`cvae.py`, `bcq.py`'s perturbation network, `fqe.py`'s network) and in the agents' own
 `networks.py` files. Every network is a pure `hk.Transformed` pair; agents assemble them
-in their own `make_networks`.
+in their own `make_networks`. The agents with a tanh-Gaussian actor and reward and cost
+critic ensembles (CPQ, BEAR-L, SAC) hold them in one `ActorCriticNetworks`, which CPQ's
+and BEAR-L's build with `actor_critic_networks`.
 
 A critic ensemble is a Python loop of independent MLPs (one Haiku module each, named
 `{name}_{i}`), stacked on a leading axis; it is not vmapped.
 """
 
-from typing import NamedTuple, Sequence, Tuple
+import dataclasses
+from typing import Any, NamedTuple, Sequence, Tuple
 
 import haiku as hk
 import jax
@@ -133,3 +136,39 @@ def deterministic_actor(action_size: int, hidden: Sequence[int] = (256, 256)) ->
 def soft_update(target, online, tau: float):
   """Polyak averaging: target <- tau * online + (1 - tau) * target."""
   return jax.tree_util.tree_map(lambda t, o: (1.0 - tau) * t + tau * o, target, online)
+
+
+@dataclasses.dataclass
+class ActorCriticNetworks:
+  """Pure functions of a tanh-Gaussian actor, reward and cost critic ensembles and a CVAE.
+
+  Attributes:
+    policy: obs [B, O] -> GaussianParams (pre-tanh mean, log std).
+    reward_critic: (obs [B, O], action [..., B, A]) -> [num_reward_critics, ..., B]; SAC's
+      are `critic_ensemble`s, which take one action per state ([B, A]).
+    cost_critic: (obs [B, O], action [..., B, A]) -> [num_cost_critics, ..., B], likewise.
+    cvae: the conditional VAE over (s, a), a `cpq_acme.learning.cvae.CVAE` (CPQ's OOD
+      detector, BEAR-L's behaviour model), or None (SAC has none).
+  """
+  policy: hk.Transformed
+  reward_critic: hk.Transformed
+  cost_critic: hk.Transformed
+  cvae: Any = None
+
+
+def actor_critic_networks(action_size: int, hidden: Sequence[int], num_reward_critics: int,
+                          num_cost_critics: int, cvae: Any) -> ActorCriticNetworks:
+  """A `policy_network` and `multi_action_critic` ensembles of widths `hidden`, with `cvae`.
+
+  Args:
+    action_size: A.
+    hidden: the widths of the actor and of every critic.
+    num_reward_critics: members of the reward critic ensemble ('reward_critic_{i}').
+    num_cost_critics: members of the cost critic ensemble ('cost_critic_{i}').
+    cvae: the `cpq_acme.learning.cvae.CVAE` the networks carry.
+  """
+  return ActorCriticNetworks(
+      policy=policy_network(action_size, hidden),
+      reward_critic=multi_action_critic(num_reward_critics, hidden, name='reward_critic'),
+      cost_critic=multi_action_critic(num_cost_critics, hidden, name='cost_critic'),
+      cvae=cvae)

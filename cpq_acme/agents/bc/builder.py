@@ -28,7 +28,8 @@ class BCBuilder:
     return self.config.batch_size * self.config.updates_per_call
 
   def make_learner(self, iterator: Iterator[types.Transition], key) -> learning.BCLearner:
-    return learning.BCLearner(self.networks, self.config, iterator, self.observation_size, key)
+    return learning.BCLearner(self.networks, self.config, iterator, self.observation_size,
+                              self.action_size, key)
 
   def make_evaluation_policy(self):
     """policy(params, key, obs [B, O]) -> [B, A]: the deterministic action (tanh(mean))."""

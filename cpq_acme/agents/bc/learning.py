@@ -25,9 +25,13 @@ class TrainingState(NamedTuple):
   steps: jnp.ndarray
 
 
+def _optimizers(config: bc_config.BCConfig) -> learning_utils.Optimizers:
+  return learning_utils.adam_optimizers(actor=config.learning_rate)
+
+
 def make_update_step(networks: bc_networks.BCNetworks, config: bc_config.BCConfig):
   """The pure update: actor_loss is the MSE ('deterministic') or the NLL ('gaussian')."""
-  opt = optax.adam(config.learning_rate)
+  opts = _optimizers(config)
 
   def loss_fn(params, batch: types.Transition):
     out = networks.policy.apply(params, batch.observation)
@@ -39,7 +43,7 @@ def make_update_step(networks: bc_networks.BCNetworks, config: bc_config.BCConfi
 
   def update_step(state: TrainingState, batch: types.Transition):
     params, opt_state, (loss, mse) = learning_utils.gradient_step(
-        loss_fn, state.policy_params, state.policy_opt, opt, batch, has_aux=True)
+        loss_fn, state.policy_params, state.policy_opt, opts.actor, batch, has_aux=True)
     new_state = state._replace(policy_params=params, policy_opt=opt_state,
                                steps=state.steps + 1)
     return new_state, {'actor_loss': loss, 'action_mse': jax.lax.stop_gradient(mse)}
@@ -48,11 +52,11 @@ def make_update_step(networks: bc_networks.BCNetworks, config: bc_config.BCConfi
 
 
 def init_state(networks: bc_networks.BCNetworks, config: bc_config.BCConfig,
-               observation_size: int, key) -> TrainingState:
-  """Fresh policy parameters and optimiser state."""
+               observation_size: int, action_size: int, key) -> TrainingState:
+  """Fresh policy parameters (initialised with `key` itself) and optimiser state."""
+  del action_size  # The policy's init reads the observation only.
   params = networks.policy.init(key, jnp.zeros((1, observation_size), jnp.float32))
-  return TrainingState(policy_params=params,
-                       policy_opt=optax.adam(config.learning_rate).init(params),
+  return TrainingState(policy_params=params, policy_opt=_optimizers(config).actor.init(params),
                        steps=jnp.zeros((), jnp.int32))
 
 
@@ -60,12 +64,14 @@ class BCLearner(learning_utils.ScannedLearner):
   """Pulls batches of `updates_per_call * batch_size` transitions, runs them in one call."""
 
   def __init__(self, networks: bc_networks.BCNetworks, config: bc_config.BCConfig,
-               iterator: Iterator[types.Transition], observation_size: int, key):
+               iterator: Iterator[types.Transition], observation_size: int,
+               action_size: int, key):
     self._config = config
     super().__init__(
         iterator, config.updates_per_call,
         learning_utils.make_scanned_update(make_update_step(networks, config)),
-        init_state(networks, config, observation_size, key))
+        learning_utils.jit_init_state(init_state, networks, config, observation_size,
+                                      action_size, key))
 
   def _variables(self):
     return {'policy': lambda: self._state.policy_params}

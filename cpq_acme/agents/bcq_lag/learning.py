@@ -58,16 +58,10 @@ class TrainingState(NamedTuple):
   steps: jnp.ndarray
 
 
-class _Optimizers(NamedTuple):
-  actor: optax.GradientTransformation
-  critic: optax.GradientTransformation
-  cvae: optax.GradientTransformation
-
-
-def _optimizers(config: bcq_lag_config.BCQLagConfig) -> _Optimizers:
-  return _Optimizers(actor=optax.adam(config.actor_learning_rate),
-                     critic=optax.adam(config.critic_learning_rate),
-                     cvae=optax.adam(config.cvae_learning_rate))
+def _optimizers(config: bcq_lag_config.BCQLagConfig) -> learning_utils.Optimizers:
+  return learning_utils.adam_optimizers(actor=config.actor_learning_rate,
+                                        critic=config.critic_learning_rate,
+                                        cvae=config.cvae_learning_rate)
 
 
 def sampled_next_values(networks: bcq_lag_networks.BCQLagNetworks,
@@ -199,7 +193,8 @@ class BCQLagLearner(learning_utils.ScannedLearner):
     super().__init__(
         iterator, config.updates_per_call,
         learning_utils.make_scanned_update(make_update_step(networks, config)),
-        init_state(networks, config, observation_size, action_size, key))
+        learning_utils.jit_init_state(init_state, networks, config, observation_size,
+                                      action_size, key))
 
   def _multiplier(self):
     return lagrange.value(self._state.lagrange, self._lagrange_config)

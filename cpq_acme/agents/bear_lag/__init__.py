@@ -5,5 +5,4 @@ from cpq_acme.agents.bear_lag.config import BEARLagConfig
 from cpq_acme.agents.bear_lag.config import BEARLagConfigError
 from cpq_acme.agents.bear_lag.learning import BEARLagLearner
 from cpq_acme.agents.bear_lag.learning import TrainingState
-from cpq_acme.agents.bear_lag.networks import BEARLagNetworks
 from cpq_acme.agents.bear_lag.networks import make_networks

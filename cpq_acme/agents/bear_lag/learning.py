@@ -31,7 +31,6 @@ from cpq_acme.learning import networks as core_networks
 from cpq_acme import types
 from cpq_acme.agents.bear_lag import config as bear_config
 from cpq_acme.agents.bear_lag import losses
-from cpq_acme.agents.bear_lag import networks as bear_networks
 
 
 class TrainingState(NamedTuple):
@@ -52,16 +51,10 @@ class TrainingState(NamedTuple):
   steps: jnp.ndarray
 
 
-class _Optimizers(NamedTuple):
-  policy: optax.GradientTransformation
-  critic: optax.GradientTransformation
-  cvae: optax.GradientTransformation
-
-
-def _optimizers(config: bear_config.BEARLagConfig) -> _Optimizers:
-  return _Optimizers(policy=optax.adam(config.actor_learning_rate),
-                     critic=optax.adam(config.critic_learning_rate),
-                     cvae=optax.adam(config.cvae_learning_rate))
+def _optimizers(config: bear_config.BEARLagConfig) -> learning_utils.Optimizers:
+  return learning_utils.adam_optimizers(actor=config.actor_learning_rate,
+                                        critic=config.critic_learning_rate,
+                                        cvae=config.cvae_learning_rate)
 
 
 def sample_actions(dist: core_networks.GaussianParams, key, num: int):
@@ -71,7 +64,7 @@ def sample_actions(dist: core_networks.GaussianParams, key, num: int):
   return jnp.tanh(raw), raw
 
 
-def sampled_next_values(networks: bear_networks.BEARLagNetworks,
+def sampled_next_values(networks: core_networks.ActorCriticNetworks,
                         config: bear_config.BEARLagConfig, state: TrainingState, next_obs, key):
   """The targets' candidates at s': `num_target_samples` actions of the target actor, and
   their soft clipped reward and cost values ([n, B] each), from which `losses.next_values`
@@ -86,7 +79,7 @@ def sampled_next_values(networks: bear_networks.BEARLagNetworks,
   return next_qr, next_qc
 
 
-def make_update_step(networks: bear_networks.BEARLagNetworks,
+def make_update_step(networks: core_networks.ActorCriticNetworks,
                      config: bear_config.BEARLagConfig):
   """The pure BEAR-L update (state, batch) -> (state, metrics)."""
   opts = _optimizers(config)
@@ -136,7 +129,7 @@ def make_update_step(networks: bear_networks.BEARLagNetworks,
       return loss, (mmd, qr, qc)
 
     policy_params, policy_opt, (actor_loss, (mmd, qr_pi, qc_pi)) = learning_utils.gradient_step(
-        actor_fn, state.policy_params, state.policy_opt, opts.policy, has_aux=True)
+        actor_fn, state.policy_params, state.policy_opt, opts.actor, has_aux=True)
 
     # 5. Multipliers.
     violation = losses.cost_violation(qc_pi, limit)
@@ -171,7 +164,7 @@ def make_update_step(networks: bear_networks.BEARLagNetworks,
 _copy = learning_utils.copy_tree  # Targets start as copies (own buffers) of the online params.
 
 
-def init_state(networks: bear_networks.BEARLagNetworks, config: bear_config.BEARLagConfig,
+def init_state(networks: core_networks.ActorCriticNetworks, config: bear_config.BEARLagConfig,
                observation_size: int, action_size: int, key) -> TrainingState:
   """Fresh parameters, optimiser states and multipliers."""
   opts = _optimizers(config)
@@ -182,7 +175,7 @@ def init_state(networks: bear_networks.BEARLagNetworks, config: bear_config.BEAR
       policy_params=policy_params, policy_target=_copy(policy_params),
       reward_params=reward_params, reward_target=_copy(reward_params),
       cost_params=cost_params, cost_target=_copy(cost_params), cvae_params=cvae_params,
-      policy_opt=opts.policy.init(policy_params), reward_opt=opts.critic.init(reward_params),
+      policy_opt=opts.actor.init(policy_params), reward_opt=opts.critic.init(reward_params),
       cost_opt=opts.critic.init(cost_params), cvae_opt=opts.cvae.init(cvae_params),
       alpha=lagrange.init(config.alpha), lagrange=lagrange.init(config.lagrange),
       key=key, steps=jnp.zeros((), jnp.int32))
@@ -191,7 +184,7 @@ def init_state(networks: bear_networks.BEARLagNetworks, config: bear_config.BEAR
 class BEARLagLearner(learning_utils.ScannedLearner):
   """Pulls batches of `updates_per_call * batch_size` transitions, runs them in one call."""
 
-  def __init__(self, networks: bear_networks.BEARLagNetworks,
+  def __init__(self, networks: core_networks.ActorCriticNetworks,
                config: bear_config.BEARLagConfig, iterator: Iterator[types.Transition],
                observation_size: int, action_size: int, key):
     config.limit()  # A clear error now if the cost threshold is not set.
@@ -199,8 +192,8 @@ class BEARLagLearner(learning_utils.ScannedLearner):
     super().__init__(
         iterator, config.updates_per_call,
         learning_utils.make_scanned_update(make_update_step(networks, config)),
-        # One jitted call: far faster than initialising op by op.
-        jax.jit(lambda k: init_state(networks, config, observation_size, action_size, k))(key))
+        learning_utils.jit_init_state(init_state, networks, config, observation_size,
+                                      action_size, key))
 
   def _variables(self):
     """'policy' is what the evaluation policy reads: {'policy': actor, 'reward_critic',

@@ -72,18 +72,11 @@ class TrainingState(NamedTuple):
   steps: jnp.ndarray                   # Updates of every phase.
 
 
-class _Optimizers(NamedTuple):
-  actor: optax.GradientTransformation
-  critic: optax.GradientTransformation
-  cvae: optax.GradientTransformation
-  fqe: optax.GradientTransformation
-
-
-def _optimizers(config: cbpl_config.CBPLConfig) -> _Optimizers:
-  return _Optimizers(actor=optax.adam(config.actor_learning_rate),
-                     critic=optax.adam(config.critic_learning_rate),
-                     cvae=optax.adam(config.cvae_learning_rate),
-                     fqe=optax.adam(config.fqe_learning_rate))
+def _optimizers(config: cbpl_config.CBPLConfig) -> learning_utils.Optimizers:
+  return learning_utils.adam_optimizers(actor=config.actor_learning_rate,
+                                        critic=config.critic_learning_rate,
+                                        cvae=config.cvae_learning_rate,
+                                        fqe=config.fqe_learning_rate)
 
 
 def current_multiplier(state: TrainingState, config: cbpl_config.CBPLConfig) -> jnp.ndarray:
@@ -276,8 +269,8 @@ class CBPLLearner(learning_utils.ScannedLearner):
     self._round_calls = self._br_calls + config.calls(config.fqe_steps)
     super().__init__(
         iterator, config.updates_per_call, None,  # `current_update` picks the phase's call.
-        # One jitted call: far faster than initialising op by op.
-        jax.jit(lambda k: init_state(networks, config, observation_size, action_size, k))(key))
+        learning_utils.jit_init_state(init_state, networks, config, observation_size,
+                                      action_size, key))
     self._calls = 0         # Host copy of state.steps / updates_per_call: picks the phase.
     self._stopped = False   # Host copy of state.stopped, read once per round if needed.
     self._summary = jax.jit(lambda s: _metrics(s, config, PHASES.index('done')))

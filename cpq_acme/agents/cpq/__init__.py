@@ -7,5 +7,4 @@ from cpq_acme.agents.cpq.config import DOMAIN_DEFAULTS
 from cpq_acme.agents.cpq.config import PAPER_SETTINGS
 from cpq_acme.agents.cpq.learning import CPQLearner
 from cpq_acme.agents.cpq.learning import TrainingState
-from cpq_acme.agents.cpq.networks import CPQNetworks
 from cpq_acme.agents.cpq.networks import make_networks

@@ -40,7 +40,6 @@ from cpq_acme.learning import ood_detector
 from cpq_acme import types
 from cpq_acme.agents.cpq import config as cpq_config
 from cpq_acme.agents.cpq import losses
-from cpq_acme.agents.cpq import networks as cpq_networks
 
 METRICS = ('cvae_loss', 'cvae_reconstruction', 'cvae_kl', 'cvae_active_dims',
            'reward_critic_loss',
@@ -69,16 +68,10 @@ class TrainingState(NamedTuple):
   steps: jnp.ndarray                 # Updates of both phases.
 
 
-class _Optimizers(NamedTuple):
-  policy: optax.GradientTransformation
-  critic: optax.GradientTransformation
-  cvae: optax.GradientTransformation
-
-
-def _optimizers(config: cpq_config.CPQConfig) -> _Optimizers:
-  return _Optimizers(policy=optax.adam(config.actor_learning_rate),
-                     critic=optax.adam(config.critic_learning_rate),
-                     cvae=optax.adam(config.cvae_learning_rate))
+def _optimizers(config: cpq_config.CPQConfig) -> learning_utils.Optimizers:
+  return learning_utils.adam_optimizers(actor=config.actor_learning_rate,
+                                        critic=config.critic_learning_rate,
+                                        cvae=config.cvae_learning_rate)
 
 
 def _zero_metrics() -> Dict[str, jnp.ndarray]:
@@ -92,15 +85,16 @@ def _split(batch):
   return batch, batch
 
 
-def _clone_nll(networks: cpq_networks.CPQNetworks, policy_params, clone: types.Transition):
+def _clone_nll(networks: core_networks.ActorCriticNetworks, policy_params, clone: types.Transition):
   """-E[log pi(a | s)] of the clone batch's actions: the warm start's loss and the
   anchor's term (`actor_bc_weight`)."""
   return core_networks.tanh_gaussian_nll(
       networks.policy.apply(policy_params, clone.observation), clone.action, _BC_ACTION_CLIP)
 
 
-def _td_targets(networks: cpq_networks.CPQNetworks, config: cpq_config.CPQConfig,
-                opts: _Optimizers, state: TrainingState, batch: types.Transition, next_action):
+def _td_targets(networks: core_networks.ActorCriticNetworks, config: cpq_config.CPQConfig,
+                opts: learning_utils.Optimizers, state: TrainingState,
+                batch: types.Transition, next_action):
   """(y_c, y_r, state): the TD targets of Eqs. 4 and 5 at a' = `next_action`, the cost's
   clipped to its value range with `clip_cost_target`; with `plain_cost_targets` y_c comes
   from the plain critic, which takes its own TD step here (the returned state holds it)."""
@@ -130,7 +124,7 @@ def _td_targets(networks: cpq_networks.CPQNetworks, config: cpq_config.CPQConfig
   return y_c, y_r, state
 
 
-def make_cvae_step(networks: cpq_networks.CPQNetworks, config: cpq_config.CPQConfig):
+def make_cvae_step(networks: core_networks.ActorCriticNetworks, config: cpq_config.CPQConfig):
   """The pure CVAE pre-training update (Eq. 6); it also tracks d in 'dataset_quantile' mode
   and, with `actor_warm_start`, behaviour-clones the actor on the batch's clone half."""
   opts = _optimizers(config)
@@ -188,7 +182,7 @@ def make_cvae_step(networks: cpq_networks.CPQNetworks, config: cpq_config.CPQCon
   return update_step
 
 
-def make_policy_step(networks: cpq_networks.CPQNetworks, config: cpq_config.CPQConfig,
+def make_policy_step(networks: core_networks.ActorCriticNetworks, config: cpq_config.CPQConfig,
                      train_actor: bool = True):
   """The pure policy-phase update (cost critic, reward critics, actor, alpha, targets);
   with `train_actor` False (the critic warm-up) the actor is evaluated, not moved."""
@@ -266,7 +260,7 @@ def make_policy_step(networks: cpq_networks.CPQNetworks, config: cpq_config.CPQC
         policy_grads = jax.tree_util.tree_map(
             lambda g, h: g + config.actor_bc_weight * h, policy_grads, bc_grads)
       policy_params, policy_opt = learning_utils.apply_gradients(
-          opts.policy, policy_grads, state.policy_opt, state.policy_params)
+          opts.actor, policy_grads, state.policy_opt, state.policy_params)
     else:  # The critic warm-up: the figures of the actor's loss, no step.
       actor_loss, (qr_pi, qc_pi) = actor_fn(dist_s)
       policy_params, policy_opt = state.policy_params, state.policy_opt
@@ -304,7 +298,7 @@ _copy = learning_utils.copy_tree  # Targets start as copies (own buffers) of the
 _BC_ACTION_CLIP = 1e-3  # Data actions clipped to +-(1 - 1e-3) for the tanh-Gaussian's log-likelihood.
 
 
-def init_state(networks: cpq_networks.CPQNetworks, config: cpq_config.CPQConfig,
+def init_state(networks: core_networks.ActorCriticNetworks, config: cpq_config.CPQConfig,
                observation_size: int, action_size: int, key) -> TrainingState:
   """Fresh parameters, optimiser states and multipliers."""
   opts = _optimizers(config)
@@ -318,7 +312,7 @@ def init_state(networks: cpq_networks.CPQNetworks, config: cpq_config.CPQConfig,
       cost_target=_copy(cost_params), plain_cost_params=_copy(cost_params),
       plain_cost_target=_copy(cost_params), plain_cost_opt=opts.critic.init(cost_params),
       cvae_params=cvae_params,
-      policy_opt=opts.policy.init(policy_params), reward_opt=opts.critic.init(reward_params),
+      policy_opt=opts.actor.init(policy_params), reward_opt=opts.critic.init(reward_params),
       cost_opt=opts.critic.init(cost_params), cvae_opt=opts.cvae.init(cvae_params),
       alpha=lagrange.init(config.alpha),
       ood_threshold=jnp.asarray(ood_threshold, jnp.float32),
@@ -329,7 +323,7 @@ def init_state(networks: cpq_networks.CPQNetworks, config: cpq_config.CPQConfig,
 class CPQLearner(learning_utils.ScannedLearner):
   """Pulls batches of `updates_per_call * batch_size` transitions, runs them in one call."""
 
-  def __init__(self, networks: cpq_networks.CPQNetworks, config: cpq_config.CPQConfig,
+  def __init__(self, networks: core_networks.ActorCriticNetworks, config: cpq_config.CPQConfig,
                iterator: Iterator[types.Transition], observation_size: int,
                action_size: int, key, held_out: Optional[types.Transition] = None):
     config.mask_threshold()  # A clear error now if the cost threshold is not set.
@@ -347,7 +341,8 @@ class CPQLearner(learning_utils.ScannedLearner):
     self._warmup_end = self._cvae_updates + -(-config.critic_warmup_steps // upc) * upc
     self._steps = 0  # Host copy of state.steps: picks the phase without a device read.
     super().__init__(iterator, upc, self._policy_update,
-                     init_state(networks, config, observation_size, action_size, key))
+                     learning_utils.jit_init_state(init_state, networks, config,
+                                                   observation_size, action_size, key))
 
   @property
   def cvae_updates(self) -> int:

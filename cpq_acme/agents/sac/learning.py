@@ -13,7 +13,6 @@ from cpq_acme.learning import networks as core_networks
 from cpq_acme import types
 from cpq_acme.agents.sac import config as sac_config
 from cpq_acme.agents.sac import losses
-from cpq_acme.agents.sac import networks as sac_networks
 
 
 class TrainingState(NamedTuple):
@@ -32,12 +31,16 @@ class TrainingState(NamedTuple):
   steps: jnp.ndarray
 
 
-def make_update_step(networks: sac_networks.SACNetworks, config: sac_config.SACConfig,
+def _optimizers(config: sac_config.SACConfig) -> learning_utils.Optimizers:
+  return learning_utils.adam_optimizers(actor=config.actor_learning_rate,
+                                        critic=config.critic_learning_rate,
+                                        temperature=config.alpha_learning_rate)
+
+
+def make_update_step(networks: core_networks.ActorCriticNetworks, config: sac_config.SACConfig,
                      action_size: int):
   """The pure `update_step(state, batch) -> (state, metrics)` of one SAC update."""
-  policy_opt = optax.adam(config.actor_learning_rate)
-  critic_opt = optax.adam(config.critic_learning_rate)
-  alpha_opt = optax.adam(config.alpha_learning_rate)
+  opts = _optimizers(config)
   target_entropy = (-float(action_size) if config.target_entropy is None
                     else config.target_entropy)
   gamma = config.discount
@@ -60,7 +63,7 @@ def make_update_step(networks: sac_networks.SACNetworks, config: sac_config.SACC
     y_r = critics.td_target(reward, batch.discount, gamma,
                             critics.ensemble_min(next_qr) - alpha * next_log_prob)
     reward_params, reward_opt, reward_loss = critics.regression_step(
-        networks.reward_critic, state.reward_params, state.reward_opt, critic_opt,
+        networks.reward_critic, state.reward_params, state.reward_opt, opts.critic,
         batch.observation, batch.action, y_r)
 
     # Cost critics (constrained only): policy evaluation of the cost, pessimistic max.
@@ -68,7 +71,7 @@ def make_update_step(networks: sac_networks.SACNetworks, config: sac_config.SACC
       next_qc = networks.cost_critic.apply(state.cost_target, batch.next_observation, next_action)
       y_c = critics.td_target(batch.cost, batch.discount, gamma, critics.ensemble_max(next_qc))
       cost_params, cost_opt, cost_loss = critics.regression_step(
-          networks.cost_critic, state.cost_params, state.cost_opt, critic_opt,
+          networks.cost_critic, state.cost_params, state.cost_opt, opts.critic,
           batch.observation, batch.action, y_c)
     else:
       cost_loss, cost_params, cost_opt = jnp.zeros(()), state.cost_params, state.cost_opt
@@ -87,11 +90,11 @@ def make_update_step(networks: sac_networks.SACNetworks, config: sac_config.SACC
 
     policy_params, policy_opt_state, (actor_loss, (log_prob, qc_pi)) = (
         learning_utils.gradient_step(actor_objective, state.policy_params, state.policy_opt,
-                                     policy_opt, has_aux=True))
+                                     opts.actor, has_aux=True))
 
     # Temperature.
     log_alpha, alpha_opt_state, alpha_loss = learning_utils.gradient_step(
-        losses.temperature_loss, state.log_alpha, state.alpha_opt, alpha_opt, log_prob,
+        losses.temperature_loss, state.log_alpha, state.alpha_opt, opts.temperature, log_prob,
         target_entropy)
 
     # Cost multiplier: grows while E[Q_c(s, pi(s))] exceeds the limit.
@@ -120,17 +123,16 @@ def make_update_step(networks: sac_networks.SACNetworks, config: sac_config.SACC
     }
     return new_state, metrics
 
-  optimizers = (policy_opt, critic_opt, alpha_opt)
-  return update_step, optimizers
+  return update_step
 
 
 _copy = learning_utils.copy_tree  # Targets start as copies (own buffers) of the online params.
 
 
-def init_state(networks: sac_networks.SACNetworks, config: sac_config.SACConfig,
+def init_state(networks: core_networks.ActorCriticNetworks, config: sac_config.SACConfig,
                observation_size: int, action_size: int, key) -> TrainingState:
   """Fresh parameters, optimiser states, temperature and multiplier."""
-  _, (policy_opt, critic_opt, alpha_opt) = make_update_step(networks, config, action_size)
+  opts = _optimizers(config)
   (policy_params, reward_params, cost_params), key = learning_utils.init_params(
       key, observation_size, action_size, lambda k, obs, _: networks.policy.init(k, obs),
       networks.reward_critic.init, networks.cost_critic.init)
@@ -139,8 +141,8 @@ def init_state(networks: sac_networks.SACNetworks, config: sac_config.SACConfig,
       policy_params=policy_params, reward_params=reward_params,
       reward_target=_copy(reward_params), cost_params=cost_params,
       cost_target=_copy(cost_params), log_alpha=log_alpha,
-      policy_opt=policy_opt.init(policy_params), reward_opt=critic_opt.init(reward_params),
-      cost_opt=critic_opt.init(cost_params), alpha_opt=alpha_opt.init(log_alpha),
+      policy_opt=opts.actor.init(policy_params), reward_opt=opts.critic.init(reward_params),
+      cost_opt=opts.critic.init(cost_params), alpha_opt=opts.temperature.init(log_alpha),
       lagrange=lagrange.init(config.lagrange), key=key, steps=jnp.zeros((), jnp.int32))
 
 
@@ -162,13 +164,13 @@ def warm_start(state: TrainingState, source: TrainingState) -> TrainingState:
 class SACLearner(learning_utils.ScannedLearner):
   """Pulls batches of `updates_per_call * batch_size` transitions, runs them in one call."""
 
-  def __init__(self, networks: sac_networks.SACNetworks, config: sac_config.SACConfig,
+  def __init__(self, networks: core_networks.ActorCriticNetworks, config: sac_config.SACConfig,
                iterator: Iterator[types.Transition], observation_size: int,
                action_size: int, key):
     self._config = config
-    update_step, _ = make_update_step(networks, config, action_size)
     super().__init__(iterator, config.updates_per_call,
-                     learning_utils.make_scanned_update(update_step),
+                     learning_utils.make_scanned_update(
+                         make_update_step(networks, config, action_size)),
                      init_state(networks, config, observation_size, action_size, key))
 
   def warm_start(self, source: TrainingState) -> None:
