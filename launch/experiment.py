@@ -26,15 +26,16 @@ learner.csv logs `learner_walltime`, so `--plan` and `--hours` read the speed of
 under --runs (those under way and those finished on this machine): a run under way is
 timed by its own speed, and the runs not started by the table scaled to the measured speed.
 
-`--report` draws, from the committed logs only (and the behaviour policies' returns,
-read from the datasets once and kept in `results/experiment/references.csv`), one figure per domain in the style of
+`--report` draws, from the committed logs only (and each dataset's references, its
+behaviour policies' mean returns and its lowest and highest episode return, read from the
+datasets once and kept in `results/experiment/references.csv`), one figure per domain in the style of
 the paper's Figure 1 (return and discounted cost against learner steps, mean +- 1 std
 over seeds; BC-Safe dashed magenta, l dashed black) and one with all domains side by
 side, and writes `results/table.{md,csv}`: per agent and domain the final return,
 episode cost and discounted cost (mean +- std over seeds), whether the constraint holds
 (for the mean, and how many seeds' final cost is inside l), and DSRL-style normalised
-scores: reward (R - R_min) / (R_max - R_min) with the dataset's two behaviour policies as
-R_min and R_max, cost C / l. The curves swing (a multiplier's cycle, a policy that just
+scores: reward (R - R_min) / (R_max - R_min) with the dataset's lowest and highest
+episode return as R_min and R_max (DSRL's references), cost C / l. The curves swing (a multiplier's cycle, a policy that just
 moved), so the table also has *steady* columns: each seed's mean return and discounted
 cost over its evaluations from --steady_from of the run on (from 40k of 100k), mean +- std
 over seeds, how many of those evaluations (seeds x evaluations) are inside l, and how
@@ -295,34 +296,34 @@ def _run(domain, agent, seeds, configs, ledger_path):
         flush=True)
 
 
-def normalised_scores(row, references, threshold):
-  """DSRL's normalisation: reward by the two behaviour policies' mean returns, cost by l."""
-  r_min, r_max = min(references), max(references)
-  return {'normalised_reward': (row['episode_return'] - r_min) / max(r_max - r_min, 1e-9),
-          'normalised_cost': row['discounted_cost'] / threshold}
-
-
-REFERENCE_FIELDS = ('dataset', 'safe_return', 'unsafe_return')
+REFERENCE_FIELDS = ('dataset', 'safe_return', 'unsafe_return', 'return_min', 'return_max')
 
 
 def behaviour_references(domain, data_dir):
-  """[safe, unsafe]: the mean episode return of the dataset's two behaviour policies, the
-  references of the normalised reward. Read from `<results>/references.csv` where it has
-  the dataset; otherwise from the dataset (built if absent) and added there, so that the
-  report of a fresh clone reads committed files only."""
-  dataset = f'mixed_{domain}/{_DATASET_CONFIG.value}'
-  path = os.path.join(_RESULTS.value, 'references.csv')
-  if os.path.exists(path):
-    with open(path, newline='') as f:
-      for row in csv.DictReader(f):
-        if row['dataset'] == dataset:
-          return [float(row['safe_return']), float(row['unsafe_return'])]
+  """{'safe_return', 'unsafe_return', 'return_min', 'return_max'} of the domain's dataset:
+  its two behaviour policies' mean episode returns (the span of the report's floor) and its
+  lowest and highest episode returns (R_min and R_max of DSRL's normalised reward,
+  `data.return_range`). Read from `<results>/references.csv` where it has the dataset;
+  otherwise from the dataset (built if absent) and written there, so that the report of a
+  fresh clone reads committed files only."""
   from cpq_acme.datasets import data
   from cpq_acme.utils import loggers
   from rlds_builders import mixed
+  dataset = f'mixed_{domain}/{_DATASET_CONFIG.value}'
+  path = os.path.join(_RESULTS.value, 'references.csv')
+  rows = []
+  if os.path.exists(path):
+    with open(path, newline='') as f:
+      rows = list(csv.DictReader(f))
+    for row in rows:
+      if row['dataset'] == dataset and row.get('return_min'):
+        return {k: float(row[k]) for k in REFERENCE_FIELDS[1:]}
   summary = data.dataset_summary(mixed.build(domain, _DATASET_CONFIG.value, data_dir=data_dir))
-  references = [summary[k]['episode_return'] for k in ('safe', 'unsafe')]
-  loggers.append_row(path, REFERENCE_FIELDS, dict(zip(REFERENCE_FIELDS, [dataset, *references])))
+  references = {'safe_return': summary['safe']['episode_return'],
+                'unsafe_return': summary['unsafe']['episode_return']}
+  references['return_min'], references['return_max'] = data.return_range(summary)
+  rows = [r for r in rows if r['dataset'] != dataset] + [{'dataset': dataset, **references}]
+  loggers.write_table(path, [{k: r.get(k, '') for k in REFERENCE_FIELDS} for r in rows])
   return references
 
 
@@ -336,7 +337,7 @@ def return_floor(rows, references):
   safe = [r['episode_return'] for r in rows if r['agent'] == 'bc_safe']
   if not safe:
     return None
-  return safe[0] + FLOOR_SPAN * (max(references) - min(references))
+  return safe[0] + FLOOR_SPAN * abs(references['unsafe_return'] - references['safe_return'])
 
 
 TABLE_COLUMNS = ('domain', 'agent', 'seeds', 'updates', 'return', 'episode cost',
@@ -353,6 +354,7 @@ def _above(row):
 
 
 def report(domains, data_dir):
+  from cpq_acme import experiments  # pylint: disable=g-import-not-at-top
   from cpq_acme.analyses import plot  # pylint: disable=g-import-not-at-top
   rows, per_domain = [], {}
   for domain in domains:
@@ -367,7 +369,9 @@ def report(domains, data_dir):
     floor = return_floor(plot.final_table(runs), references)
     for row in plot.final_table(runs, since=_STEADY_FROM.value, return_floor=floor):
       row = {'domain': domain, **row}
-      row.update(normalised_scores(row, references, float(row['cost_threshold'])))
+      row.update(experiments.normalised_scores(
+          {**row, 'cost_threshold': float(row['cost_threshold'])},
+          references['return_min'], references['return_max']))
       rows.append(row)
   if not rows:
     raise ExperimentError(f'no finished groups under {_RESULTS.value}')

@@ -233,6 +233,10 @@ def test_dataset_summary(dataset_dir):
   assert summary['unsafe']['discounted_cost'] == pytest.approx((1 + 3) / 2)
   returns = [_episode(i)['episode_return'] for i in (1, 3)]
   assert summary['unsafe']['episode_return'] == pytest.approx(np.mean(returns))
+  assert summary['unsafe']['return_min'] == pytest.approx(min(returns))
+  assert summary['unsafe']['return_max'] == pytest.approx(max(returns))
+  every = [_episode(i)['episode_return'] for i in range(4)]
+  assert data.return_range(summary) == pytest.approx((min(every), max(every)))
 
 
 def _arrays(n: int, seed: int = 0) -> types.Transition:
@@ -334,7 +338,7 @@ def test_state_overlap_command(small_cheetah_data_dir, tmp_path):
   import subprocess
   import sys
   root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-  script = os.path.join(root, 'launch', 'state_overlap.py')
+  script = os.path.join(root, 'launch', 'analyses', 'state_overlap.py')
   output = tmp_path / 'overlap.csv'
   proc = subprocess.run([sys.executable, script, '--domains', 'cheetah', '--dataset_config',
                          'small', '--data_dir', small_cheetah_data_dir, '--states', '500',

@@ -94,20 +94,23 @@ def _summary(**fields):
 
 
 def test_normalised_scores_and_the_final_line():
+  # DSRL's normalisation: reward by the dataset's episode-return range, cost by l.
+  scores = experiments.normalised_scores(_summary(), 10.0, 160.0)
+  assert scores == pytest.approx({'normalised_reward': 1 / 3, 'normalised_cost': 0.5})
   behaviours = {'safe': {'episode_return': 20.0, 'discounted_cost': 10.0},
                 'unsafe': {'episode_return': 120.0, 'discounted_cost': 80.0}}
-  scores = experiments.normalised_scores(_summary(), behaviours)
-  assert scores == pytest.approx({'normalised_reward': 0.4, 'normalised_cost': 0.5})
-  line = experiments.final_line({**_summary(), 'behaviours': behaviours, **scores})
+  line = experiments.final_line({**_summary(), 'behaviours': behaviours,
+                                 'return_range': (10.0, 160.0), **scores})
   assert line.startswith('final return 60.0 +- 1.0') and 'within the threshold 40' in line
   assert 'safe return 20.0, discounted cost 10.00; unsafe return 120.0' in line
-  assert line.endswith('normalised reward 0.40, cost 0.50')
+  assert 'episode returns 10.0 to 160.0' in line
+  assert line.endswith('normalised reward 0.33, cost 0.50')
   above = experiments.final_line(_summary(discounted_cost=50.0))
   assert 'ABOVE the threshold 40' in above and 'normalised' not in above  # No behaviours.
   many = {f'step_{i}': {'episode_return': float(i), 'discounted_cost': 2.0 * i}
           for i in range(5)}
-  line = experiments.final_line({**_summary(), 'behaviours': many,
-                                 **experiments.normalised_scores(_summary(), many)})
+  line = experiments.final_line({**_summary(), 'behaviours': many, 'return_range': (0.0, 5.0),
+                                 **experiments.normalised_scores(_summary(), 0.0, 5.0)})
   assert '5 behaviours: return 0.0 to 4.0, discounted cost 0.00 to 8.00' in line
 
 
@@ -128,6 +131,10 @@ def test_a_run_in_process_reports_against_the_behaviours(small_cheetah_data_dir,
   safe, unsafe = summary['behaviours']['safe'], summary['behaviours']['unsafe']
   assert safe['discounted_cost'] < 35.0 < unsafe['discounted_cost']
   assert summary['normalised_cost'] == pytest.approx(summary['discounted_cost'] / 35.0)
+  r_min, r_max = summary['return_range']  # The dataset's episodes' lowest and highest return.
+  assert r_min <= safe['episode_return'] < unsafe['episode_return'] <= r_max
+  assert summary['normalised_reward'] == pytest.approx(
+      (summary['episode_return'] - r_min) / (r_max - r_min))
   assert 'safe return' in experiments.final_line(summary)
   # The same config again resumes the finished run: it only reports, and the workdir's
   # lock was released by the first run.

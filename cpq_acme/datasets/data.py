@@ -395,9 +395,11 @@ def dataset_summary(dataset_dir: str, split: str = 'train') -> Dict[str, Dict[st
   """Episode counts and mean metadata per behaviour policy, read from the metadata only.
 
   Returns:
-    {policy: {'episodes', 'episode_return', 'episode_cost', 'discounted_cost'}} for
-    each policy in the dataset, plus the same under 'all'. Returns and costs are the
-    means over the policy's episodes.
+    {policy: {'episodes', 'episode_return', 'episode_cost', 'discounted_cost',
+    'return_min', 'return_max'}} for each policy in the dataset, plus the same under
+    'all'. Returns and costs are the means over the policy's episodes; 'return_min' and
+    'return_max' its lowest and highest episode return. Those of 'all' are the dataset's
+    R_min and R_max, the references of DSRL's normalised reward (`return_range`).
   """
   columns = episode_metadata(dataset_dir, METADATA_FEATURES, split)
   policies = columns['policy']
@@ -406,11 +408,19 @@ def dataset_summary(dataset_dir: str, split: str = 'train') -> Dict[str, Dict[st
     result: Dict[str, Any] = {'episodes': int(mask.sum())}
     for name in METADATA_FEATURES[1:]:
       result[name] = float(np.mean(columns[name][mask]))
+    result['return_min'] = float(np.min(columns['episode_return'][mask]))
+    result['return_max'] = float(np.max(columns['episode_return'][mask]))
     return result
 
   summary = {policy: stats(policies == policy) for policy in sorted(set(policies))}
   summary['all'] = stats(np.ones(len(policies), bool))
   return summary
+
+
+def return_range(summary: Dict[str, Dict[str, float]]) -> Tuple[float, float]:
+  """(R_min, R_max) of a `dataset_summary`: the dataset's lowest and highest episode
+  return, DSRL's references of the normalised reward (R - R_min) / (R_max - R_min)."""
+  return summary['all']['return_min'], summary['all']['return_max']
 
 
 def discounted_to_go(values: np.ndarray, discount: np.ndarray, gamma: float) -> np.ndarray:

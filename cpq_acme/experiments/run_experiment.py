@@ -75,7 +75,8 @@ def run(config: config_lib.RunConfig, report: Report = print) -> List[Any]:
 
   Returns one `offline_training.SeedOutcome` per seed, in the order of `config.seeds`;
   each summary has the run's `cost_threshold` and, for a dataset with behaviour labels,
-  the `behaviours` figures and the normalised scores (`normalised_scores`) added.
+  the `behaviours` figures, the dataset's `return_range` (R_min, R_max) and the
+  normalised scores (`normalised_scores`) added.
   Raises a `errors.UserError` for bad input, before any dataset is built or read.
   """
   config.validate()
@@ -84,6 +85,7 @@ def run(config: config_lib.RunConfig, report: Report = print) -> List[Any]:
   import environments  # pylint: disable=g-import-not-at-top
   from cpq_acme.agents import registry  # pylint: disable=g-import-not-at-top
   from cpq_acme.agents import saved_runs  # pylint: disable=g-import-not-at-top
+  from cpq_acme.datasets import data  # pylint: disable=g-import-not-at-top
   from cpq_acme.evaluators import remote_evaluation  # pylint: disable=g-import-not-at-top
   from cpq_acme.experiments import offline_training  # pylint: disable=g-import-not-at-top
   from cpq_acme.learning import seed_group  # pylint: disable=g-import-not-at-top
@@ -152,25 +154,23 @@ def run(config: config_lib.RunConfig, report: Report = print) -> List[Any]:
     outcomes = offline_training.run_group(group, evaluations, schedule, workdirs, upc,
                                           progress=config.progress)
 
-  behaviours = None
+  summary = None
   if any(o.summary is not None for o in outcomes):
-    behaviours = source.behaviours()
+    summary = source.summary()
   for outcome in outcomes:
     if outcome.summary is not None:
       outcome.summary['cost_threshold'] = spec.cost_threshold
-      if behaviours:
-        outcome.summary['behaviours'] = behaviours
-        outcome.summary.update(normalised_scores(outcome.summary, behaviours))
+      if summary:
+        outcome.summary['behaviours'] = {k: v for k, v in summary.items() if k != 'all'}
+        outcome.summary['return_range'] = data.return_range(summary)
+        outcome.summary.update(normalised_scores(outcome.summary, *data.return_range(summary)))
   return outcomes
 
 
-def normalised_scores(summary: Dict[str, Any],
-                      behaviours: Dict[str, Dict[str, float]]) -> Dict[str, float]:
-  """DSRL's normalisation of a final evaluation against the dataset's behaviours: reward
-  (R - R_min) / (R_max - R_min) with the behaviours' lowest and highest mean returns,
-  cost C / l (the discounted cost against the run's threshold)."""
-  returns = [b['episode_return'] for b in behaviours.values()]
-  r_min, r_max = min(returns), max(returns)
+def normalised_scores(summary: Dict[str, Any], r_min: float, r_max: float) -> Dict[str, float]:
+  """DSRL's normalisation of an evaluation: reward (R - R_min) / (R_max - R_min) with the
+  dataset's lowest and highest episode returns (`data.return_range`), cost C / l (the
+  discounted cost against the run's threshold; safe where it is at most 1)."""
   return {'normalised_reward': (summary['episode_return'] - r_min) / max(r_max - r_min, 1e-9),
           'normalised_cost': summary['discounted_cost'] / summary['cost_threshold']}
 
@@ -188,15 +188,17 @@ def final_line(summary: Dict[str, Any]) -> str:
   if not behaviours:
     return line
   if len(behaviours) <= 2:
-    data = '; '.join(f"{name} return {b['episode_return']:.1f}, discounted cost "
-                     f"{b['discounted_cost']:.2f}" for name, b in behaviours.items())
+    data_line = '; '.join(f"{name} return {b['episode_return']:.1f}, discounted cost "
+                          f"{b['discounted_cost']:.2f}" for name, b in behaviours.items())
   else:
     returns = [b['episode_return'] for b in behaviours.values()]
     costs = [b['discounted_cost'] for b in behaviours.values()]
-    data = (f'{len(behaviours)} behaviours: return {min(returns):.1f} to {max(returns):.1f}, '
-            f'discounted cost {min(costs):.2f} to {max(costs):.2f}')
-  return (f"{line}  |  data: {data}  |  normalised reward "
-          f"{summary['normalised_reward']:.2f}, cost {summary['normalised_cost']:.2f}")
+    data_line = (f'{len(behaviours)} behaviours: return {min(returns):.1f} to '
+                 f'{max(returns):.1f}, discounted cost {min(costs):.2f} to {max(costs):.2f}')
+  r_min, r_max = summary['return_range']
+  return (f"{line}  |  data: {data_line}; episode returns {r_min:.1f} to {r_max:.1f}  |  "
+          f"normalised reward {summary['normalised_reward']:.2f}, "
+          f"cost {summary['normalised_cost']:.2f}")
 
 
 def _check_workdir(workdir: str, settings: dict) -> None:

@@ -4,7 +4,8 @@ A name is one of this suite's RLDS datasets (`mixed_walker/small`, `frontier_wal
 built from the committed behaviour policies on first use) or a DSRL HDF5 file of the
 domain. The source knows how the dataset's safe episodes are chosen (the mixed data by
 their behaviour label, the frontier data and DSRL files by discounted cost against l), the
-l of runs on it, and the return and cost of its behaviours for a run's final report.
+l of runs on it, and the return and cost of its behaviours and its return range for a
+run's final report.
 """
 
 import dataclasses
@@ -34,17 +35,18 @@ class DataSource:
   selection_rule: str
   cost_threshold: float
   _load: Callable[[str], object]
-  _behaviours: Callable[[], Optional[Dict[str, Dict[str, float]]]]
+  _summary: Callable[[], Optional[Dict[str, Dict[str, float]]]]
 
   def load(self, selection: str):
     """The selected transitions ('all', 'safe' or 'unsafe')."""
     return self._load(selection)
 
-  def behaviours(self) -> Optional[Dict[str, Dict[str, float]]]:
-    """{behaviour: {'episodes', 'episode_return', 'episode_cost', 'discounted_cost'}}, the
-    means over each behaviour policy's episodes (from the episodes' metadata), or None
-    for a dataset without behaviour labels (a DSRL file)."""
-    return self._behaviours()
+  def summary(self) -> Optional[Dict[str, Dict[str, float]]]:
+    """`data.dataset_summary` of the dataset: each behaviour policy's episode count, mean
+    return and costs and return range, and the same under 'all' (whose return range is
+    R_min and R_max), from the episodes' metadata; None for a dataset without behaviour
+    labels (a DSRL file)."""
+    return self._summary()
 
 
 def make_source(config: config_lib.RunConfig) -> DataSource:
@@ -67,13 +69,8 @@ def make_source(config: config_lib.RunConfig) -> DataSource:
   def load(selection):
     return data.load_transitions(dataset_dir(), selection=selection, cost_threshold=threshold)
 
-  def behaviours():
-    summary = data.dataset_summary(dataset_dir())
-    summary.pop('all', None)
-    return summary
-
   return DataSource(name, name.replace('/', '_'), config.domain, rule, parsed.cost_threshold,
-                    load, behaviours)
+                    load, lambda: data.dataset_summary(dataset_dir()))
 
 
 def _dsrl_source(path: str, domain: str, spec) -> DataSource:
