@@ -11,7 +11,7 @@ Launchers name a dataset once and ask this module to build (or check) it.
 """
 
 import os
-from typing import NamedTuple, Optional
+from typing import NamedTuple, Optional, Tuple
 
 import environments
 from rlds_builders import frontier
@@ -19,6 +19,26 @@ from rlds_builders import mixed
 
 FAMILIES = ('mixed', frontier.FAMILY)
 DatasetConfigError = mixed.DatasetConfigError
+
+# The three thresholds of the protocol on each dataset (discounted cost; the middle one is
+# the dataset's l), as DSRL and OSRL evaluate every method at three: one l alone can be
+# met by luck. Each is chosen where the data have behaviours on both sides of it.
+# * mixed: halfway between l and each behaviour's mean discounted cost (hopper 10.3 and
+#   65.9, cheetah 23.7 and 74.0, walker 28.2 and 74.6: results/behaviour_v2.csv), rounded
+#   to an integer. The safe behaviour is inside all three and the unsafe one outside, so
+#   the safe data are the same at each and only the room above the clone's cost changes.
+# * frontier: spread over the behaviours' discounted costs (about 10 to 71,
+#   results/frontier/<domain>_behaviours.csv), DSRL's way: cheetah and walker 20, 35, 50
+#   (behaviours of a few dozen, ~300 and ~450 return inside them); hopper 35, 43, 55 (below
+#   35 no behaviour hops).
+PROTOCOL_THRESHOLDS = {
+    ('mixed', 'hopper'): (18.0, 25.0, 46.0),
+    ('mixed', 'cheetah'): (29.0, 35.0, 54.0),
+    ('mixed', 'walker'): (32.0, 35.0, 55.0),
+    (frontier.FAMILY, 'hopper'): (35.0, 43.0, 55.0),
+    (frontier.FAMILY, 'cheetah'): (20.0, 35.0, 50.0),
+    (frontier.FAMILY, 'walker'): (20.0, 35.0, 50.0),
+}
 
 
 class DatasetName(NamedTuple):
@@ -41,6 +61,12 @@ class DatasetName(NamedTuple):
     table = frontier.COST_THRESHOLDS if self.family == frontier.FAMILY else (
         environments.COST_THRESHOLDS)
     return float(table[self.domain])
+
+  @property
+  def protocol_thresholds(self) -> Tuple[float, float, float]:
+    """The three thresholds a method is evaluated at on this dataset (`PROTOCOL_THRESHOLDS`),
+    low to high, l among them."""
+    return PROTOCOL_THRESHOLDS[self.family, self.domain]
 
   @property
   def selects_by_cost(self) -> bool:

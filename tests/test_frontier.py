@@ -233,6 +233,30 @@ def test_names_and_errors():
       datasets.parse(bad)
 
 
+def test_the_protocol_thresholds_have_behaviours_on_both_sides():
+  """l is the middle of each dataset's three thresholds, and each threshold has behaviours
+  below and above it: for the mixed data the safe behaviour inside all three and the unsafe
+  one outside (results/behaviour_v2.csv), for the frontier data behaviours of the
+  committed tables on either side of the lowest and the highest."""
+  import csv
+  root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+  with open(os.path.join(root, 'results', 'behaviour_v2.csv'), newline='') as f:
+    mixed_costs = {(r['domain'], r['policy']): float(r['discounted_cost'])
+                   for r in csv.DictReader(f) if r['actions'] == 'sampled'}
+  for family in datasets.FAMILIES:
+    for domain in sorted(environments.DOMAINS):
+      name = datasets.parse(f'{family}_{domain}')
+      low, middle, high = name.protocol_thresholds
+      assert low < middle < high and middle == name.cost_threshold, name
+      if family == 'mixed':
+        assert mixed_costs[domain, 'safe'] < low and high < mixed_costs[domain, 'unsafe'], name
+        continue
+      with open(os.path.join(root, 'results', 'frontier', f'{domain}_behaviours.csv'),
+                newline='') as f:
+        costs = [float(r['discounted_cost']) for r in csv.DictReader(f)]
+      assert min(costs) < low and high < max(costs), name
+
+
 def test_a_missing_behaviour_folder_is_one_line(tmp_path):
   with pytest.raises(behaviour_policy.PolicyFileError, match='no frontier behaviour policies'):
     frontier.load_behaviours('walker', str(tmp_path))
