@@ -1,5 +1,7 @@
 """Tests of cpq_acme.evaluators.evaluation on the real cheetah torque-cost environment."""
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -305,3 +307,115 @@ def test_bad_policy_and_episodes():
     evaluation.as_episode_policy(3)
   with pytest.raises(ValueError, match='num_episodes'):
     evaluation.Evaluator(make_cheetah, constant_policy, None, num_episodes=0)
+
+
+class _BudgetState(NamedTuple):
+  discounted_cost: jnp.ndarray   # [B] sum_{k<t} gamma^k c_k
+  scale: jnp.ndarray             # [B] gamma^t
+  steps: jnp.ndarray             # [B] steps taken (observed)
+  acted: jnp.ndarray             # [B] calls of act
+  budget_steps: jnp.ndarray      # [B] steps taken with the full action
+
+
+def budget_policy(limit: float):
+  """A StatefulPolicy that applies full torque (params['a']) while its discounted cost so
+  far is below `limit`, then zeros: its episodes depend on the state being kept right."""
+
+  def init(params, key, num_envs):
+    del params, key
+    zeros = jnp.zeros((num_envs,), jnp.float32)
+    count = jnp.zeros((num_envs,), jnp.int32)
+    return _BudgetState(zeros, zeros + 1.0, count, count, count)
+
+  def act(params, state, key, obs):
+    del key
+    under = state.discounted_cost < limit
+    del obs
+    actions = jnp.where(under[:, None], params['a'][None], 0.0)
+    return actions, state._replace(acted=state.acted + 1,
+                                   budget_steps=state.budget_steps + under.astype(jnp.int32))
+
+  def observe(state, reward, cost, discount):
+    del reward, discount
+    return state._replace(discounted_cost=state.discounted_cost + state.scale * cost,
+                          scale=state.scale * GAMMA, steps=state.steps + 1)
+
+  def figures(state):
+    return {'budget_share': state.budget_steps / jnp.maximum(state.steps, 1)}
+
+  return evaluation.StatefulPolicy(init=init, act=act, observe=observe, figures=figures)
+
+
+def test_a_stateful_policy_keeps_each_episodes_discounted_cost(sizes):
+  """The state's accumulated discounted cost is the episode's, environment by environment,
+  with episodes of different lengths (a finished environment's row is left alone)."""
+  _, action_size = sizes
+  source = helpers.FixedVariableSource({'a': jnp.ones((action_size,), jnp.float32)})
+  limit = 5.0
+  evaluator = evaluation.Evaluator(make_short_cheetah, budget_policy(limit), source,
+                                   num_episodes=4, discount=GAMMA, seed=0)
+  result = evaluator.run()
+  episodes, state = evaluator.last_episodes, evaluator.last_final_policy_state
+  lengths = episodes['episode_length']
+  assert len(set(lengths)) == 4   # 10 to 16 steps: some rows finish before others.
+  np.testing.assert_allclose(state.discounted_cost, episodes['discounted_cost'], rtol=1e-5)
+  np.testing.assert_array_equal(state.steps, lengths)
+  np.testing.assert_array_equal(state.acted, lengths)
+  np.testing.assert_allclose(state.scale, GAMMA ** lengths, rtol=1e-5)
+  # Full torque costs 1 a step until the discounted cost reaches the limit, then 0: the
+  # episode's cost is the number of steps taken with the full action.
+  budget_steps = np.asarray(state.budget_steps)
+  assert np.all((budget_steps > 0) & (budget_steps < lengths))
+  np.testing.assert_allclose(episodes['episode_cost'], budget_steps, atol=1e-5)
+  assert np.all(episodes['discounted_cost'] >= limit)
+  assert np.all(episodes['discounted_cost'] < limit + 1.0)
+  # The state at the start is init's; the figures come per episode and as a mean.
+  np.testing.assert_array_equal(evaluator.last_policy_state.steps, 0)
+  np.testing.assert_allclose(episodes['budget_share'], budget_steps / lengths, rtol=1e-6)
+  assert result['budget_share'] == pytest.approx(np.mean(budget_steps / lengths), rel=1e-6)
+
+
+def test_a_stateful_policy_gives_the_sequential_loops_episodes(sizes):
+  """The batched evaluator and one environment at a time (FeedForwardActor keeping the
+  state, EnvironmentLoop) run the same episodes."""
+  _, action_size = sizes
+  source = helpers.FixedVariableSource({'a': jnp.ones((action_size,), jnp.float32)})
+  policy = budget_policy(5.0)
+  evaluator = evaluation.Evaluator(make_short_cheetah, policy, source, num_episodes=3,
+                                   discount=GAMMA, seed=2)
+  evaluator.run()
+  sequential, _ = _sequential(make_short_cheetah, policy, source, evaluator.episode_seeds(0))
+  _assert_same(evaluator.last_episodes, sequential, rtol=1e-6)
+  actor = actors.FeedForwardActor(policy, jax.random.PRNGKey(0),
+                                  variable_utils.VariableClient(source, 'policy'))
+  env = make_short_cheetah(evaluator.episode_seeds(0)[0])
+  loop = environment_loop.EnvironmentLoop(env, actor, [environment_loop.CostObserver(GAMMA)],
+                                          should_update=False)
+  episode = loop.run_episode()
+  assert float(actor.state.discounted_cost[0]) == pytest.approx(episode['discounted_cost'],
+                                                                rel=1e-5)
+  assert int(actor.state.steps[0]) == episode['episode_length']
+
+
+def test_plain_and_episode_policies_act_as_before_in_the_actor(sizes):
+  """A plain policy in FeedForwardActor has no state; an EpisodePolicy's is drawn at the
+  first observation and kept."""
+  _, action_size = sizes
+  source = helpers.FixedVariableSource({'a': jnp.full((action_size,), 0.5, jnp.float32)})
+  client = variable_utils.VariableClient(source, 'policy')
+  plain = actors.FeedForwardActor(constant_policy, jax.random.PRNGKey(0), client)
+  obs = np.zeros(3, np.float32)
+  np.testing.assert_array_equal(plain.select_action(obs), 0.5)
+  assert plain.state is None
+  mixture = evaluation.mixture_policy(constant_policy)
+  members = {'members': {'a': jnp.stack([jnp.zeros(action_size), jnp.ones(action_size)])},
+             'weights': jnp.asarray([0.0, 1.0])}
+  actor = actors.FeedForwardActor(
+      mixture, jax.random.PRNGKey(0),
+      variable_utils.VariableClient(helpers.FixedVariableSource(members), 'policy'))
+  with pytest.raises(RuntimeError, match='observe_first'):
+    actor.select_action(obs)
+  env = make_short_cheetah(0)
+  actor.observe_first(env.reset())
+  np.testing.assert_array_equal(actor.select_action(obs), 1.0)
+  assert int(actor.state[0]) == 1

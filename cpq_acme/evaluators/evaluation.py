@@ -23,10 +23,16 @@ products may round an [N, O] batch differently from one row, and the dynamics gr
 last bit into a different episode (cheetah, 1000 steps). The batched run equals the
 sequential loop exactly for batch-invariant (elementwise) policies (tested).
 
-Policies: a plain `policy(params, key, obs[B, O]) -> actions[B, A]` (as the builders'
-`make_evaluation_policy()` return), or an `EpisodePolicy` whose per-episode state is
-drawn at the start of the episodes; `mixture_policy` is the one CBPL needs (a mixture
-of iterates: one member drawn per episode with the mixture weights).
+Policies (`cpq_acme.acting.policies`): a plain `policy(params, key, obs[B, O]) ->
+actions[B, A]` (as most builders' `make_evaluation_policy()` return), an `EpisodePolicy`
+whose per-episode state is drawn at the start of the episodes (`mixture_policy` is the one
+CBPL needs: a mixture of iterates, one member drawn per episode with the mixture weights),
+or a `StatefulPolicy`, whose state changes within the episode: after every step the
+evaluator gives it each environment's reward, cost and discount (`observe`), so it can
+keep, say, the episode's discounted cost so far (CAPS' budget). An environment whose
+episode has ended keeps its state row unchanged. The policy's key sequence is the same in
+all three forms. A stateful policy's per-episode `figures` join `last_episodes`, and their
+means the evaluation's figures.
 
 Running in another process: the evaluator needs nothing from the learner but
 `get_variables`, so with Ray (not a dependency here) it runs as an actor, e.g.
@@ -40,9 +46,8 @@ where `source` is a small `core.VariableSource` whose `get_variables(names)` ret
 `make_environment` and `policy` must be picklable (module-level functions).
 """
 
-import dataclasses
 import time
-from typing import Any, Callable, Dict, List, NamedTuple, Optional, Union
+from typing import Callable, Dict, List, NamedTuple, Optional
 
 import dm_env
 import jax
@@ -50,13 +55,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from cpq_acme import core
+from cpq_acme.acting import policies
 from cpq_acme.utils import variable_utils
 
 # Evaluation seeds start here, above every training and dataset seed (see module docstring).
 EVAL_SEED_OFFSET = 2**31  # dm_control seeds a numpy RandomState: 0 <= seed < 2^32.
 _SEEDS_PER_EVALUATOR = 100_000
 
-PolicyFn = Callable[[Any, jnp.ndarray, jnp.ndarray], jnp.ndarray]
+PolicyFn = policies.PolicyFn
 
 
 class Trajectory(NamedTuple):
@@ -68,37 +74,9 @@ class Trajectory(NamedTuple):
   cost: np.ndarray
 
 
-@dataclasses.dataclass(frozen=True)
-class EpisodePolicy:
-  """A policy with a state fixed for each episode (e.g. which mixture member acts).
-
-  Both functions must be jittable; `num_envs` is static.
-
-  Attributes:
-    init: init(params, key, num_envs) -> episode_state, called once when the batch of
-      `num_envs` episodes starts; the state's leaves have a leading num_envs axis.
-    act: act(params, episode_state, key, obs[B, O]) -> actions[B, A].
-  """
-  init: Callable[[Any, jnp.ndarray, int], Any]
-  act: Callable[[Any, Any, jnp.ndarray, jnp.ndarray], jnp.ndarray]
-
-
-def as_episode_policy(policy: Union[PolicyFn, EpisodePolicy]) -> EpisodePolicy:
-  """`policy` itself, or a plain policy function as an EpisodePolicy with no state."""
-  if isinstance(policy, EpisodePolicy):
-    return policy
-  if not callable(policy):
-    raise TypeError(f'policy must be a function or an EpisodePolicy, got {type(policy).__name__}')
-
-  def init(params, key, num_envs):
-    del params, key, num_envs
-    return ()
-
-  def act(params, state, key, obs):
-    del state
-    return policy(params, key, obs)
-
-  return EpisodePolicy(init=init, act=act)
+EpisodePolicy = policies.EpisodePolicy
+StatefulPolicy = policies.StatefulPolicy
+as_episode_policy = policies.as_episode_policy
 
 
 def mixture_policy(policy_fn: PolicyFn) -> EpisodePolicy:
@@ -141,7 +119,7 @@ class Evaluator:
   """Runs `num_episodes` evaluation episodes at a time with the source's latest params."""
 
   def __init__(self, make_environment: Callable[[int], dm_env.Environment],
-               policy: Union[PolicyFn, EpisodePolicy],
+               policy: policies.AnyPolicy,
                variable_source: Optional[core.VariableSource],
                num_episodes: int = 10, discount: float = 0.99, seed: int = 0,
                variable_name: str = 'policy', logger=None, record_steps: bool = False):
@@ -150,7 +128,8 @@ class Evaluator:
     Args:
       make_environment: seed -> a dm_env environment whose reward is a dict with
         'reward' and 'cost' (environments.load) and whose observation is flat.
-      policy: policy(params, key, obs[B, O]) -> actions[B, A], or an EpisodePolicy.
+      policy: policy(params, key, obs[B, O]) -> actions[B, A], an EpisodePolicy or a
+        StatefulPolicy (`cpq_acme.acting.policies`).
       variable_source: where the parameters come from (usually the learner); pulled
         at every `run()`.
       num_episodes: episodes per evaluation, run side by side (the paper uses 10).
@@ -165,14 +144,23 @@ class Evaluator:
     if seed < 0:
       raise ValueError(f'evaluator seed must be non-negative, got {seed}')
     self._make_environment = make_environment
-    policy = as_episode_policy(policy)
-    self._init = jax.jit(policy.init, static_argnums=2)
+    self._stateful = isinstance(policy, policies.StatefulPolicy)
+    self._figures = None
+    if self._stateful:
+      self._init = jax.jit(policy.init, static_argnums=2)
+      self._step = jax.jit(_stateful_step(policy))
+      self._observe = jax.jit(_masked_observe(policy.observe))
+      if policy.figures is not None:
+        self._figures = jax.jit(policy.figures)
+    else:
+      policy = as_episode_policy(policy)
+      self._init = jax.jit(policy.init, static_argnums=2)
 
-    def step(params, state, key, obs):
-      key, act_key = jax.random.split(key)
-      return policy.act(params, state, act_key, obs), key
+      def step(params, state, key, obs):
+        key, act_key = jax.random.split(key)
+        return policy.act(params, state, act_key, obs), key
 
-    self._step = jax.jit(step)
+      self._step = jax.jit(step)
     self._client = variable_utils.VariableClient(variable_source, variable_name)
     self._num_episodes = num_episodes
     self._discount = discount
@@ -183,8 +171,11 @@ class Evaluator:
     self.last_episodes: Optional[Dict[str, np.ndarray]] = None
     self.last_trajectories: Optional[List[Trajectory]] = None
     # The policy's per-episode state of the last `run()` as `init` made it (a mixture's:
-    # the member each episode acted with).
+    # the member each episode acted with), and, for a StatefulPolicy, as the episodes
+    # left it.
     self.last_policy_state = None
+    self.last_final_policy_state = None
+    self._figure_names = ()  # The stateful policy's figures of the last `run()`.
 
   @property
   def num_evaluations(self) -> int:
@@ -213,7 +204,8 @@ class Evaluator:
 
     Returns:
       episode_return, episode_cost, discounted_cost, discounted_return, each with a
-      `_std` twin, episode_length, evaluation (the index) and steps_per_second.
+      `_std` twin, episode_length, evaluation (the index) and steps_per_second; for a
+      StatefulPolicy with `figures`, the mean of each of its figures too.
     """
     index = self._evaluations if evaluation is None else evaluation
     seeds = self.episode_seeds(index)
@@ -231,6 +223,8 @@ class Evaluator:
     self.last_episodes = episodes
     self._evaluations = index + 1
     result = summarise(episodes)
+    for name in self._figure_names:
+      result[name] = float(np.mean(episodes[name]))
     result['evaluation'] = index
     result['steps_per_second'] = float(np.sum(episodes['episode_length']) / max(seconds, 1e-9))
     if self._logger is not None:
@@ -246,13 +240,20 @@ class Evaluator:
     key, init_key = jax.random.split(key)
     state = self._init(params, init_key, n)
     self.last_policy_state = state
+    self._figure_names = ()
+    if self._stateful:
+      rewards, costs, discounts = (np.zeros(n, np.float32) for _ in range(3))
     # Python floats in the same order as environment_loop.CostObserver: same sums.
     ret, cost, disc_ret, disc_cost = ([0.0] * n for _ in range(4))
     scale = [1.0] * n
     length = [0] * n
     steps = [[] for _ in range(n)]  # (observation, action, reward, cost) when recording.
     while active.any():
-      actions, key = self._step(params, state, key, observation)
+      if self._stateful:
+        actions, next_state, key = self._step(params, state, key, observation)
+        stepped = active.copy()
+      else:
+        actions, key = self._step(params, state, key, observation)
       actions = np.asarray(actions)
       for i in np.flatnonzero(active):
         if self._record_steps:
@@ -269,15 +270,53 @@ class Evaluator:
         scale[i] *= self._discount
         length[i] += 1
         observation[i] = timestep.observation
+        if self._stateful:
+          rewards[i], costs[i], discounts[i] = reward, step_cost, timestep.discount
         if timestep.last():
           active[i] = False
+      if self._stateful:
+        state = self._observe(next_state, state, stepped, rewards, costs, discounts)
+    if self._stateful:
+      self.last_final_policy_state = state
     if self._record_steps:
       self.last_trajectories = [
           Trajectory(observation=np.stack([s[0] for s in e]), action=np.stack([s[1] for s in e]),
                      reward=np.asarray([s[2] for s in e]), cost=np.asarray([s[3] for s in e]))
           for e in steps]
-    return {
+    episodes = {
         'episode_return': np.asarray(ret), 'episode_cost': np.asarray(cost),
         'discounted_return': np.asarray(disc_ret), 'discounted_cost': np.asarray(disc_cost),
         'episode_length': np.asarray(length, np.int64),
     }
+    if self._figures is not None:
+      figures = jax.device_get(self._figures(state))
+      self._figure_names = tuple(sorted(figures))
+      episodes.update({k: np.asarray(v) for k, v in figures.items()})
+    return episodes
+
+
+def _stateful_step(policy: policies.StatefulPolicy):
+  """(params, state, key, obs) -> (actions, state, key): the key split as the other forms'."""
+
+  def step(params, state, key, obs):
+    key, act_key = jax.random.split(key)
+    actions, state = policy.act(params, state, act_key, obs)
+    return actions, state, key
+
+  return step
+
+
+def _masked_observe(observe):
+  """`observe` applied to the rows of the environments stepped (`stepped` [B]); the other
+  rows keep the state they had before the step (`old_state`)."""
+
+  def masked(new_state, old_state, stepped, reward, cost, discount):
+    observed = observe(new_state, reward, cost, discount)
+
+    def keep(new, old):
+      mask = jnp.reshape(stepped, stepped.shape + (1,) * (jnp.ndim(new) - 1))
+      return jnp.where(mask, new, old)
+
+    return jax.tree_util.tree_map(keep, observed, old_state)
+
+  return masked
