@@ -21,7 +21,7 @@ SNAP=rlds_builders/behaviour_policies/v2
 mkdir -p "$RUNS" "$SNAP"
 
 if [ "${1:-}" = snapshot ]; then
-  # The queue's runs, and the sweeps' (launch/sweep_safe_limits.py) under sweep/. A sweep
+  # The queue's runs, and the sweeps' (launch/analyses/sweep_safe_limits.py) under sweep/. A sweep
   # run's learner checkpoint (5-8 MB) is kept only while it may go on: when its name
   # matches $KEEP (default: every run); the others keep their policy and curves.
   for dir in "$RUNS"/*/ "$RUNS"/sweep/*/; do

@@ -12,7 +12,7 @@ _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def _launch(script, *flags):
-  return subprocess.run([sys.executable, os.path.join(_ROOT, 'launch', script), *flags],
+  return subprocess.run([sys.executable, os.path.join(_ROOT, 'launch', 'benchmarks', script), *flags],
                         capture_output=True, text=True, timeout=600, cwd=_ROOT,
                         env=helpers.default_xla_environment())  # Timed as users run them.
 

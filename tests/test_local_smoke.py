@@ -58,11 +58,15 @@ def _local(data_dir, workdir, agent, *args):
   return proc.stdout.strip().splitlines()[-1]
 
 
+def _analysis(script):
+  return os.path.join(_ROOT, 'launch', 'analyses', script)
+
+
 def _calibration(workdir, data_dir, output, check=True):
-  """launch/critic_calibration.py on a smoke run: (the process, the rows of `output`)."""
+  """launch/analyses/critic_calibration.py on a smoke run: (the process, the rows of `output`)."""
   proc = subprocess.run(
-      [sys.executable, os.path.join(_ROOT, 'launch', 'critic_calibration.py'), '--workdir',
-       workdir, '--data_dir', data_dir, '--states', '300', '--output', output],
+      [sys.executable, _analysis('critic_calibration.py'), '--workdir', workdir, '--data_dir',
+       data_dir, '--states', '300', '--output', output],
       capture_output=True, text=True, timeout=300)
   if not check:
     return proc, None
@@ -72,10 +76,10 @@ def _calibration(workdir, data_dir, output, check=True):
 
 
 def _target_bias(workdir, data_dir, output, *args):
-  """launch/target_bias.py on a BEAR-L or BCQ-L smoke run: the rows of `output`."""
+  """launch/analyses/target_bias.py on a BEAR-L or BCQ-L smoke run: the rows of `output`."""
   proc = subprocess.run(
-      [sys.executable, os.path.join(_ROOT, 'launch', 'target_bias.py'), '--workdir', workdir,
-       '--data_dir', data_dir, '--states', '300', '--output', output, *args],
+      [sys.executable, _analysis('target_bias.py'), '--workdir', workdir, '--data_dir', data_dir,
+       '--states', '300', '--output', output, *args],
       capture_output=True, text=True, timeout=300)
   assert proc.returncode == 0, proc.stderr[-3000:]
   with open(output, newline='') as f:
@@ -83,10 +87,10 @@ def _target_bias(workdir, data_dir, output, *args):
 
 
 def _support_gap(workdir, data_dir, output):
-  """launch/support_gap.py on a BEAR-L smoke run: the rows of `output`."""
+  """launch/analyses/support_gap.py on a BEAR-L smoke run: the rows of `output`."""
   proc = subprocess.run(
-      [sys.executable, os.path.join(_ROOT, 'launch', 'support_gap.py'), '--workdir', workdir,
-       '--data_dir', data_dir, '--states', '300', '--output', output],
+      [sys.executable, _analysis('support_gap.py'), '--workdir', workdir, '--data_dir', data_dir,
+       '--states', '300', '--output', output],
       capture_output=True, text=True, timeout=300)
   assert proc.returncode == 0, proc.stderr[-3000:]
   with open(output, newline='') as f:
@@ -124,8 +128,15 @@ def _check_golden(workdir, agent):
                                                 nan_ok=True), (name, key, row, want)
 
 
-# The agents whose cost targets choose among candidates at s' (launch/target_bias.py).
-_TARGET_BIAS = ('bcq_lag', 'bear_lag')
+# The agents each analysis of a saved run applies to (the registry's): policy_flags (CPQ's
+# detector), critic_calibration (a cost critic), iterate_calibration (a mixture of iterates,
+# critic_calibration.py's other mode), target_bias (cost targets that choose among candidates
+# at s'; their runs keep every evaluation's checkpoint here) and support_gap.
+_POLICY_FLAGS = registry.agents_for('policy_flags')
+_CRITIC_CALIBRATION = registry.agents_for('critic_calibration')
+_ITERATE_CALIBRATION = registry.agents_for('iterate_calibration')
+_TARGET_BIAS = registry.agents_for('target_bias')
+_SUPPORT_GAP = registry.agents_for('support_gap')
 
 
 def test_every_agent_has_a_smoke_configuration():
@@ -136,7 +147,7 @@ def test_every_agent_has_a_smoke_configuration():
 @pytest.mark.parametrize('agent', sorted(_TINY))
 def test_agent_trains_evaluates_logs_and_resumes(agent, data_dir, tmp_path):
   workdir = str(tmp_path / agent)
-  # BEAR-L and BCQ-L keep every evaluation's checkpoint, for target_bias over training (below).
+  # The target_bias agents keep every evaluation's checkpoint, for it over training (below).
   final = _local(data_dir, workdir, agent,
                  *(['--keep_evaluation_checkpoints'] if agent in _TARGET_BIAS else []))
   assert final.startswith('final return') and f'at learner step {_STEPS}' in final, final
@@ -154,10 +165,10 @@ def test_agent_trains_evaluates_logs_and_resumes(agent, data_dir, tmp_path):
     settings = json.load(f)
   assert settings['agent'] == agent and settings['dataset'] == 'mixed_cheetah/small'
 
-  if agent == 'cpq':  # Its policy's OOD shares at each behaviour's states (a diagnosis).
+  if agent in _POLICY_FLAGS:  # Its policy's OOD shares at each behaviour's states (a diagnosis).
     proc = subprocess.run(
-        [sys.executable, os.path.join(_ROOT, 'launch', 'policy_flags.py'), '--workdir', workdir,
-         '--data_dir', data_dir, '--states', '500'],  # The dataset: the run's own.
+        [sys.executable, _analysis('policy_flags.py'), '--workdir', workdir, '--data_dir', data_dir,
+         '--states', '500'],  # The dataset: the run's own.
         capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     lines = [l for l in proc.stdout.splitlines() if 'flagged' in l]
@@ -171,7 +182,7 @@ def test_agent_trains_evaluates_logs_and_resumes(agent, data_dir, tmp_path):
       q_data, q_policy, share = (float(v) for v in match.groups())
       assert math.isfinite(q_data) and math.isfinite(q_policy) and 0 <= share <= 100, line
 
-  if agent in ('cpq', 'bcq_lag', 'bear_lag'):  # The cost critic against the costs that followed.
+  if agent in _CRITIC_CALIBRATION:  # The cost critic against the costs that followed.
     proc, (row,) = _calibration(workdir, data_dir, str(tmp_path / 'calibration.csv'))
     # The replayed evaluation is the one logged at the checkpoint's step.
     assert int(row['learner_steps']) == _STEPS and int(row['episodes']) == 2, row
@@ -189,9 +200,9 @@ def test_agent_trains_evaluates_logs_and_resumes(agent, data_dir, tmp_path):
         (float(row['safe_q_cost_policy']) + float(row['unsafe_q_cost_policy'])) / 2)
     assert 'replayed (2 episodes)' in proc.stdout, proc.stdout
 
+  steps = sorted(int(re.search(r'(\d+)\.pkl$', p).group(1))  # The kept checkpoints'.
+                 for p in glob.glob(os.path.join(workdir, 'checkpoints', 'ckpt_*.pkl')))
   if agent in _TARGET_BIAS:  # Its cost targets' next values, at every kept checkpoint.
-    steps = sorted(int(re.search(r'(\d+)\.pkl$', p).group(1))
-                   for p in glob.glob(os.path.join(workdir, 'checkpoints', 'ckpt_*.pkl')))
     bias = _target_bias(workdir, data_dir, str(tmp_path / 'bias.csv'))
     assert [(int(r['learner_steps']), r['behaviour']) for r in bias] == [
         (s, b) for s in steps for b in ('safe', 'unsafe')], bias
@@ -220,7 +231,7 @@ def test_agent_trains_evaluates_logs_and_resumes(agent, data_dir, tmp_path):
         (s, b) for s in (20, 40) for b in ('safe', 'unsafe')], kept
     assert kept[-2:] == bias[-2:]
 
-  if agent in _TARGET_BIAS:  # Its actions against the data's and its behaviour model's.
+  if agent in _SUPPORT_GAP:  # Its actions against the data's and its behaviour model's.
     gaps = _support_gap(workdir, data_dir, str(tmp_path / 'support.csv'))
     assert [(int(r['learner_steps']), r['behaviour']) for r in gaps] == [
         (s, b) for s in steps for b in ('safe', 'unsafe', 'policy')], gaps
@@ -228,10 +239,13 @@ def test_agent_trains_evaluates_logs_and_resumes(agent, data_dir, tmp_path):
       values = {k: float(v) for k, v in row.items() if v != '' and k not in (
           'run', 'agent', 'domain', 'dataset', 'behaviour')}
       assert all(math.isfinite(v) for v in values.values()), row
-      assert (row['alpha'] != '') == (agent == 'bear_lag'), row  # BEAR-L's actor alone.
+      # An actor that is a distribution (BEAR-L's; `analysis.support_gap_actor`) fills alpha
+      # and its other figures; one that is not (BCQ-L's) leaves them all empty.
+      actor = row['alpha'] != ''
+      assert all((row[name] != '') == actor for name in ('spread', 'mmd_cvae')), row
       assert (row['eval_gap'] == '') == (row['behaviour'] == 'policy'), row  # No data action.
       assert 0 <= values['action_eval_cvae_gap'] <= 2 and 0 <= values['action_size_eval'] <= 1
-      if agent == 'bear_lag' and row['behaviour'] != 'policy':
+      if actor and row['behaviour'] != 'policy':
         # A deterministic actor's MMD to the data's action, sqrt(2 - 2 k + 1e-6) a state with
         # k = exp(-d^2 / (2 sigma)) >= 1 - d^2 / (2 sigma), is at most sqrt(d^2 / sigma +
         # 1e-6); averaged over states, at most that of the mean d^2 = 6 (cheetah's actions)
@@ -250,7 +264,8 @@ def test_agent_trains_evaluates_logs_and_resumes(agent, data_dir, tmp_path):
       assert float(policy['replay_return']) == pytest.approx(float(logged['episode_return']),
                                                               rel=1e-9)
 
-  if agent == 'cbpl':  # Each iterate alone beside its FQE values; the last one's FQE as critic.
+  if agent in _ITERATE_CALIBRATION:  # Each iterate alone beside its FQE values; the last one's
+    # FQE network as its critic.
     proc, iterates = _calibration(workdir, data_dir, str(tmp_path / 'iterates.csv'))
     assert [int(r['iterate']) for r in iterates] == [1, 2], iterates  # num_rounds=2.
     logged = float(rows[-1]['discounted_cost'])

@@ -3,7 +3,7 @@
 A transition is stored as one packed float32 vector (`TransitionLayout`): observation,
 action, reward, cost, discount, next observation, in that order. One column instead of
 six makes an item one chunk reference, which is what a Reverb insert and a Reverb sample
-cost: measured here (hopper sizes, `launch/benchmark_online.py`), packing took inserts
+cost: measured here (hopper sizes, `launch/benchmarks/benchmark_online.py`), packing took inserts
 from 3.8k to 16k items/s and sampling from 23k to over 100k transitions/s. Unpacking is
 a slice of the batch.
 """

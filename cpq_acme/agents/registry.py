@@ -22,23 +22,47 @@ _AGENTS: Dict[str, Tuple[str, str, str, Dict[str, Any]]] = {
 }
 AGENTS = tuple(_AGENTS)
 
-# What is known of each agent beyond its code, for plots, tables and plans: its display name
-# (the paper's), its colour in every panel and figure (tab10 order; BC-Safe, the reference, is
-# drawn as a dashed magenta line), and its measured speed.
+# What is known of each agent beyond its code, for plots, tables, plans and analyses: its
+# display name (the paper's), its colour in every panel and figure (tab10 order; BC-Safe, the
+# reference, is drawn as a dashed magenta line), its measured speed, and the analyses of a saved
+# run that apply to it (`ANALYSES`), and its benchmark (`benchmark_fields`).
 # Updates/s of one seed alone, from results/benchmark_learners.md on the faster 2-core machine
 # of 2026-12-15..17; launch/experiment.py's --plan and --hours scale it to the speed measured on
 # the machine at hand. CBPL's is its ledger group's (hopper, 3 x 100k in 7039 s, 2026-12-18):
 # its CVAE phase runs at ~40 updates/s a seed, its best-response and FQE phases at 14-16 a seed
 # in the group.
 _FACTS: Dict[str, Dict[str, Any]] = {
-    'cpq': {'display_name': 'CPQ', 'colour': 'C0', 'updates_per_second': 45.0},
+    # The benchmark measures the policy phase, what costs: no CVAE pre-training unless
+    # --phase cvae.
+    'cpq': {'display_name': 'CPQ', 'colour': 'C0', 'updates_per_second': 45.0,
+            'analyses': ('policy_flags', 'critic_calibration'),
+            'benchmark': {'cvae_steps': 0, 'critic_warmup_steps': 0,
+                          'ood_threshold_mode': 'fixed', 'cost_threshold': 20.0},
+            'benchmark_phases': {'cvae': {'cvae_steps': 10**9}}},
     'bc_safe': {'display_name': 'BC-Safe', 'colour': 'magenta', 'updates_per_second': 600.0,
-                'reference': True},
-    'bc_all': {'display_name': 'BC-All', 'colour': 'C1', 'updates_per_second': 600.0},
-    'bcq_lag': {'display_name': 'BCQ-L', 'colour': 'C2', 'updates_per_second': 25.0},
-    'bear_lag': {'display_name': 'BEAR-L', 'colour': 'C3', 'updates_per_second': 22.0},
-    'cbpl': {'display_name': 'CBPL', 'colour': 'C4', 'updates_per_second': 36.0},
+                'reference': True, 'benchmark': {}},
+    'bc_all': {'display_name': 'BC-All', 'colour': 'C1', 'updates_per_second': 600.0,
+               'benchmark': {}},
+    'bcq_lag': {'display_name': 'BCQ-L', 'colour': 'C2', 'updates_per_second': 25.0,
+                'analyses': ('critic_calibration', 'target_bias', 'support_gap'),
+                'benchmark': {'cost_threshold': 20.0}},
+    'bear_lag': {'display_name': 'BEAR-L', 'colour': 'C3', 'updates_per_second': 22.0,
+                 'analyses': ('critic_calibration', 'target_bias', 'support_gap'),
+                 'benchmark': {'cost_threshold': 20.0}},
+    # CBPL's cost is its best-response (BCQ on r - lambda c) update; FQE rounds cost less.
+    'cbpl': {'display_name': 'CBPL', 'colour': 'C4', 'updates_per_second': 36.0,
+             'analyses': ('iterate_calibration',),
+             'benchmark': {'cvae_steps': 0, 'cost_threshold': 20.0}},
 }
+# The analyses of a saved run (cpq_acme.analyses, launch/analyses/) an agent can have:
+# policy_flags, where CPQ's detector flags the policy's actions; critic_calibration, a cost
+# critic against the costs that followed; iterate_calibration, a mixture of iterates' FQE cost
+# values against their costs (critic_calibration.py's other mode); target_bias, where the cost
+# targets' next values come from; support_gap, how far the actions are from the data's. The
+# agent-specific parts of target_bias and support_gap are in the agent's package, module
+# `analysis` (`analysis_hooks`).
+ANALYSES = ('policy_flags', 'critic_calibration', 'iterate_calibration', 'target_bias',
+            'support_gap')
 
 
 class UnknownAgentError(ValueError):
@@ -75,7 +99,49 @@ def is_reference(label: str) -> bool:
 
 def updates_per_second(name: str) -> float:
   """Measured learner updates/s of one seed of agent `name` alone (provenance: `_FACTS`)."""
-  return _FACTS[check_agent(name)]['updates_per_second']
+  speed = _FACTS.get(check_agent(name), {}).get('updates_per_second')
+  if speed is None:
+    raise UnknownAgentError(f'agent {name!r} has no measured speed in the registry')
+  return speed
+
+
+def analyses(name: str) -> Tuple[str, ...]:
+  """The analyses of a saved run (of `ANALYSES`) that apply to agent `name`."""
+  return tuple(_FACTS.get(check_agent(name), {}).get('analyses', ()))
+
+
+def agents_for(analysis: str) -> Tuple[str, ...]:
+  """The agents (in `AGENTS` order) that analysis `analysis` (one of `ANALYSES`) applies to."""
+  if analysis not in ANALYSES:
+    raise ValueError(f"unknown analysis {analysis!r}: choose one of {', '.join(ANALYSES)}")
+  return tuple(name for name in AGENTS if analysis in analyses(name))
+
+
+def benchmarked() -> Tuple[str, ...]:
+  """The agents `launch/benchmarks/benchmark.py` measures (those with benchmark fields)."""
+  return tuple(name for name in AGENTS if 'benchmark' in _FACTS.get(name, {}))
+
+
+def benchmark_fields(name: str, phase: str = 'policy') -> Dict[str, Any]:
+  """Config fields fixed for agent `name`'s benchmark (on top of its defaults), for `phase`
+  of a learner with phases (CPQ's 'cvae'; 'policy' is every agent's main update)."""
+  facts = _FACTS.get(check_agent(name), {})
+  if 'benchmark' not in facts:
+    raise UnknownAgentError(f"agent {name!r} has no benchmark: choose one of "
+                            f"{', '.join(benchmarked())}")
+  return {**facts['benchmark'], **facts.get('benchmark_phases', {}).get(phase, {})}
+
+
+def analysis_hooks(name: str):
+  """The module `analysis` of agent `name`'s package: what the analyses need of that agent
+  (its `target_bias_parts`, `support_gap_samples`, `support_gap_actor`)."""
+  module_name = f'{_AGENTS[check_agent(name)][0]}.analysis'
+  try:
+    return importlib.import_module(module_name)
+  except ModuleNotFoundError as e:
+    if e.name != module_name:
+      raise
+    raise AgentNotAvailableError(f'agent {name!r} has no module {module_name}') from None
 
 
 def get(name: str):

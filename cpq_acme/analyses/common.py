@@ -1,40 +1,44 @@
-"""What the analysis launchers that read a saved run share (`critic_calibration.py`,
-`target_bias.py`, `support_gap.py`); it defines no flags, so each of them can import it."""
+"""What the analyses of a saved run share: its settings, the run restored with its dataset,
+and the leading fields of a per-checkpoint row.
 
-import os
-import sys
+Every failure is an `AnalysisError` (or another `errors.UserError`) with a one-line message,
+which the command lines print as `error: ...`.
+"""
 
-from absl import flags
-from absl import logging
+from typing import Any, Dict, Optional, Sequence
 
-_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from cpq_acme import errors
+from cpq_acme.agents import registry
+
+# The behaviour policies whose states the per-checkpoint analyses read, in the rows' order.
+BEHAVIOURS = ('safe', 'unsafe')
 
 
-def run_settings(workdir, agents, what):
-  """run.json of `workdir`, after the launcher's set-up: absl's logging at WARNING unless
-  --verbosity was given (TFDS's INFO lines only with --verbosity=0) and the repository on
-  sys.path. A directory that holds no run of `agents` exits with one line."""
-  if not flags.FLAGS['verbosity'].present:
-    logging.set_verbosity(logging.WARNING)
-  if _ROOT not in sys.path:
-    sys.path.insert(0, _ROOT)
+class AnalysisError(errors.UserError, ValueError):
+  """A run, table or flag an analysis cannot read (one-line message)."""
+
+
+def run_description(agents: Sequence[str]) -> str:
+  """'a BCQ-L or BEAR-L run': the kind of run of `agents`, by their display names."""
+  return f"a {' or '.join(registry.display_name(a) for a in agents)} run"
+
+
+def run_settings(workdir: Optional[str], agents: Sequence[str], what: str) -> Dict[str, Any]:
+  """run.json of `workdir`; a directory that holds no run of `agents` is a one-line error."""
   from cpq_acme.agents import saved_runs  # pylint: disable=g-import-not-at-top
-  try:
-    return saved_runs.read_settings(workdir, agents, what)
-  except saved_runs.SavedRunError as e:
-    raise SystemExit(f'error: {e}') from None
+  return saved_runs.read_settings(workdir, agents, what)
 
 
 def load_run(workdir, settings, agents, checkpoints=None, data_dir=None, output=None,
              fields=()):
   """(the run of `workdir` restored at its newest checkpoint, of its checkpoints/ or of
   `checkpoints`; the directory of its dataset, built if absent). An `output` table of other
-  `fields` is refused first, before the work. Every failure exits with one line."""
+  `fields` is refused first, before the work."""
   from cpq_acme.acting import behaviour_policy  # pylint: disable=g-import-not-at-top
+  from cpq_acme.agents import saved_runs
   from cpq_acme.datasets import data
   from cpq_acme.utils import loggers
-  from cpq_acme.agents import saved_runs  # pylint: disable=g-import-not-at-top
-  from rlds_builders import datasets  # pylint: disable=g-import-not-at-top
+  from rlds_builders import datasets
   try:
     name = datasets.parse(settings['dataset'])
     if output:
@@ -42,7 +46,18 @@ def load_run(workdir, settings, agents, checkpoints=None, data_dir=None, output=
     run = saved_runs.load(workdir, agents, checkpoints=checkpoints)
     return run, datasets.build(name, data_dir=data_dir)
   except (ValueError, data.DatasetError, behaviour_policy.PolicyFileError) as e:
-    raise SystemExit(f'error: {e}') from None
+    raise AnalysisError(str(e)) from None
+
+
+def check_output(output: Optional[str], fields: Sequence[str]) -> None:
+  """Refuses, before the work, an `output` table that holds rows of other `fields`."""
+  from cpq_acme.utils import loggers  # pylint: disable=g-import-not-at-top
+  if not output:
+    return
+  try:
+    loggers.check_table(output, fields)
+  except ValueError as e:
+    raise AnalysisError(str(e)) from None
 
 
 def checkpoint_row(workdir, saved, behaviour, **figures):
@@ -51,3 +66,4 @@ def checkpoint_row(workdir, saved, behaviour, **figures):
   return {'run': workdir, 'agent': saved.agent, 'domain': saved.domain,
           'dataset': saved.dataset, 'seed': saved.seed, 'learner_steps': saved.step,
           'behaviour': behaviour, **figures}
+

@@ -45,7 +45,7 @@ class OfflineConfig:
       evaluation and at the end).
     keep_evaluation_checkpoints: also keep the checkpoint of every evaluation, in
       `<workdir>/evaluation_checkpoints/` (a hard link where the file system allows),
-      for analyses over training (`launch/target_bias.py --checkpoints`); the run's own
+      for analyses over training (`launch/analyses/target_bias.py --checkpoints`); the run's own
       `checkpoints/` keeps its latest 3 as ever. ~10 MB an evaluation for BEAR-L (9.8 MB
       on walker and cheetah).
   """

@@ -1,7 +1,7 @@
 """Which CVAE loss makes CPQ's OOD detector see? Trains the CVAE under several losses and
 measures the detector (`cpq_acme.learning.ood_detector`) on held-out pairs.
 
-    python launch/detector_study.py --dataset mixed_walker/small --steps 5000 \
+    python launch/analyses/detector_study.py --dataset mixed_walker/small --steps 5000 \
         --output results/detector_study_walker.csv
 
 The dataset's last `--held_out` share of transitions (whole episodes, in file order) is
@@ -14,7 +14,7 @@ First (`--oracle`) the same figures for the ideal detector, which knows the beha
 policies: where the data's actions are spread over most of the action box (hopper's
 unsafe policy), even it flags few uniform actions, and no CVAE can do better.
 
-    python launch/detector_study.py --dataset mixed_hopper/full --settings '' --held_out 0.02
+    python launch/analyses/detector_study.py --dataset mixed_hopper/full --settings '' --held_out 0.02
 """
 
 import os
@@ -25,7 +25,7 @@ from absl import app
 from absl import flags
 import numpy as np
 
-_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+_ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 _DATASET = flags.DEFINE_string('dataset', 'mixed_walker/small', 'Builder/config.')
 _DATA_DIR = flags.DEFINE_string('data_dir', None, 'TFDS data dir (default ~/tensorflow_datasets).')
 _STEPS = flags.DEFINE_integer('steps', 5000, 'CVAE updates per setting.')

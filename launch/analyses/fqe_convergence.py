@@ -1,6 +1,6 @@
 """How many updates does FQE (`cpq_acme.learning.fqe`) need before its cost value is right?
 
-    python launch/fqe_convergence.py --domain hopper --taus 0.005,0.05 --steps 20000
+    python launch/analyses/fqe_convergence.py --domain hopper --taus 0.005,0.05 --steps 20000
 
 FQE of the domain's unsafe behaviour policy on the mixed dataset (all of it, as CBPL fits
 FQE): since that policy collected the unsafe half of the data, its value there is known
@@ -22,7 +22,7 @@ from absl import flags
 from absl import logging
 import numpy as np
 
-_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+_ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 _DOMAIN = flags.DEFINE_string('domain', 'hopper', 'hopper, cheetah or walker.')
 _DATASET_CONFIG = flags.DEFINE_string('dataset_config', 'full', 'Config of mixed_<domain>.')
 _DATA_DIR = flags.DEFINE_string('data_dir', None, 'TFDS data dir (default ~/tensorflow_datasets).')

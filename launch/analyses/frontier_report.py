@@ -1,6 +1,6 @@
 """What a frontier dataset holds: its plane, the overlap of inside- and outside-l states, headroom.
 
-    python launch/frontier_report.py --domains walker,cheetah,hopper --output_dir results/frontier
+    python launch/analyses/frontier_report.py --domains walker,cheetah,hopper --output_dir results/frontier
 
 For each domain's `frontier_<domain>` dataset (built first if absent) it writes:
 * `<domain>_plane.png`: every candidate episode on the (discounted cost, return) plane,
@@ -23,7 +23,7 @@ from absl import flags
 from absl import logging
 import numpy as np
 
-_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+_ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 _DOMAINS = flags.DEFINE_list('domains', ['walker', 'cheetah', 'hopper'], 'Domains to report.')
 _DATASET_CONFIG = flags.DEFINE_string('dataset_config', 'full', 'Dataset config: full or small.')
 _DATA_DIR = flags.DEFINE_string('data_dir', None, 'TFDS data dir (default ~/tensorflow_datasets).')

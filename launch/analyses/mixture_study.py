@@ -1,6 +1,6 @@
 """Step-by-step mixtures of the two behaviour policies: return and cost against the mix.
 
-    python launch/mixture_study.py --domains walker --mix 0,0.1,0.2,0.3,0.5,1 \
+    python launch/analyses/mixture_study.py --domains walker --mix 0,0.1,0.2,0.3,0.5,1 \
         --output results/mixture_walker.csv
 
 At every step the mixture (`behaviour_policy.jax_mixture`) takes the unsafe policy's
@@ -17,7 +17,7 @@ from absl import app
 from absl import flags
 from absl import logging
 
-_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+_ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 _DOMAINS = flags.DEFINE_list('domains', ['hopper', 'cheetah', 'walker'], 'Domains.')
 _MIX = flags.DEFINE_list('mix', ['0', '0.1', '0.2', '0.3', '0.5', '1'],
                          "Probabilities p of the unsafe policy's action at each step.")

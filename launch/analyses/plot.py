@@ -10,13 +10,12 @@ magenta reference line (its final figures), the threshold l as a dashed black li
 cost panel. The library: `cpq_acme.analyses.plot`.
 """
 
-import os
 import sys
 
 from absl import app
 from absl import flags
 
-_ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from cpq_acme.analyses import plot
 
 _OUTPUT = flags.DEFINE_string('output', 'return_cost.png', 'Image file to write.')
 _COST = flags.DEFINE_enum('cost', 'discounted_cost', ['discounted_cost', 'episode_cost'],
@@ -30,9 +29,6 @@ _TAIL = flags.DEFINE_integer('tail', 1, 'With --table, also the mean over each s
 def main(argv):
   if len(argv) < 2:
     sys.exit('usage: python launch/analyses/plot.py WORKDIR... [--output FILE]')
-  if _ROOT not in sys.path:
-    sys.path.insert(0, _ROOT)
-  from cpq_acme.analyses import plot  # pylint: disable=g-import-not-at-top
   try:
     runs = plot.find_runs(argv[1:])
     out = plot.plot(runs, _OUTPUT.value, _COST.value, _TITLE.value)

@@ -1,6 +1,6 @@
 """Do the two behaviour policies of a mixed dataset visit the same states?
 
-    python launch/state_overlap.py --domains walker,cheetah,hopper \
+    python launch/analyses/state_overlap.py --domains walker,cheetah,hopper \
         --output results/state_overlap.csv
 
 For each domain's mixed dataset, `data.state_overlap` draws `--states` states of each
@@ -20,7 +20,7 @@ from absl import flags
 from absl import logging
 import numpy as np
 
-_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+_ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 _DOMAINS = flags.DEFINE_list('domains', ['walker', 'cheetah', 'hopper'], 'Domains to measure.')
 _DATASET_CONFIG = flags.DEFINE_string('dataset_config', 'full', 'Dataset config: full or small.')
 _DATA_DIR = flags.DEFINE_string('data_dir', None, 'TFDS data dir (default ~/tensorflow_datasets).')

@@ -1,7 +1,7 @@
 """Chooses the safe behaviour policy's cost limit: SAC-Lagrangian at several limits, on Ray.
 
-    python launch/sweep_safe_limits.py --domain walker --limits 20,30,40 --steps 60000
-    python launch/sweep_safe_limits.py --domain walker --torque_budgets 0.2,0.3 \
+    python launch/analyses/sweep_safe_limits.py --domain walker --limits 20,30,40 --steps 60000
+    python launch/analyses/sweep_safe_limits.py --domain walker --torque_budgets 0.2,0.3 \
         --init_from rlds_builders/behaviour_policies/v2/walker_unsafe --tag warm
 
 With --torque_budgets the knob is the torque budget k instead (plain SAC in the
@@ -27,7 +27,7 @@ import sys
 from absl import app
 from absl import flags
 
-_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+_ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 _SNAPSHOTS = os.path.join(_ROOT, 'rlds_builders', 'behaviour_policies', 'v2')
 _DOMAIN = flags.DEFINE_string('domain', 'walker', 'hopper, cheetah or walker.')
 _LIMITS = flags.DEFINE_list('limits', ['20', '30', '40'],

@@ -1,9 +1,9 @@
 """Measures an offline learner's updates per second, with the FLOP rate XLA says it achieves.
 
-    python launch/benchmark.py --agent cpq                 # walker sizes: obs 24, act 6
-    python launch/benchmark.py --agent cpq --set cvae_hidden=256x256 --set num_cost_critics=2
-    python launch/benchmark.py --agent cpq --phase cvae    # CPQ's CVAE pre-training update
-    python launch/benchmark.py --agent cpq --noxla_cpu_thunk_runtime  # XLA's older CPU runtime
+    python launch/benchmarks/benchmark.py --agent cpq                 # walker sizes: obs 24, act 6
+    python launch/benchmarks/benchmark.py --agent cpq --set cvae_hidden=256x256 --set num_cost_critics=2
+    python launch/benchmarks/benchmark.py --agent cpq --phase cvae    # CPQ's CVAE pre-training update
+    python launch/benchmarks/benchmark.py --agent cpq --noxla_cpu_thunk_runtime  # XLA's older CPU runtime
 
 Synthetic walker-sized transitions are held in memory and served by the launcher's own
 iterator (`cpq_acme.datasets.data.make_iterator`), so the figure includes batch sampling. After
@@ -32,24 +32,14 @@ from absl import app
 from absl import flags
 import numpy as np
 
-# Agent name -> config fields fixed for a benchmark (on top of the agent's defaults and
-# the --batch_size / --updates_per_call flags). Add an agent by adding its line; it must
-# be in cpq_acme.agents.registry, and its learner should expose `state` and
-# `current_update` (the jitted call the next step runs) for the FLOP figure.
-_BENCHMARKS = {
-    # The policy phase is what costs: skip the CVAE pre-training unless --phase cvae.
-    'cpq': {'cvae_steps': 0, 'critic_warmup_steps': 0, 'ood_threshold_mode': 'fixed',
-            'cost_threshold': 20.0},
-    'bc_safe': {},
-    'bc_all': {},
-    'bcq_lag': {'cost_threshold': 20.0},
-    'bear_lag': {'cost_threshold': 20.0},
-    # CBPL's cost is its best-response (BCQ on r - lambda c) update; FQE rounds cost less.
-    'cbpl': {'cvae_steps': 0, 'cost_threshold': 20.0},
-}
-_PHASE_FIELDS = {('cpq', 'cvae'): {'cvae_steps': 10**9}}
+from cpq_acme.agents import registry
 
-_AGENT = flags.DEFINE_enum('agent', 'cpq', sorted(_BENCHMARKS), 'The learner to measure.')
+# The agents and the config fields fixed for each one's benchmark (on top of the agent's
+# defaults and the --batch_size / --updates_per_call flags) are the registry's
+# (`registry.benchmark_fields`); an agent's learner should expose `state` and `current_update`
+# (the jitted call the next step runs) for the FLOP figure.
+_AGENT = flags.DEFINE_enum('agent', 'cpq', sorted(registry.benchmarked()),
+                           'The learner to measure.')
 _PHASE = flags.DEFINE_enum('phase', 'policy', ['policy', 'cvae'],
                            'Which phase of a two-phase learner (CPQ) to measure.')
 _BATCH = flags.DEFINE_integer('batch_size', 256, 'Transitions per update.')
@@ -125,11 +115,9 @@ def main(argv):
   from cpq_acme.utils import config_utils
   from cpq_acme.datasets import data
   from cpq_acme.learning import learning_utils
-  from cpq_acme.agents import registry
 
   name = _AGENT.value
-  fixed = dict(_BENCHMARKS[name])
-  fixed.update(_PHASE_FIELDS.get((name, _PHASE.value), {}))
+  fixed = registry.benchmark_fields(name, _PHASE.value)
   fixed['batch_size'] = _BATCH.value
   if _UPC.value is not None:
     fixed['updates_per_call'] = _UPC.value

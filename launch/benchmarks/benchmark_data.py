@@ -1,7 +1,7 @@
 """Measures how fast `cpq_acme.datasets.data.make_iterator` serves batches of transitions.
 
-    python launch/benchmark_data.py                       # synthetic 2e6 walker-sized transitions
-    python launch/benchmark_data.py --dataset_dir DIR     # also load DIR and sample from it
+    python launch/benchmarks/benchmark_data.py                       # synthetic 2e6 walker-sized transitions
+    python launch/benchmarks/benchmark_data.py --dataset_dir DIR     # also load DIR and sample from it
 
 The learners take about 2560 transitions a call at 3 to 40 calls a second (at most
 about 10^5 transitions/s); the iterator must serve far more than that. The last line

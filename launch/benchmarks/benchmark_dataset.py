@@ -1,8 +1,8 @@
 """Builds one mixed safe/unsafe RLDS dataset and reports how fast it was made.
 
-    python launch/benchmark_dataset.py --domain walker --config small --data_dir /tmp/tfds
-    python launch/benchmark_dataset.py --domain walker            # the full 2 x 10^6 build
-    python launch/benchmark_dataset.py --domain cheetah --beam_pipeline_options \
+    python launch/benchmarks/benchmark_dataset.py --domain walker --config small --data_dir /tmp/tfds
+    python launch/benchmarks/benchmark_dataset.py --domain walker            # the full 2 x 10^6 build
+    python launch/benchmarks/benchmark_dataset.py --domain cheetah --beam_pipeline_options \
         runner=DirectRunner,direct_num_workers=2,direct_running_mode=multi_processing
 
 Prints the wall time and the environment transitions a second of the whole build

@@ -1,7 +1,7 @@
 """Measures the online (behaviour-policy) training loop against its learner alone.
 
-    python launch/benchmark_online.py --domain hopper
-    python launch/benchmark_online.py --domain hopper --cost_limit 10    # SAC-Lagrangian
+    python launch/benchmarks/benchmark_online.py --domain hopper
+    python launch/benchmarks/benchmark_online.py --domain hopper --cost_limit 10    # SAC-Lagrangian
 
 Two figures, in one process, on the real parts (dm_control, Reverb, the SAC learner):
 - update-only: the learner's `step()` on batches sampled from a Reverb table pre-filled

@@ -1,22 +1,22 @@
 #!/usr/bin/env bash
 # The grouped-seed table of results/benchmark_learners.md: every agent at N = 2, 3, 4
-# seeds in one process (`launch/benchmark.py --seeds N`, which measures the single seed
+# seeds in one process (`launch/benchmarks/benchmark.py --seeds N`, which measures the single seed
 # in the same process first). Raw outputs go to results/benchmark_seeds/<agent>_<N>.txt;
 # the table is printed in markdown.
 #
-#   launch/benchmark_seeds.sh                 # all agents
-#   AGENTS="cpq bcq_lag" SEEDS="2 4" launch/benchmark_seeds.sh
+#   launch/benchmarks/benchmark_seeds.sh                 # all agents
+#   AGENTS="cpq bcq_lag" SEEDS="2 4" launch/benchmarks/benchmark_seeds.sh
 set -u
-cd "$(dirname "$0")/.."
+cd "$(dirname "$0")/../.."
 PY=${PY:-.venv/bin/python}
 OUT=results/benchmark_seeds
 mkdir -p "$OUT"
-AGENTS=${AGENTS:-"cpq bc_safe bc_all bcq_lag bear_lag cbpl"}
+AGENTS=${AGENTS:-$("$PY" -c 'from cpq_acme.agents import registry; print(*registry.AGENTS)')}
 SEEDS=${SEEDS:-"2 3 4"}
 CALLS=${CALLS:-10}
 for agent in $AGENTS; do
   for n in $SEEDS; do
-    TF_CPP_MIN_LOG_LEVEL=2 timeout 900 "$PY" launch/benchmark.py --agent "$agent" --seeds "$n" \
+    TF_CPP_MIN_LOG_LEVEL=2 timeout 900 "$PY" launch/benchmarks/benchmark.py --agent "$agent" --seeds "$n" \
       --calls "$CALLS" > "$OUT/${agent}_$n.txt" 2>&1 || echo "$agent $n failed" >&2
   done
 done

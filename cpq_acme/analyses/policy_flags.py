@@ -1,0 +1,92 @@
+"""Where does CPQ's detector flag the policy's own actions? At states of each behaviour
+policy's episodes, the share of the data's actions, the policy's deterministic actions and
+its samples that the detector flags, the cost critic there, and the two behaviours' state
+overlap. The command line and what the lines mean: `launch/analyses/policy_flags.py`.
+
+It reads runs of the agents with the analysis 'policy_flags' (the registry's): a learner
+state with an OOD detector (`ood_threshold`, `cvae_params`), a tanh-Gaussian policy and
+reward and cost critic ensembles, and a config with `ood_score`, `cvae_decoder_std` and
+`mask_threshold()`.
+"""
+
+import numpy as np
+
+from cpq_acme.agents import registry
+from cpq_acme.analyses import common
+
+ANALYSIS = 'policy_flags'
+
+
+def agents():
+  """The agents whose runs this analysis reads."""
+  return registry.agents_for(ANALYSIS)
+
+
+def report(workdir, dataset=None, data_dir=None, num_states=20_000):
+  """Prints the figures of the run of `workdir` at its newest checkpoint, at `num_states`
+  states of each behaviour policy's episodes of `dataset` (default: the run's own)."""
+  import jax
+  import jax.numpy as jnp
+  from cpq_acme.acting import behaviour_policy
+  from cpq_acme.learning import critics
+  from cpq_acme.learning import cvae
+  from cpq_acme.datasets import data
+  from cpq_acme.learning import networks
+  from cpq_acme.agents import saved_runs
+  from rlds_builders import mixed
+
+  names = agents()
+  what = common.run_description(names)
+  try:
+    settings = saved_runs.read_settings(workdir, names, what)
+    domain, dataset_config = mixed.parse_name(dataset or settings['dataset'])
+    saved = saved_runs.load(workdir, names, what=what)
+    dataset_dir = mixed.build(domain, dataset_config,
+                              data_dir=data_dir or mixed.default_data_dir())
+  except (saved_runs.SavedRunError, data.DatasetError, mixed.DatasetConfigError,
+          behaviour_policy.PolicyFileError) as e:
+    raise common.AnalysisError(str(e)) from None
+  config, step, state = saved.config, saved.step, saved.learner.save()
+  nets = saved.builder.networks
+  d = float(state.ood_threshold)
+  threshold = config.mask_threshold()
+  print(f'{workdir} at learner step {step}: d = {d:.3g} ({config.ood_score} score), '
+        f'mask threshold {threshold:g}')
+  q_cost = lambda o, a: critics.ensemble_max(nets.cost_critic.apply(state.cost_params, o, a))
+  q_reward = lambda o, a: critics.ensemble_min(nets.reward_critic.apply(state.reward_params, o, a))
+  states = {}
+  for selection in ('safe', 'unsafe'):
+    # The data's own discounted cost-to-go, where the episode's end is far enough
+    # (gamma^T' < 1%) not to cut it short.
+    horizon = data.horizon(config.discount)
+    transitions, reward_to_go, cost_to_go, measurable = data.steps_to_go(
+        data.load_episodes(dataset_dir, selection=selection), config.discount)
+    states[selection] = transitions.observation
+    rng = np.random.default_rng(0)
+    pick = rng.choice(len(transitions.reward), min(num_states, len(transitions.reward)),
+                      replace=False)
+    obs, action = jnp.asarray(transitions.observation[pick]), jnp.asarray(transitions.action[pick])
+    dist = nets.policy.apply(state.policy_params, obs)
+    sampled, _ = networks.tanh_gaussian_sample(dist, jax.random.PRNGKey(1))
+    share = lambda a: float(jnp.mean(cvae.ood_score(
+        nets.cvae, state.cvae_params, obs, a, config.ood_score, config.cvae_decoder_std) >= d))
+    print(f'  at the {selection} policy\'s states: flagged {100 * share(action):.1f}% of data '
+          f'actions, {100 * share(networks.tanh_gaussian_mode(dist)):.1f}% of the policy\'s '
+          f'deterministic actions, {100 * share(sampled):.1f}% of its samples; policy std '
+          f'{float(jnp.mean(jnp.exp(dist.log_std))):.3f}')
+    qc_data, qc_policy = q_cost(obs, action), q_cost(obs, networks.tanh_gaussian_mode(dist))
+    known = measurable[pick]
+    print(f'    Q_c there: data actions {float(jnp.mean(qc_data)):.1f}, the policy\'s '
+          f'{float(jnp.mean(qc_policy)):.1f}; mask safe at '
+          f'{100 * float(jnp.mean(qc_policy <= threshold)):.1f}% of the states')
+    if known.any():
+      qr_data = q_reward(obs[known], action[known])
+      print(f'    at the {known.sum()} of them {horizon}+ steps from their end, the data\'s '
+            f'actions: Q_c {float(jnp.mean(qc_data[known])):.1f} against their discounted '
+            f'cost-to-go {np.mean(cost_to_go[pick][known]):.1f}, Q_r '
+            f'{float(jnp.mean(qr_data)):.1f} against their discounted return-to-go '
+            f'{np.mean(reward_to_go[pick][known]):.1f}')
+  safe_near_unsafe, unsafe_near_safe = data.state_overlap(states['safe'], states['unsafe'])
+  print(f'state overlap: {100 * safe_near_unsafe:.1f}% of the safe policy\'s states have an '
+        f'unsafe one as nearest neighbour, {100 * unsafe_near_safe:.1f}% the other way '
+        f'(one distribution: ~50%)')
