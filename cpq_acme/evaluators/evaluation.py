@@ -9,7 +9,7 @@ deviation over episodes of the episode return, the episode cost and the discount
 sum_t gamma^t c_t (and the discounted return). Per-episode values are kept in
 `last_episodes`; with `record_steps=True`, each episode's steps as well (observations the
 actions were taken at, actions, rewards, costs) in `last_trajectories`, for diagnoses that
-compare a critic's values with the costs that followed (`launch/critic_calibration.py`).
+compare a critic's values with the costs that followed (`launch/analyses/critic_calibration.py`).
 
 Seeds: evaluation k of an evaluator with seed s runs its episode j in
 `make_environment(EVAL_SEED_OFFSET + (s * 100_000 + k * num_episodes + j) % 2^31)`.
