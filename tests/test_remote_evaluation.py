@@ -17,6 +17,7 @@ from cpq_acme.experiments import offline_training
 from cpq_acme.evaluators import remote_evaluation
 from cpq_acme import types
 from cpq_acme.agents import bc
+from cpq_acme.agents import caps
 
 # Under pytest-xdist the tests that start a Ray cluster run on one worker, one at a time.
 pytestmark = pytest.mark.xdist_group('ray')
@@ -33,6 +34,20 @@ def make_evaluator(source):
   return evaluation.Evaluator(lambda s: environments.load(DOMAIN, seed=s),
                               builder.make_evaluation_policy(), source, num_episodes=2,
                               discount=0.99, seed=7)
+
+
+CAPS_CONFIG = caps.CAPSConfig(hidden=(16, 16), batch_size=64, updates_per_call=10,
+                              cost_threshold=20.0)
+
+
+def make_caps_evaluator(source):
+  """Two real cheetah episodes of CAPS' switch, a policy whose state (the discounted cost
+  so far) changes at every step."""
+  import environments  # pylint: disable=g-import-not-at-top
+  builder = caps.CAPSBuilder(CAPS_CONFIG, OBS, ACT)
+  return evaluation.Evaluator(lambda s: environments.load(DOMAIN, seed=s),
+                              builder.make_evaluation_policy(), source, num_episodes=2,
+                              discount=0.99, seed=3)
 
 
 @pytest.fixture(scope='module')
@@ -155,3 +170,26 @@ def test_offline_run_with_evaluator_processes_matches_inline_and_resumes(ray_ses
     for k in ('episode_return', 'episode_cost', 'discounted_cost'):
       assert float(got[k]) == float(r[k])
   assert _figures(last) == _figures(inline_last)  # The final evaluation: the final params.
+
+
+@pytest.mark.slow
+def test_a_stateful_policy_gives_the_inline_figures_in_an_evaluator_process(ray_session):
+  """CAPS' switch keeps its state in the evaluator actor as inline: the same episodes and
+  the same head shares."""
+  builder = caps.CAPSBuilder(CAPS_CONFIG, OBS, ACT)
+  (params,) = builder.make_learner(None, jax.random.PRNGKey(0)).get_variables(['policy'])
+  inline = remote_evaluation.InlineEvaluations(make_caps_evaluator)
+  inline.submit(0, 0, params)
+  (expected,) = inline.drain()
+  remote = remote_evaluation.RayEvaluations(make_caps_evaluator, num_actors=1,
+                                            xla_single_thread=False)
+  try:
+    remote.submit(0, 0, params)
+    (got,) = remote.drain()
+  finally:
+    remote.close()
+  names = [k for k in expected if k.startswith('caps_')]
+  assert sorted(names) == ['caps_fallback_share', 'caps_head_0_share', 'caps_head_1_share']
+  for name in names + ['episode_return', 'episode_cost', 'discounted_cost', 'learner_steps']:
+    assert got[name] == expected[name], name
+  assert expected['caps_head_0_share'] + expected['caps_head_1_share'] == pytest.approx(1.0)
