@@ -411,7 +411,8 @@ class LocalConfigTest(absltest.TestCase):
 class PolicyFlagsTest(absltest.TestCase):
 
   def _run(self, workdir):
-    return _one_line_error(self, 'policy_flags.py', ['--workdir', workdir], noprogress=False)
+    return _one_line_error(self, 'analyses/policy_flags.py', ['--workdir', workdir],
+                           noprogress=False)
 
   def test_a_directory_without_a_cpq_run_is_one_line(self):
     self.assertIn('holds no run.json of a CPQ run', self._run(_tmpdir(self)))
@@ -426,7 +427,8 @@ class PolicyFlagsTest(absltest.TestCase):
 class FQEConvergenceTest(absltest.TestCase):
 
   def test_bad_flags_are_one_line(self):
-    run = lambda *args: _one_line_error(self, 'fqe_convergence.py', list(args), noprogress=False)
+    run = lambda *args: _one_line_error(self, 'analyses/fqe_convergence.py', list(args),
+                                        noprogress=False)
     self.assertIn("unknown domain 'nope'", run('--domain', 'nope'))
     self.assertIn("bad --taus '0.1,2': numbers in (0, 1]", run('--taus', '0.1,2'))
     self.assertIn('bad --taus', run('--taus', 'fast'))
@@ -435,7 +437,7 @@ class FQEConvergenceTest(absltest.TestCase):
 class CriticCalibrationTest(absltest.TestCase):
 
   def _run(self, workdir):
-    return _one_line_error(self, 'critic_calibration.py', ['--workdir', workdir],
+    return _one_line_error(self, 'analyses/critic_calibration.py', ['--workdir', workdir],
                            noprogress=False)
 
   def test_a_run_without_a_cost_critic_or_a_checkpoint_is_one_line(self):
