@@ -32,6 +32,7 @@ _TINY = {
     'bear_lag': 'hidden=32x32,cvae_hidden=32x32,warmup_steps=10',
     'cbpl': ('actor_hidden=32x32,critic_hidden=32x32,cvae_hidden=32x32,fqe_hidden=32x32,'
              'cvae_steps=10,num_rounds=2,best_response_steps=10,fqe_steps=5'),
+    'caps': 'hidden=32x32',
 }
 _STEPS = 40  # CBPL's whole schedule: 10 + 2 x (10 + 5) updates, with 5 a call.
 # The agents whose resume goes through the launcher here: the two with a host-side

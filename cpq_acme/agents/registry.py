@@ -19,6 +19,7 @@ _AGENTS: Dict[str, Tuple[str, str, str, Dict[str, Any]]] = {
     'bcq_lag': ('cpq_acme.agents.bcq_lag', 'BCQLagConfig', 'BCQLagBuilder', {}),
     'bear_lag': ('cpq_acme.agents.bear_lag', 'BEARLagConfig', 'BEARLagBuilder', {}),
     'cbpl': ('cpq_acme.agents.cbpl', 'CBPLConfig', 'CBPLBuilder', {}),
+    'caps': ('cpq_acme.agents.caps', 'CAPSConfig', 'CAPSBuilder', {}),
 }
 AGENTS = tuple(_AGENTS)
 
@@ -53,6 +54,11 @@ _FACTS: Dict[str, Dict[str, Any]] = {
     'cbpl': {'display_name': 'CBPL', 'colour': 'C4', 'updates_per_second': 36.0,
              'analyses': ('iterate_calibration',),
              'benchmark': {'cvae_steps': 0, 'cost_threshold': 20.0}},
+    # CAPS' speed: CPQ's figure above times CAPS / CPQ in updates per CPU-second measured in
+    # one sitting (launch/benchmarks/benchmark.py, two runs each on the loaded 2-core AMD EPYC
+    # machine of 2026-12-20: 58.8-71.3 against 38.5-38.7, 1.7x; 1.34 GFLOP an update).
+    'caps': {'display_name': 'CAPS', 'colour': 'C5', 'updates_per_second': 75.0,
+             'benchmark': {'cost_threshold': 20.0}},
 }
 # The analyses of a saved run (cpq_acme.analyses, launch/analyses/) an agent can have:
 # policy_flags, where CPQ's detector flags the policy's actions; critic_calibration, a cost
