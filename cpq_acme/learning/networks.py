@@ -153,7 +153,7 @@ class ActorCriticNetworks:
   policy: hk.Transformed
   reward_critic: hk.Transformed
   cost_critic: hk.Transformed
-  cvae: Any = None
+  cvae: Any = None  # Not typed as cvae.CVAE: cvae.py builds on this module.
 
 
 def actor_critic_networks(action_size: int, hidden: Sequence[int], num_reward_critics: int,
