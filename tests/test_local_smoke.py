@@ -125,6 +125,9 @@ def _check_golden(workdir, agent):
     assert len(rows) == len(golden), (name, len(rows), len(golden))
     for row, want in zip(rows, golden):
       for key, value in want.items():
+        if value == '' or row[key] == '':  # A metric a phase does not log: empty in both.
+          assert row[key] == value, (name, key, row, want)
+          continue
         assert float(row[key]) == pytest.approx(float(value), rel=1e-5, abs=1e-6,
                                                 nan_ok=True), (name, key, row, want)
 
@@ -225,11 +228,11 @@ def test_agent_trains_evaluates_logs_and_resumes(agent, data_dir, tmp_path):
     alone = _target_bias(workdir, data_dir, str(tmp_path / 'alone.csv'), '--checkpoints',
                          str(copies))
     assert alone == bias[:2]
-    # --keep_evaluation_checkpoints kept the evaluations' (20 and 40 here), the same files.
+    # --keep_evaluation_checkpoints kept the evaluations' (0, 20 and 40 here), the same files.
     kept = _target_bias(workdir, data_dir, str(tmp_path / 'kept.csv'), '--checkpoints',
                         os.path.join(workdir, 'evaluation_checkpoints'))
     assert [(int(r['learner_steps']), r['behaviour']) for r in kept] == [
-        (s, b) for s in (20, 40) for b in ('safe', 'unsafe')], kept
+        (s, b) for s in (0, 20, 40) for b in ('safe', 'unsafe')], kept
     assert kept[-2:] == bias[-2:]
 
   if agent in _SUPPORT_GAP:  # Its actions against the data's and its behaviour model's.

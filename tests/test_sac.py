@@ -188,3 +188,25 @@ def test_a_cost_penalty_prices_cost_in_the_reward_critics_target():
       jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
   assert close(priced, shifted) and close(ramp, shifted)  # Half of 1.0 at half the ramp.
   assert not close(priced, unpriced)
+
+
+def test_the_committed_unsafe_checkpoints_restore_into_the_learner():
+  """The learner checkpoints the safe and frontier behaviours start from
+  (`train_behavior.py --init_from rlds_builders/behaviour_policies/v2/<domain>_unsafe`)
+  restore, written before the core moved into subpackages, and warm-start today's learner:
+  its actor is then the checkpoint's."""
+  import os
+  import environments
+  root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+  for domain in ('hopper', 'cheetah', 'walker'):
+    directory = os.path.join(root, 'rlds_builders', 'behaviour_policies', 'v2',
+                             f'{domain}_unsafe', 'checkpoints')
+    step, state, _ = checkpointing.Checkpointer(directory).restore_latest()
+    assert step >= 300_000, (domain, step)
+    spec = environments.domain_spec(domain)
+    builder = sac.builder.SACBuilder(sac.SACConfig(), spec.observation_size, spec.action_size)
+    learner = builder.make_learner(None, jax.random.PRNGKey(0))
+    learner.warm_start(state)
+    (params,) = learner.get_variables(['policy'])
+    source = jax.tree_util.tree_leaves(state.policy_params)
+    assert all(np.array_equal(a, b) for a, b in zip(jax.tree_util.tree_leaves(params), source))

@@ -20,6 +20,29 @@ class CorruptCheckpointError(errors.RunError):
   """Raised when a checkpoint file cannot be read back."""
 
 
+# Where the core's modules were before they were grouped into subpackages: checkpoints
+# written then (the committed SAC learner checkpoints that behaviour training starts from,
+# `train_behavior.py --init_from`) name their training-state classes by those paths.
+_MOVED_MODULES = {
+    f'cpq_acme.{module}': f'cpq_acme.{package}.{module}'
+    for package, modules in {
+        'datasets': ('data', 'dsrl'),
+        'acting': ('actors', 'adders', 'replay', 'environment_loop', 'behaviour_policy'),
+        'learning': ('networks', 'critics', 'lagrange', 'learning_utils', 'cvae', 'bcq',
+                     'ood_detector', 'seed_group', 'fqe'),
+        'evaluators': ('evaluation', 'remote_evaluation'),
+        'utils': ('loggers', 'checkpointing', 'workdir_lock', 'config_utils', 'variable_utils'),
+        'experiments': ('offline_training', 'online_training'),
+    }.items() for module in modules}
+
+
+class _Unpickler(pickle.Unpickler):
+  """Reads a checkpoint, finding a class of a moved module (`_MOVED_MODULES`) at its place."""
+
+  def find_class(self, module, name):
+    return super().find_class(_MOVED_MODULES.get(module, module), name)
+
+
 class Checkpointer:
   """Saves `(step, state)` under `directory`; `restore_latest` returns the newest one."""
 
@@ -80,8 +103,9 @@ class Checkpointer:
                                    f'{self.steps() or "none"}')
     try:
       with open(path, 'rb') as f:
-        blob = pickle.load(f)
-    except (OSError, EOFError, pickle.UnpicklingError, AttributeError, ValueError, TypeError) as e:
+        blob = _Unpickler(f).load()
+    except (OSError, EOFError, pickle.UnpicklingError, AttributeError, ValueError, TypeError,
+            ModuleNotFoundError) as e:
       # TypeError: a training state of another layout (a checkpoint of an older version).
       raise CorruptCheckpointError(f'cannot read checkpoint {path}: {e}') from None
     return blob['step'], blob['state'], blob.get('extra', {})

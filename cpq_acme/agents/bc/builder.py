@@ -1,31 +1,25 @@
-"""Builds BC's learner and evaluation policy (the shape of every offline builder)."""
+"""Builds BC's learner and evaluation policy (a `core.OfflineBuilder`)."""
 
 from typing import Iterator
 
+from cpq_acme import core
 from cpq_acme import types
 from cpq_acme.agents.bc import config as bc_config
 from cpq_acme.agents.bc import learning
 from cpq_acme.agents.bc import networks as bc_networks
 
 
-class BCBuilder:
+class BCBuilder(core.OfflineBuilder):
   """Makes BC's network, learner and deterministic evaluation policy."""
 
   def __init__(self, config: bc_config.BCConfig, observation_size: int, action_size: int):
-    self.config = config
-    self.observation_size = observation_size
-    self.action_size = action_size
+    super().__init__(config, observation_size, action_size)
     self.networks = bc_networks.make_networks(action_size, config)
 
   @property
   def data_selection(self) -> str:
     """'safe' (BC-Safe) or 'all' (BC-All): which episodes the launcher loads."""
     return self.config.selection
-
-  @property
-  def iterator_batch_size(self) -> int:
-    """Transitions the learner takes from its iterator per `step()`."""
-    return self.config.batch_size * self.config.updates_per_call
 
   def make_learner(self, iterator: Iterator[types.Transition], key) -> learning.BCLearner:
     return learning.BCLearner(self.networks, self.config, iterator, self.observation_size,
