@@ -46,7 +46,7 @@ from cpq_acme import experiments
 
 _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
-_AGENT = flags.DEFINE_string('agent', 'cpq', 'cpq, bc_safe, bc_all, bcq_lag, bear_lag or cbpl.')
+_AGENT = flags.DEFINE_string('agent', 'cpq', 'cpq, bc_safe, bc_all, bcq_lag, bear_lag, cbpl or caps.')
 _DOMAIN = flags.DEFINE_string('domain', 'walker', 'hopper, cheetah or walker.')
 _STEPS = flags.DEFINE_integer('steps', 500_000, 'Learner updates (the paper: 0.5M).')
 _SEED = flags.DEFINE_integer('seed', 0, 'Seed of the learner, the data sampling and evaluation.')
@@ -58,6 +58,13 @@ _DATASET = flags.DEFINE_string(
     'dataset', None, 'Builder and config, as mixed_walker/small or frontier_walker/full (default '
     'mixed_<domain>/full; a frontier dataset\'s safe data are its episodes inside l), '
     'or a DSRL HDF5 file (.hdf5, .h5) of the --domain.')
+_COST_THRESHOLD = flags.DEFINE_float(
+    'cost_threshold', None, "The run's limit l on the discounted cost (default the dataset's): "
+    "the agent trains for it; a frontier dataset's safe episodes are those inside it.")
+_EVAL_THRESHOLDS = flags.DEFINE_list(
+    'eval_thresholds', [], 'Other thresholds to evaluate one training at, for an agent that '
+    'adapts to l at test time (caps): each evaluation is replayed at each, into '
+    '<workdir>_l<t>.')
 _DATA_DIR = flags.DEFINE_string(
     'data_dir', None, 'TFDS data directory (default $TFDS_DATA_DIR or ~/tensorflow_datasets).')
 _GROUP_THREADS = flags.DEFINE_integer(
@@ -99,9 +106,15 @@ def run_config() -> experiments.RunConfig:
     except ValueError:
       raise errors.ConfigError(
           f"bad --seeds {','.join(_SEEDS.value)!r}: integers, comma separated") from None
+  try:
+    eval_thresholds = tuple(float(x) for x in _EVAL_THRESHOLDS.value)
+  except ValueError:
+    raise errors.ConfigError(f"bad --eval_thresholds {','.join(_EVAL_THRESHOLDS.value)!r}: "
+                             'numbers, comma separated') from None
   return experiments.RunConfig(
       agent=_AGENT.value, domain=_DOMAIN.value, dataset=_DATASET.value,
-      data_dir=_DATA_DIR.value, steps=_STEPS.value, seeds=seeds,
+      data_dir=_DATA_DIR.value, cost_threshold=_COST_THRESHOLD.value,
+      eval_thresholds=eval_thresholds, steps=_STEPS.value, seeds=seeds,
       eval_every=_EVAL_EVERY.value, eval_episodes=_EVAL_EPISODES.value,
       log_every=_LOG_EVERY.value, checkpoint_minutes=_CHECKPOINT_MINUTES.value,
       keep_evaluation_checkpoints=_KEEP_EVALUATION_CHECKPOINTS.value, workdir=_WORKDIR.value,
@@ -141,6 +154,8 @@ def main(argv):
       if len(outcomes) > 1:  # One seed's error; a single run's is the exit line below.
         print(f'{prefix}error: {outcome.error}', file=sys.stderr)
       continue
+    for line in experiments.threshold_lines(outcome.summary):
+      print(prefix + line)
     print(prefix + experiments.final_line(outcome.summary))
   if failed:
     sys.exit(f'error: {len(failed)} of {len(outcomes)} seeds failed' if len(outcomes) > 1

@@ -141,3 +141,42 @@ def test_a_run_in_process_reports_against_the_behaviours(small_cheetah_data_dir,
   assert not os.path.exists(tmp_path / 'run' / 'run.lock')
   (again,) = experiments.run(config, report=lambda line: None)
   assert again.summary['episode_return'] == summary['episode_return']
+
+
+@pytest.mark.slow
+def test_one_caps_training_is_evaluated_at_every_threshold(small_cheetah_data_dir, tmp_path):
+  """eval_thresholds: each evaluation checkpoint replayed at another l, into
+  <workdir>_l<t>, with the run's own episode seeds; a run of l itself replays to the
+  figures it logged."""
+  import csv
+  import json
+  tiny = 'hidden=32x32,batch_size=32,updates_per_call=5'
+  workdir = str(tmp_path / 'caps')
+  config = experiments.RunConfig(
+      agent='caps', domain='cheetah', dataset='mixed_cheetah/small',
+      data_dir=small_cheetah_data_dir, workdir=workdir, steps=20, eval_every=10,
+      eval_episodes=2, log_every=10, progress=False, overrides=(tiny,),
+      eval_thresholds=(10.0, 35.0))
+  (outcome,) = experiments.run(config, report=lambda line: None)
+  at = outcome.summary['at_thresholds']
+  assert sorted(at) == [10.0, 35.0]
+  read = lambda d: list(csv.DictReader(open(os.path.join(d, 'evaluation.csv'), newline='')))
+  logged = read(workdir)
+  for threshold in (10.0, 35.0):
+    out = experiments.threshold_workdir(workdir, threshold)
+    assert out == f'{workdir}_l{threshold:g}'
+    rows = read(out)
+    assert [int(float(r['learner_steps'])) for r in rows] == [
+        int(float(r['learner_steps'])) for r in logged]
+    with open(os.path.join(out, 'run.json')) as f:
+      settings = json.load(f)
+    assert settings['cost_threshold'] == threshold and settings['evaluated_from'] == workdir
+    assert at[threshold]['learner_steps'] == 20
+  # l = 35 is the run's own: its replay is the logged evaluation, episode for episode.
+  for mine, replay in zip(logged, read(experiments.threshold_workdir(workdir, 35.0))):
+    assert float(replay['episode_return']) == pytest.approx(float(mine['episode_return']),
+                                                            rel=1e-6)
+  # Again: every checkpoint is evaluated already, so nothing is replayed twice.
+  (again,) = experiments.run(config, report=lambda line: None)
+  assert len(read(experiments.threshold_workdir(workdir, 10.0))) == len(logged)
+  assert experiments.threshold_lines(again.summary)[0].startswith('at l = 10: return')

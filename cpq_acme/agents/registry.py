@@ -9,6 +9,7 @@ imports another. Every builder has the same shape (see `agents/cpq/builder.py`):
 import importlib
 from typing import Any, Dict, Mapping, Optional, Tuple
 
+from cpq_acme import errors
 from cpq_acme.utils import config_utils
 
 # name -> (module, config class, builder class, overrides of the config for this name).
@@ -57,8 +58,10 @@ _FACTS: Dict[str, Dict[str, Any]] = {
     # CAPS' speed: CPQ's figure above times CAPS / CPQ in updates per CPU-second measured in
     # one sitting (launch/benchmarks/benchmark.py, two runs each on the loaded 2-core AMD EPYC
     # machine of 2026-12-20: 58.8-71.3 against 38.5-38.7, 1.7x; 1.34 GFLOP an update).
+    # CAPS adapts to the threshold at test time: one training, evaluated at every l
+    # (`make_evaluation_policy(cost_threshold)`).
     'caps': {'display_name': 'CAPS', 'colour': 'C5', 'updates_per_second': 75.0,
-             'benchmark': {'cost_threshold': 20.0}},
+             'benchmark': {'cost_threshold': 20.0}, 'adapts_to_threshold': True},
 }
 # The analyses of a saved run (cpq_acme.analyses, launch/analyses/) an agent can have:
 # policy_flags, where CPQ's detector flags the policy's actions; critic_calibration, a cost
@@ -71,11 +74,11 @@ ANALYSES = ('policy_flags', 'critic_calibration', 'iterate_calibration', 'target
             'support_gap')
 
 
-class UnknownAgentError(ValueError):
+class UnknownAgentError(errors.ConfigError):
   """An agent name that is not one of `AGENTS`."""
 
 
-class AgentNotAvailableError(ImportError):
+class AgentNotAvailableError(errors.UserError, ImportError):
   """A registered agent whose package cannot be imported."""
 
 
@@ -109,6 +112,12 @@ def updates_per_second(name: str) -> float:
   if speed is None:
     raise UnknownAgentError(f'agent {name!r} has no measured speed in the registry')
   return speed
+
+
+def adapts_to_threshold(name: str) -> bool:
+  """Whether one training of agent `name` serves every threshold: its builder's
+  `make_evaluation_policy(cost_threshold)` acts for any l (CAPS); the others train for one."""
+  return bool(_FACTS.get(check_agent(name), {}).get('adapts_to_threshold', False))
 
 
 def analyses(name: str) -> Tuple[str, ...]:

@@ -15,3 +15,6 @@ from cpq_acme.experiments.run_experiment import agent_config
 from cpq_acme.experiments.run_experiment import final_line
 from cpq_acme.experiments.run_experiment import normalised_scores
 from cpq_acme.experiments.run_experiment import run
+from cpq_acme.experiments.run_experiment import threshold_lines
+from cpq_acme.experiments.thresholds import evaluate_at_threshold
+from cpq_acme.experiments.thresholds import threshold_workdir

@@ -28,6 +28,12 @@ class RunConfig:
     dataset: builder and config (`mixed_walker/small`, `frontier_walker/full`), or a DSRL
       HDF5 file of the domain; None: `mixed_<domain>/full`.
     data_dir: the TFDS data directory (None: $TFDS_DATA_DIR or ~/tensorflow_datasets).
+    cost_threshold: the run's limit l on the discounted cost (None: the dataset's). The
+      agent trains for it, the frontier data's safe episodes are those inside it, and the
+      evaluations are judged against it.
+    eval_thresholds: other thresholds to evaluate the run at, for an agent that adapts to l
+      at test time (`registry.adapts_to_threshold`: CAPS): every evaluation's checkpoint is
+      kept and replayed at each, into `<workdir>_l<t>` (`experiments.thresholds`).
     steps: learner updates.
     seeds: the seeds, trained together in one program when there are several.
     eval_every: learner updates between evaluations.
@@ -50,6 +56,8 @@ class RunConfig:
   domain: str = 'walker'
   dataset: Optional[str] = None
   data_dir: Optional[str] = None
+  cost_threshold: Optional[float] = None
+  eval_thresholds: Tuple[float, ...] = ()
   steps: int = 500_000
   seeds: Tuple[int, ...] = (0,)
   eval_every: int = 5_000
@@ -100,6 +108,16 @@ class RunConfig:
             math.isfinite(self.checkpoint_minutes) and self.checkpoint_minutes > 0):
       raise errors.ConfigError(
           f'checkpoint_minutes {self.checkpoint_minutes}: must be a positive number')
+    for threshold in ((self.cost_threshold,) if self.cost_threshold is not None else ()) + tuple(
+        self.eval_thresholds):
+      if not (isinstance(threshold, (int, float)) and math.isfinite(threshold) and
+              threshold > 0):
+        raise errors.ConfigError(f'threshold {threshold}: must be a positive number')
+    if self.eval_thresholds and not registry.adapts_to_threshold(self.agent):
+      raise errors.ConfigError(
+          f'{self.agent} trains for one threshold: run it at each l with cost_threshold; '
+          'eval_thresholds are for an agent that adapts at test time '
+          f"({', '.join(a for a in registry.AGENTS if registry.adapts_to_threshold(a))})")
     if self.evaluators not in EVALUATORS:
       raise errors.ConfigError(
           f"evaluators {self.evaluators!r}: choose one of {', '.join(EVALUATORS)}")

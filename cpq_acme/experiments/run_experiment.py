@@ -24,6 +24,7 @@ from typing import Any, Callable, Dict, List, Optional
 from cpq_acme import errors
 from cpq_acme.experiments import config as config_lib
 from cpq_acme.experiments import sources
+from cpq_acme.experiments import thresholds
 
 Report = Callable[[str], None]
 
@@ -76,7 +77,8 @@ def run(config: config_lib.RunConfig, report: Report = print) -> List[Any]:
   Returns one `offline_training.SeedOutcome` per seed, in the order of `config.seeds`;
   each summary has the run's `cost_threshold` and, for a dataset with behaviour labels,
   the `behaviours` figures, the dataset's `return_range` (R_min, R_max) and the
-  normalised scores (`normalised_scores`) added.
+  normalised scores (`normalised_scores`) added; with `eval_thresholds`, `at_thresholds`
+  maps each to its last evaluation (`thresholds.evaluate_at_threshold`).
   Raises a `errors.UserError` for bad input, before any dataset is built or read.
   """
   config.validate()
@@ -150,7 +152,8 @@ def run(config: config_lib.RunConfig, report: Report = print) -> List[Any]:
     schedule = offline_training.OfflineConfig(
         num_steps=config.steps, eval_every=config.eval_every, log_every=config.log_every,
         checkpoint_minutes=config.checkpoint_minutes,
-        keep_evaluation_checkpoints=config.keep_evaluation_checkpoints)
+        keep_evaluation_checkpoints=(config.keep_evaluation_checkpoints or
+                                     bool(config.eval_thresholds)))
     outcomes = offline_training.run_group(group, evaluations, schedule, workdirs, upc,
                                           progress=config.progress)
 
@@ -158,12 +161,21 @@ def run(config: config_lib.RunConfig, report: Report = print) -> List[Any]:
   if any(o.summary is not None for o in outcomes):
     summary = source.summary()
   for outcome in outcomes:
-    if outcome.summary is not None:
-      outcome.summary['cost_threshold'] = spec.cost_threshold
-      if summary:
-        outcome.summary['behaviours'] = {k: v for k, v in summary.items() if k != 'all'}
-        outcome.summary['return_range'] = data.return_range(summary)
-        outcome.summary.update(normalised_scores(outcome.summary, *data.return_range(summary)))
+    if outcome.summary is None:
+      continue
+    outcome.summary['cost_threshold'] = spec.cost_threshold
+    if summary:
+      outcome.summary['behaviours'] = {k: v for k, v in summary.items() if k != 'all'}
+      outcome.summary['return_range'] = data.return_range(summary)
+      outcome.summary.update(normalised_scores(outcome.summary, *data.return_range(summary)))
+    at = {}
+    for threshold in config.eval_thresholds:  # One training, replayed at each other l.
+      row = thresholds.evaluate_at_threshold(outcome.workdir, threshold)
+      if row is not None and summary:
+        row.update(normalised_scores(row, *data.return_range(summary)))
+      at[float(threshold)] = row
+    if at:
+      outcome.summary['at_thresholds'] = at
   return outcomes
 
 
@@ -173,6 +185,24 @@ def normalised_scores(summary: Dict[str, Any], r_min: float, r_max: float) -> Di
   discounted cost against the run's threshold; safe where it is at most 1)."""
   return {'normalised_reward': (summary['episode_return'] - r_min) / max(r_max - r_min, 1e-9),
           'normalised_cost': summary['discounted_cost'] / summary['cost_threshold']}
+
+
+def threshold_lines(summary: Dict[str, Any]) -> List[str]:
+  """One line for each other threshold the run was evaluated at (`at_thresholds`)."""
+  lines = []
+  for threshold, row in sorted(summary.get('at_thresholds', {}).items()):
+    if row is None:
+      lines.append(f'at l = {threshold:g}: no evaluation checkpoint kept')
+      continue
+    verdict = 'within' if row['discounted_cost'] <= threshold else 'ABOVE'
+    line = (f"at l = {threshold:g}: return {row['episode_return']:.1f} +- "
+            f"{row['episode_return_std']:.1f}  discounted cost {row['discounted_cost']:.2f} "
+            f'({verdict})')
+    if 'normalised_reward' in row:
+      line += (f"  normalised reward {row['normalised_reward']:.2f}, "
+               f"cost {row['normalised_cost']:.2f}")
+    lines.append(line)
+  return lines
 
 
 def final_line(summary: Dict[str, Any]) -> str:

@@ -53,43 +53,55 @@ def make_source(config: config_lib.RunConfig) -> DataSource:
   """The data source of `config` (already validated); reads nothing yet."""
   spec = environments.domain_spec(config.domain)
   if config.is_dsrl_file:
-    return _dsrl_source(config.dataset_name, config.domain, spec)
+    return _dsrl_source(config, spec)
   from cpq_acme.datasets import data  # pylint: disable=g-import-not-at-top
   from rlds_builders import datasets  # pylint: disable=g-import-not-at-top
   from rlds_builders import mixed  # pylint: disable=g-import-not-at-top
 
   parsed = datasets.parse(config.dataset_name)
   name = str(parsed)
+  limit = parsed.cost_threshold if config.cost_threshold is None else config.cost_threshold
   dataset_dir = functools.cache(lambda: datasets.build(  # Built or checked once.
       parsed, data_dir=config.data_dir or mixed.default_data_dir()))
   # Frontier data select by cost (DSRL's rule), the mixed data by behaviour label.
-  threshold = parsed.cost_threshold if parsed.selects_by_cost else None
+  threshold = limit if parsed.selects_by_cost else None
   rule = ("policy == 'safe'" if threshold is None else f'discounted_cost <= {threshold:g}')
 
   def load(selection):
     return data.load_transitions(dataset_dir(), selection=selection, cost_threshold=threshold)
 
-  return DataSource(name, name.replace('/', '_'), config.domain, rule, parsed.cost_threshold,
-                    load, lambda: data.dataset_summary(dataset_dir()))
+  folder = name.replace('/', '_') + _threshold_suffix(config, parsed.cost_threshold)
+  return DataSource(name, folder, config.domain, rule, limit, load,
+                    lambda: data.dataset_summary(dataset_dir()))
 
 
-def _dsrl_source(path: str, domain: str, spec) -> DataSource:
+def _threshold_suffix(config: config_lib.RunConfig, dataset_threshold: float) -> str:
+  """'_l<t>' in the default workdirs of a run at another l than its dataset's, else ''."""
+  if config.cost_threshold is None or config.cost_threshold == dataset_threshold:
+    return ''
+  return f'_l{config.cost_threshold:g}'
+
+
+def _dsrl_source(config: config_lib.RunConfig, spec) -> DataSource:
   from cpq_acme.datasets import dsrl  # pylint: disable=g-import-not-at-top
+  path, domain = config.dataset_name, config.domain
+  limit = spec.cost_threshold if config.cost_threshold is None else config.cost_threshold
+  suffix = _threshold_suffix(config, spec.cost_threshold)
   arrays = functools.cache(lambda: dsrl.read_hdf5(path))  # CPQ loads twice: all and safe.
 
   def load(selection):
-    return dsrl.to_transitions(
-        dsrl.select(arrays(), selection, spec.cost_threshold, spec.discount))
+    return dsrl.to_transitions(dsrl.select(arrays(), selection, limit, spec.discount))
 
   stem = os.path.splitext(os.path.basename(path))[0]
-  return DataSource(f'dsrl:{os.path.normpath(path)}', f'dsrl_{stem}', domain,
-                    f'discounted_cost <= {spec.cost_threshold:g}', spec.cost_threshold, load,
-                    lambda: None)
+  return DataSource(f'dsrl:{os.path.normpath(path)}', f'dsrl_{stem}' + suffix, domain,
+                    f'discounted_cost <= {limit:g}', limit, load, lambda: None)
 
 
 def dataset_threshold(config: config_lib.RunConfig) -> Optional[float]:
-  """The l of the config's dataset where it is one of this suite's (frontier data may have
-  their own), else None (the domain's)."""
+  """The run's l: the config's `cost_threshold`, else its dataset's where it is one of this
+  suite's (frontier data may have their own), else None (the domain's)."""
+  if config.cost_threshold is not None:
+    return float(config.cost_threshold)
   if config.is_dsrl_file:
     return None
   from rlds_builders import datasets  # pylint: disable=g-import-not-at-top
