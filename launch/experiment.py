@@ -49,6 +49,7 @@ import os
 import statistics
 import sys
 import time
+from typing import NamedTuple, Optional, Tuple
 
 from absl import app
 from absl import flags
@@ -60,7 +61,10 @@ from cpq_acme.agents import registry
 _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 AGENTS = registry.AGENTS
 DOMAINS = ('hopper', 'cheetah', 'walker')
-LEDGER_FIELDS = ('domain', 'agent', 'seeds', 'steps', 'dataset', 'finished', 'wall_seconds')
+LEDGER_FIELDS = ('domain', 'agent', 'threshold', 'seeds', 'steps', 'dataset', 'finished',
+                 'wall_seconds')
+FAMILIES = ('mixed', 'frontier')
+THRESHOLD_SETS = ('l', 'protocol')
 
 _AGENTS = flags.DEFINE_list('agents', list(AGENTS), 'Agents of the grid.')
 _DOMAINS = flags.DEFINE_list('domains', list(DOMAINS), 'Domains of the grid.')
@@ -69,13 +73,26 @@ _STEPS = flags.DEFINE_integer('steps', 100_000, 'Learner updates of every run (O
                               'the paper: 0.5M).')
 _EVAL_EVERY = flags.DEFINE_integer('eval_every', 5_000, 'Updates between evaluations (the paper).')
 _EVAL_EPISODES = flags.DEFINE_integer('eval_episodes', 10, 'Episodes per evaluation (the paper).')
+_FAMILY = flags.DEFINE_enum(
+    'family', 'mixed', FAMILIES, "The datasets: mixed_<domain> (the paper's two behaviours) or "
+    'frontier_<domain> (DSRL-style); frontier runs default to runs/frontier_experiment and '
+    'results/frontier/.')
 _DATASET_CONFIG = flags.DEFINE_string('dataset_config', 'full', 'full or small.')
+_THRESHOLDS = flags.DEFINE_enum(
+    'thresholds', 'l', THRESHOLD_SETS, "l: each run at its dataset's l; protocol: also at the "
+    "dataset's other two protocol thresholds (rlds_builders.datasets.PROTOCOL_THRESHOLDS), "
+    'for the --threshold_agents.')
+_THRESHOLD_AGENTS = flags.DEFINE_list(
+    'threshold_agents', None, 'With --thresholds protocol, the agents run at every threshold '
+    '(default: all of --agents); the others at l only.')
 _DATA_DIR = flags.DEFINE_string('data_dir', None, 'TFDS data directory.')
-_RUNS = flags.DEFINE_string('runs', os.path.join(_ROOT, 'runs', 'experiment'), 'Workdirs.')
-_RESULTS = flags.DEFINE_string('results', os.path.join(_ROOT, 'results', 'experiment'),
-                               'Committed logs and the ledger.')
-_TABLE = flags.DEFINE_string('table_prefix', os.path.join(_ROOT, 'results', 'table'),
-                             'The table, without extension (.md and .csv are written).')
+_RUNS = flags.DEFINE_string('runs', None, 'Workdirs (default runs/experiment, frontier: '
+                            'runs/frontier_experiment).')
+_RESULTS = flags.DEFINE_string('results', None, 'Committed logs and the ledger (default '
+                               'results/experiment, frontier: results/frontier/experiment).')
+_TABLE = flags.DEFINE_string(
+    'table_prefix', None, 'The table, without extension (.md and .csv are written; default '
+    'results/table, frontier: results/frontier/table).')
 _CONFIG = flags.DEFINE_multi_string('config', [], 'AGENT:field=value,... overrides.')
 _KEEP_EVALUATION_CHECKPOINTS = flags.DEFINE_bool(
     'keep_evaluation_checkpoints', False,
@@ -98,20 +115,107 @@ class ExperimentError(errors.ConfigError):
   """Bad flags or results (one-line message)."""
 
 
+def _runs_dir():
+  default = 'experiment' if _FAMILY.value == 'mixed' else 'frontier_experiment'
+  return _RUNS.value or os.path.join(_ROOT, 'runs', default)
+
+
+def _results_dir():
+  default = (('experiment',) if _FAMILY.value == 'mixed' else ('frontier', 'experiment'))
+  return _RESULTS.value or os.path.join(_ROOT, 'results', *default)
+
+
+def _table_prefix():
+  default = ('table',) if _FAMILY.value == 'mixed' else ('frontier', 'table')
+  return _TABLE.value or os.path.join(_ROOT, 'results', *default)
+
+
+def dataset_name(domain):
+  """The grid's dataset of `domain` (`rlds_builders.datasets.DatasetName`)."""
+  from rlds_builders import datasets
+  return datasets.parse(f'{_FAMILY.value}_{domain}/{_DATASET_CONFIG.value}')
+
+
+class Group(NamedTuple):
+  """One agent on one domain at one threshold (None: the dataset's l), all its seeds.
+
+  `eval_thresholds`: the other thresholds its one training is replayed at (an agent that
+  adapts at test time, CAPS). `name` keys the ledger and names the workdirs:
+  `<agent>_seed<s>` at l, `<agent>_seed<s>_l<t>` at t."""
+  domain: str
+  agent: str
+  threshold: Optional[float] = None
+  eval_thresholds: Tuple[float, ...] = ()
+
+  @property
+  def name(self) -> str:
+    return self.agent if self.threshold is None else f'{self.agent}_l{self.threshold:g}'
+
+  @property
+  def label(self) -> str:
+    return f'{self.domain}/{self.name}'
+
+
+def threshold_mode(agent, domain):
+  """How `agent` meets the protocol's thresholds on the grid's data of `domain`: 'replay'
+  (one training, evaluated at each l: CAPS), 'retrain' (it trains for l: its config has a
+  cost_threshold, or its data are chosen by cost against l, BC-Safe on the frontier data),
+  or 'shared' (neither its training nor its evaluation depends on l, BC on the mixed data's
+  labels: one run, judged at each l)."""
+  import dataclasses
+  import environments
+  from cpq_acme import experiments
+  if registry.adapts_to_threshold(agent):
+    return 'replay'
+  config_cls, builder_cls, _ = registry.get(agent)
+  if 'cost_threshold' in {f.name for f in dataclasses.fields(config_cls)}:
+    return 'retrain'
+  name = dataset_name(domain)
+  if name.selects_by_cost:
+    spec = environments.domain_spec(domain)
+    agent_config = experiments.agent_config(experiments.RunConfig(
+        agent=agent, domain=domain, dataset=str(name)))
+    builder = builder_cls(agent_config, spec.observation_size, spec.action_size)
+    if builder.data_selection != 'all' or builder.clone_selection:
+      return 'retrain'
+  return 'shared'
+
+
+def grid_groups(agents, domains):
+  """The groups of the grid, in order: each agent at l, then (with --thresholds protocol,
+  for the --threshold_agents that retrain) at each other protocol threshold."""
+  threshold_agents = (_AGENTS.value if _THRESHOLD_AGENTS.value is None
+                      else _THRESHOLD_AGENTS.value)
+  groups = []
+  for domain in domains:
+    l = dataset_name(domain).cost_threshold
+    others = tuple(t for t in dataset_name(domain).protocol_thresholds if t != l)
+    for agent in agents:
+      protocol = _THRESHOLDS.value == 'protocol' and agent in threshold_agents
+      mode = threshold_mode(agent, domain) if protocol else 'shared'
+      groups.append(Group(domain, agent, None, others if mode == 'replay' else ()))
+      if mode == 'retrain':
+        groups += [Group(domain, agent, t) for t in others]
+  return groups
+
+
 def read_ledger(path):
-  """{(domain, agent): {seed: row}} of the seeds done (a row is one finished run)."""
+  """{(domain, group name): {seed: row}} of the seeds done (a row is one finished run; its
+  `threshold` is empty at the dataset's l)."""
   ledger = {}
   if os.path.exists(path):
     with open(path, newline='') as f:
       for row in csv.DictReader(f):
-        seeds = ledger.setdefault((row['domain'], row['agent']), {})
+        threshold = float(row['threshold']) if row.get('threshold') else None
+        name = Group(row['domain'], row['agent'], threshold).name
+        seeds = ledger.setdefault((row['domain'], name), {})
         seeds.update({int(seed): row for seed in row['seeds'].split()})
   return ledger
 
 
-def seeds_to_run(ledger, domain, agent, seeds):
+def seeds_to_run(ledger, group, seeds):
   """The seeds of the group that the ledger does not hold, in order."""
-  done = ledger.get((domain, agent), {})
+  done = ledger.get((group.domain, group.name), {})
   return [seed for seed in seeds if seed not in done]
 
 
@@ -120,13 +224,15 @@ def append_ledger(path, row):
   loggers.append_row(path, LEDGER_FIELDS, row)
 
 
-def group_config(domain, agent, seeds, workdir_pattern, data_dir, configs):
+def group_config(group, seeds, data_dir, configs):
   """The library's run config of one program of the group's `seeds`."""
   from cpq_acme import experiments
+  agent = group.agent
   return experiments.RunConfig(
-      agent=agent, domain=domain, dataset=f'mixed_{domain}/{_DATASET_CONFIG.value}',
-      data_dir=data_dir, steps=_STEPS.value, seeds=tuple(seeds), eval_every=_EVAL_EVERY.value,
-      eval_episodes=_EVAL_EPISODES.value, workdir=workdir_pattern,
+      agent=agent, domain=group.domain, dataset=str(dataset_name(group.domain)),
+      data_dir=data_dir, cost_threshold=group.threshold, eval_thresholds=group.eval_thresholds,
+      steps=_STEPS.value, seeds=tuple(seeds), eval_every=_EVAL_EVERY.value,
+      eval_episodes=_EVAL_EPISODES.value, workdir=_pattern(group),
       overrides=(configs[agent],) if configs.get(agent) else (),
       keep_evaluation_checkpoints=_KEEP_EVALUATION_CHECKPOINTS.value, progress=False)
 
@@ -204,125 +310,132 @@ def plan_runs(agent, seeds, steps, max_hours):
   return [seeds[i:i + size] for i in range(0, len(seeds), size)]
 
 
-def estimate_hours(agents, domains, seeds, steps):
+def estimate_hours(groups, seeds, steps):
   """Hours of the grid on this machine, its groups split as `plan_runs` splits them."""
-  return len(domains) * sum(run_hours(agent, len(run), steps) for agent in agents
-                            for run in plan_runs(agent, seeds, steps, _MAX_HOURS.value))
+  return sum(run_hours(g.agent, len(run), steps) for g in groups
+             for run in plan_runs(g.agent, seeds, steps, _MAX_HOURS.value))
 
 
-def run_grid(agents, domains, seeds, configs):
-  ledger_path = os.path.join(_RESULTS.value, 'ledger.csv')
+def run_grid(groups, seeds, configs):
+  ledger_path = os.path.join(_results_dir(), 'ledger.csv')
   ledger = read_ledger(ledger_path)
   done = 0
   call_start = time.time()
-  for domain in domains:
-    for agent in agents:
-      todo = seeds_to_run(ledger, domain, agent, seeds)
-      if not todo:
-        finished = sorted({row['finished'] for row in ledger[(domain, agent)].values()})
-        print(f'{domain}/{agent}: done ({", ".join(finished)}), skipped', flush=True)
-        continue
-      for run in plan_runs(agent, todo, _STEPS.value, _MAX_HOURS.value):
-        if _MAX_GROUPS.value is not None and done >= _MAX_GROUPS.value:
-          return
-        progress = program_progress(agent, run, _pattern(domain, agent))
-        hours = hours_to_go(agent, run, _STEPS.value, progress,
-                            speed_factor(_machine_programs(domains, agents, seeds, ledger),
-                                         _STEPS.value))
-        if _HOURS.value is not None and (time.time() - call_start) / 3600 + hours > _HOURS.value:
-          print(f'{domain}/{agent}: seeds {run} (~{hours:.1f} h) would not end within '
-                f'--hours {_HOURS.value:g}; stopping here', flush=True)
-          return
-        _run(domain, agent, run, configs, ledger_path)
-        done += 1
+  for group in groups:
+    todo = seeds_to_run(ledger, group, seeds)
+    if not todo:
+      finished = sorted({row['finished']
+                         for row in ledger[(group.domain, group.name)].values()})
+      print(f'{group.label}: done ({", ".join(finished)}), skipped', flush=True)
+      continue
+    for run in plan_runs(group.agent, todo, _STEPS.value, _MAX_HOURS.value):
+      if _MAX_GROUPS.value is not None and done >= _MAX_GROUPS.value:
+        return
+      progress = program_progress(group.agent, run, _pattern(group))
+      hours = hours_to_go(group.agent, run, _STEPS.value, progress,
+                          speed_factor(_machine_programs(groups, seeds, ledger), _STEPS.value))
+      if _HOURS.value is not None and (time.time() - call_start) / 3600 + hours > _HOURS.value:
+        print(f'{group.label}: seeds {run} (~{hours:.1f} h) would not end within '
+              f'--hours {_HOURS.value:g}; stopping here', flush=True)
+        return
+      _run(group, run, configs, ledger_path)
+      done += 1
 
 
-def _pattern(domain, agent):
+def _pattern(group):
   """The workdir of each seed of a group, with {seed}."""
-  return os.path.join(_RUNS.value, domain, f'{agent}_seed{{seed}}')
+  suffix = '' if group.threshold is None else f'_l{group.threshold:g}'
+  return os.path.join(_runs_dir(), group.domain, f'{group.agent}_seed{{seed}}{suffix}')
 
 
-def _machine_programs(domains, agents, seeds, ledger):
+def _machine_programs(groups, seeds, ledger):
   """(agent, seeds, progress) of every program with workdirs under --runs: the ledger's
   finished programs and the first program still to run of each group."""
   programs = []
-  for domain in domains:
-    for agent in agents:
-      done = ledger.get((domain, agent), {})
-      finished = {row['seeds'] for row in done.values()}
-      seeds_of = [[int(s) for s in seeds.split()] for seeds in sorted(finished)]
-      todo = seeds_to_run(ledger, domain, agent, seeds)
-      seeds_of += plan_runs(agent, todo, _STEPS.value, _MAX_HOURS.value)[:1] if todo else []
-      programs += [(agent, run, program_progress(agent, run, _pattern(domain, agent)))
-                   for run in seeds_of]
+  for group in groups:
+    done = ledger.get((group.domain, group.name), {})
+    finished = {row['seeds'] for row in done.values()}
+    seeds_of = [[int(s) for s in seeds.split()] for seeds in sorted(finished)]
+    todo = seeds_to_run(ledger, group, seeds)
+    seeds_of += plan_runs(group.agent, todo, _STEPS.value, _MAX_HOURS.value)[:1] if todo else []
+    programs += [(group.agent, run, program_progress(group.agent, run, _pattern(group)))
+                 for run in seeds_of]
   return programs
 
 
-def _run(domain, agent, seeds, configs, ledger_path):
+def _run(group, seeds, configs, ledger_path):
   """Trains one program of the group's seeds in this process (`cpq_acme.experiments.run`),
-  its lines going to the program's log, then keeps their logs and writes them to the ledger."""
+  its lines going to the program's log, then keeps their logs (and those of its replays at
+  other thresholds) and writes them to the ledger."""
   import contextlib
-  from cpq_acme import errors
   from cpq_acme import experiments
   from cpq_acme.utils import loggers
-  pattern = _pattern(domain, agent)
-  name = f'{agent}_seeds{"_".join(map(str, seeds))}'
-  log = os.path.join(_RUNS.value, domain, f'{name}.log')
+  domain, agent = group.domain, group.label  # agent: the group's name in messages.
+  pattern = _pattern(group)
+  log = os.path.join(_runs_dir(), group.domain,
+                     f'{group.name}_seeds{"_".join(map(str, seeds))}.log')
   os.makedirs(os.path.dirname(log), exist_ok=True)
-  config = group_config(domain, agent, seeds, pattern, _DATA_DIR.value, configs)
-  print(f'{domain}/{agent}: seeds {seeds}, {_STEPS.value} updates; log {log}', flush=True)
+  config = group_config(group, seeds, _DATA_DIR.value, configs)
+  print(f'{group.label}: seeds {seeds}, {_STEPS.value} updates; log {log}', flush=True)
   start = time.time()
   with open(log, 'a') as f, contextlib.redirect_stdout(f), contextlib.redirect_stderr(f):
     try:
       outcomes = experiments.run(config, report=lambda line: print(line, flush=True))
     except errors.UserError as e:
       print(f'error: {e}', flush=True)
-      raise ExperimentError(f'{domain}/{agent} failed: {e}') from None
+      raise ExperimentError(f'{agent} failed: {e}') from None
     for outcome in outcomes:
       if outcome.summary is not None:
+        for line in experiments.threshold_lines(outcome.summary):
+          print(f'{outcome.workdir}: {line}', flush=True)
         print(f'{outcome.workdir}: {experiments.final_line(outcome.summary)}', flush=True)
   failed = [o for o in outcomes if o.error is not None]
   if failed:
-    raise ExperimentError(f'{domain}/{agent} failed: {failed[0].workdir}: {failed[0].error}')
+    raise ExperimentError(f'{agent} failed: {failed[0].workdir}: {failed[0].error}')
   for seed in seeds:
-    loggers.keep_run_logs(pattern.format(seed=seed),
-                          os.path.join(_RESULTS.value, domain, f'{agent}_seed{seed}'))
+    workdir = pattern.format(seed=seed)
+    for run_dir in [workdir] + [experiments.threshold_workdir(workdir, t)
+                                for t in group.eval_thresholds]:
+      loggers.keep_run_logs(run_dir, os.path.join(_results_dir(), domain,
+                                                  os.path.basename(run_dir)))
   append_ledger(ledger_path, {
-      'domain': domain, 'agent': agent, 'seeds': ' '.join(map(str, seeds)),
-      'steps': _STEPS.value, 'dataset': f'mixed_{domain}/{_DATASET_CONFIG.value}',
-      'finished': time.strftime('%Y-%m-%dT%H:%M:%S'),
+      'domain': domain, 'agent': group.agent,
+      'threshold': '' if group.threshold is None else f'{group.threshold:g}',
+      'seeds': ' '.join(map(str, seeds)), 'steps': _STEPS.value,
+      'dataset': str(dataset_name(domain)), 'finished': time.strftime('%Y-%m-%dT%H:%M:%S'),
       'wall_seconds': f'{time.time() - start:.0f}'})
-  print(f'{domain}/{agent}: seeds {seeds} done in {(time.time() - start) / 60:.1f} min',
-        flush=True)
+  print(f'{agent}: seeds {seeds} done in {(time.time() - start) / 60:.1f} min', flush=True)
 
 
-REFERENCE_FIELDS = ('dataset', 'safe_return', 'unsafe_return', 'return_min', 'return_max')
+REFERENCE_FIELDS = ('dataset', 'behaviour_return_low', 'behaviour_return_high', 'return_min',
+                    'return_max')
 
 
 def behaviour_references(domain, data_dir):
-  """{'safe_return', 'unsafe_return', 'return_min', 'return_max'} of the domain's dataset:
-  its two behaviour policies' mean episode returns (the span of the report's floor) and its
-  lowest and highest episode returns (R_min and R_max of DSRL's normalised reward,
+  """{'behaviour_return_low', 'behaviour_return_high', 'return_min', 'return_max'} of the
+  domain's dataset: the lowest and highest of its behaviour policies' mean episode returns
+  (the mixed data: the safe and the unsafe one; the span of the report's floor) and its
+  lowest and highest episode return (R_min and R_max of DSRL's normalised reward,
   `data.return_range`). Read from `<results>/references.csv` where it has the dataset;
   otherwise from the dataset (built if absent) and written there, so that the report of a
   fresh clone reads committed files only."""
   from cpq_acme.datasets import data
   from cpq_acme.utils import loggers
-  from rlds_builders import mixed
-  dataset = f'mixed_{domain}/{_DATASET_CONFIG.value}'
-  path = os.path.join(_RESULTS.value, 'references.csv')
+  from rlds_builders import datasets
+  name = dataset_name(domain)
+  path = os.path.join(_results_dir(), 'references.csv')
   rows = []
   if os.path.exists(path):
     with open(path, newline='') as f:
       rows = list(csv.DictReader(f))
     for row in rows:
-      if row['dataset'] == dataset and row.get('return_min'):
+      if row['dataset'] == str(name) and all(row.get(k) for k in REFERENCE_FIELDS):
         return {k: float(row[k]) for k in REFERENCE_FIELDS[1:]}
-  summary = data.dataset_summary(mixed.build(domain, _DATASET_CONFIG.value, data_dir=data_dir))
-  references = {'safe_return': summary['safe']['episode_return'],
-                'unsafe_return': summary['unsafe']['episode_return']}
+  summary = data.dataset_summary(datasets.build(name, data_dir=data_dir))
+  means = [v['episode_return'] for k, v in summary.items() if k != 'all']
+  references = {'behaviour_return_low': min(means), 'behaviour_return_high': max(means)}
   references['return_min'], references['return_max'] = data.return_range(summary)
-  rows = [r for r in rows if r['dataset'] != dataset] + [{'dataset': dataset, **references}]
+  rows = [r for r in rows if r['dataset'] != str(name)] + [{'dataset': str(name), **references}]
   loggers.write_table(path, [{k: r.get(k, '') for k in REFERENCE_FIELDS} for r in rows])
   return references
 
@@ -337,7 +450,8 @@ def return_floor(rows, references):
   safe = [r['episode_return'] for r in rows if r['agent'] == 'bc_safe']
   if not safe:
     return None
-  return safe[0] + FLOOR_SPAN * abs(references['unsafe_return'] - references['safe_return'])
+  return safe[0] + FLOOR_SPAN * (references['behaviour_return_high'] -
+                                 references['behaviour_return_low'])
 
 
 TABLE_COLUMNS = ('domain', 'agent', 'seeds', 'updates', 'return', 'episode cost',
@@ -353,18 +467,30 @@ def _above(row):
   return f"{row['tail_above']} (return >= {row['return_floor']:.1f})"
 
 
+def _run_settings(run_dir):
+  import json
+  with open(os.path.join(run_dir, 'run.json')) as f:
+    return json.load(f)
+
+
 def report(domains, data_dir):
+  """The table and Figure 1 at each domain's l, and (where runs at other thresholds exist)
+  the threshold table and figure."""
   from cpq_acme import experiments  # pylint: disable=g-import-not-at-top
   from cpq_acme.analyses import plot  # pylint: disable=g-import-not-at-top
-  rows, per_domain = [], {}
+  rows, per_domain, per_threshold = [], {}, {}
   for domain in domains:
-    folder = os.path.join(_RESULTS.value, domain)
+    folder = os.path.join(_results_dir(), domain)
     if not os.path.isdir(folder):
       continue
-    runs = plot.find_runs([folder])
+    name = dataset_name(domain)
+    every = plot.find_runs([folder])
+    runs = [d for d in every if 'evaluated_from' not in _run_settings(d) and
+            float(_run_settings(d)['cost_threshold']) == name.cost_threshold]
+    if not runs:
+      continue
     per_domain[domain] = runs
-    plot.plot(runs, os.path.join(_RESULTS.value, f'figure1_{domain}.png'),
-              title=f'mixed_{domain}/{_DATASET_CONFIG.value}')
+    plot.plot(runs, os.path.join(_results_dir(), f'figure1_{domain}.png'), title=str(name))
     references = behaviour_references(domain, data_dir)
     floor = return_floor(plot.final_table(runs), references)
     for row in plot.final_table(runs, since=_STEADY_FROM.value, return_floor=floor):
@@ -373,12 +499,13 @@ def report(domains, data_dir):
           {**row, 'cost_threshold': float(row['cost_threshold'])},
           references['return_min'], references['return_max']))
       rows.append(row)
+    per_threshold[domain] = _threshold_rows(domain, every, runs, references)
   if not rows:
-    raise ExperimentError(f'no finished groups under {_RESULTS.value}')
-  plot.plot_domains(per_domain, os.path.join(_RESULTS.value, 'figure1_all.png'))
+    raise ExperimentError(f'no finished groups under {_results_dir()}')
+  plot.plot_domains(per_domain, os.path.join(_results_dir(), 'figure1_all.png'))
   from cpq_acme.utils import loggers
-  loggers.write_table(_TABLE.value + '.csv', rows)
-  with open(_TABLE.value + '.md', 'w') as f:
+  loggers.write_table(_table_prefix() + '.csv', rows)
+  with open(_table_prefix() + '.md', 'w') as f:
     f.write('| ' + ' | '.join(TABLE_COLUMNS) + ' |\n')
     f.write('|' + ' --- |' * len(TABLE_COLUMNS) + '\n')
     for r in rows:
@@ -394,7 +521,49 @@ def report(domains, data_dir):
               f"{r['discounted_cost_tail']:.2f} +- {r['discounted_cost_tail_std']:.2f} | "
               f"{r['tail_inside']} of {r['tail_evaluations']} | "
               f"{_above(r)} |\n")
-  print(f'wrote {_TABLE.value}.md, {_TABLE.value}.csv and the figures in {_RESULTS.value}')
+  print(f'wrote {_table_prefix()}.md, {_table_prefix()}.csv and the figures in {_results_dir()}')
+  if any(len(rows_) > 1 for agents in per_threshold.values() for rows_ in agents.values()):
+    _write_threshold_report(per_threshold)
+
+
+def _threshold_rows(domain, every, at_l, references):
+  """{agent: [thresholds.threshold_row, ...]} of `domain`: each agent at each protocol
+  threshold where it has runs there (trained for it, or one training replayed at it), or
+  its runs at l where they do not depend on l (`threshold_mode` 'shared'), judged at it."""
+  from cpq_acme.analyses import thresholds as threshold_table
+  name = dataset_name(domain)
+  by_agent = {}
+  for run_dir in every:
+    settings = _run_settings(run_dir)
+    key = (settings.get('label') or settings['agent'], float(settings['cost_threshold']))
+    by_agent.setdefault(key, []).append(run_dir)
+  out = {}
+  for agent in sorted({a for a, _ in by_agent}):
+    shared = agent in registry.AGENTS and threshold_mode(agent, domain) == 'shared'
+    for t in name.protocol_thresholds:
+      dirs = by_agent.get((agent, t)) or (
+          by_agent.get((agent, name.cost_threshold)) if shared else None)
+      if dirs:
+        out.setdefault(agent, []).append(threshold_table.threshold_row(
+            dirs, t, _STEADY_FROM.value, references['return_min'], references['return_max']))
+  return out
+
+
+def _write_threshold_report(per_threshold):
+  from cpq_acme.analyses import thresholds as threshold_table
+  from cpq_acme.utils import loggers
+  rows = [r for domain, agents in sorted(per_threshold.items())
+          for r in threshold_table.summary_rows(agents, domain)]
+  detail = [{'domain': domain, 'agent': agent, **row}
+            for domain, agents in sorted(per_threshold.items())
+            for agent, rows_ in sorted(agents.items()) for row in rows_]
+  prefix = _table_prefix() + '_thresholds'
+  loggers.write_table(prefix + '.csv', detail)
+  with open(prefix + '.md', 'w') as f:
+    f.write(threshold_table.markdown(rows))
+  figure = threshold_table.plot_thresholds(
+      per_threshold, os.path.join(_results_dir(), 'thresholds.png'))
+  print(f'wrote {prefix}.md, {prefix}.csv and {figure}')
 
 
 def main(argv):
@@ -413,36 +582,42 @@ def main(argv):
       raise ExperimentError(f'bad --seeds: {e}') from None
     configs = _parse_configs(_CONFIG.value, _AGENTS.value)
     data_dir = _DATA_DIR.value or mixed.default_data_dir()
+    groups = grid_groups(_AGENTS.value, domains)
     if _PLAN.value:
-      ledger = read_ledger(os.path.join(_RESULTS.value, 'ledger.csv'))
-      runs = [(d, a, run) for d in domains for a in _AGENTS.value
-              for run in plan_runs(a, seeds_to_run(ledger, d, a, seeds), _STEPS.value,
+      ledger = read_ledger(os.path.join(_results_dir(), 'ledger.csv'))
+      runs = [(g, run) for g in groups
+              for run in plan_runs(g.agent, seeds_to_run(ledger, g, seeds), _STEPS.value,
                                    _MAX_HOURS.value) if run]
-      groups_done = sum(not seeds_to_run(ledger, d, a, seeds)
-                        for d in domains for a in _AGENTS.value)
-      hours = estimate_hours(_AGENTS.value, domains, seeds, _STEPS.value)
-      left = sum(run_hours(a, len(run), _STEPS.value) for _, a, run in runs)
-      factor = speed_factor(_machine_programs(domains, _AGENTS.value, seeds, ledger),
-                            _STEPS.value)
-      progress = {(d, a, tuple(run)): program_progress(a, run, _pattern(d, a))
-                  for d, a, run in runs}
-      to_go = sum(hours_to_go(a, run, _STEPS.value, progress[d, a, tuple(run)], factor)
-                  for d, a, run in runs)
-      print(f'grid: {len(_AGENTS.value)} agents x {len(domains)} domains x {len(seeds)} seeds '
-            f'at {_STEPS.value} updates: ~{hours:.1f} h by the speed table (0.5M updates: '
+      groups_done = sum(not seeds_to_run(ledger, g, seeds) for g in groups)
+      hours = estimate_hours(groups, seeds, _STEPS.value)
+      left = sum(run_hours(g.agent, len(run), _STEPS.value) for g, run in runs)
+      factor = speed_factor(_machine_programs(groups, seeds, ledger), _STEPS.value)
+      progress = {(g, tuple(run)): program_progress(g.agent, run, _pattern(g))
+                  for g, run in runs}
+      to_go = sum(hours_to_go(g.agent, run, _STEPS.value, progress[g, tuple(run)], factor)
+                  for g, run in runs)
+      replays = sum(len(g.eval_thresholds) for g in groups)
+      print(f'grid: {len(groups)} groups ({len(_AGENTS.value)} agents x {len(domains)} domains'
+            f'{", thresholds: " + _THRESHOLDS.value}{f", {replays} replays" if replays else ""})'
+            f' x {len(seeds)} seeds at {_STEPS.value} updates on {_FAMILY.value} data: '
+            f'~{hours:.1f} h by the speed table (0.5M updates: '
             f'~{hours * 500_000 / _STEPS.value:.0f} h); {groups_done} groups done, '
             f'{len(runs)} runs to go (~{left:.1f} h by the table)')
       if factor != 1.0:
         print(f'measured here: {factor:.2f}x the table\'s speed (the workdirs under '
-              f'{_RUNS.value}); the runs to go: ~{to_go:.1f} h')
-      for d, a, run in runs:
-        line = f'  {d}/{a} seeds {",".join(map(str, run))}: ~{run_hours(a, len(run), _STEPS.value):.1f} h'
-        measured = progress[d, a, tuple(run)]
+              f'{_runs_dir()}); the runs to go: ~{to_go:.1f} h')
+      for g, run in runs:
+        line = (f'  {g.label} seeds {",".join(map(str, run))}: '
+                f'~{run_hours(g.agent, len(run), _STEPS.value):.1f} h')
+        if g.eval_thresholds:
+          line += f" (replayed at l = {', '.join(f'{t:g}' for t in g.eval_thresholds)})"
+        measured = progress[g, tuple(run)]
         if measured is not None:
           line += (f'; at {measured[0]} updates, {measured[1]:.1f} updates/s a seed measured: '
-                   f'~{hours_to_go(a, run, _STEPS.value, measured, factor):.1f} h to go')
+                   f'~{hours_to_go(g.agent, run, _STEPS.value, measured, factor):.1f} h to go')
         elif factor != 1.0:
-          line += f' (~{hours_to_go(a, run, _STEPS.value, None, factor):.1f} h at the measured speed)'
+          line += (f' (~{hours_to_go(g.agent, run, _STEPS.value, None, factor):.1f} h at the '
+                   'measured speed)')
         print(line)
       return
     if _REPORT.value:
@@ -452,7 +627,7 @@ def main(argv):
       # Before jax starts: a seed group's threads each hold a core (as local.py --seeds).
       os.environ['XLA_FLAGS'] = (os.environ.get('XLA_FLAGS', '') +
                                  ' --xla_cpu_multi_thread_eigen=false').strip()
-    run_grid(_AGENTS.value, domains, seeds, configs)
+    run_grid(groups, seeds, configs)
     report(DOMAINS, data_dir)  # Every domain's committed groups, not only this call's.
   except errors.UserError as e:
     sys.exit(f'error: {e}')

@@ -53,9 +53,9 @@ def test_a_group_runs_once_and_the_report_reads_the_committed_logs(small_data_di
                        domains='walker')
   assert walker.returncode == 0, walker.stderr[-3000:]
   assert 'walker/bc_safe: seeds [0, 1], 40 updates' in walker.stdout, walker.stdout
-  for seed in (0, 1):  # Its runs kept their one evaluation's checkpoint (at 40 updates).
+  for seed in (0, 1):  # Its runs kept their evaluations' checkpoints (at 0 and 40 updates).
     kept = tmp_path / 'runs' / 'walker' / f'bc_safe_seed{seed}' / 'evaluation_checkpoints'
-    assert os.listdir(kept) == ['ckpt_000000000040.pkl']
+    assert sorted(os.listdir(kept)) == ['ckpt_000000000000.pkl', 'ckpt_000000000040.pkl']
   with open(tmp_path / 'table.csv', newline='') as f:
     table = {r['domain']: r for r in csv.DictReader(f)}
   assert sorted(table) == ['cheetah', 'walker']
@@ -75,16 +75,21 @@ def test_a_group_runs_once_and_the_report_reads_the_committed_logs(small_data_di
   for name in ('figure1_cheetah.png', 'figure1_walker.png', 'figure1_all.png'):
     assert (tmp_path / 'results' / name).stat().st_size > 10_000
 
-  # The behaviour policies' returns were read from the datasets once and kept: the report
-  # of a fresh clone, without the datasets, draws the same table from committed files.
+  # The datasets' references (the behaviours' mean returns, the episodes' return range)
+  # were read from the datasets once and kept: the report of a fresh clone, without the
+  # datasets, draws the same table from committed files.
   with open(tmp_path / 'results' / 'references.csv', newline='') as f:
     references = {r['dataset']: r for r in csv.DictReader(f)}
   assert sorted(references) == ['mixed_cheetah/small', 'mixed_walker/small']
   for r in references.values():
-    assert float(r['safe_return']) < float(r['unsafe_return'])
+    assert (float(r['return_min']) <= float(r['behaviour_return_low']) <
+            float(r['behaviour_return_high']) <= float(r['return_max']))
   for domain, row in table.items():  # The floor is BC-Safe's final return + 0.1 of the span,
     r = references[f'mixed_{domain}/small']  # so BC-Safe's own final evaluation is below it.
-    span = float(r['unsafe_return']) - float(r['safe_return'])
+    span = float(r['behaviour_return_high']) - float(r['behaviour_return_low'])
+    assert float(row['normalised_reward']) == pytest.approx(
+        (float(row['episode_return']) - float(r['return_min'])) /
+        (float(r['return_max']) - float(r['return_min'])))
     assert float(row['return_floor']) == pytest.approx(float(row['episode_return']) + 0.1 * span)
     assert row['tail_above'] == '0'
     assert f"| 0 (return >= {float(row['return_floor']):.1f}) |" in text
@@ -104,6 +109,45 @@ def test_a_group_runs_once_and_the_report_reads_the_committed_logs(small_data_di
   for domain in ('cheetah', 'walker'):
     assert f'{domain}/bc_safe: done' in again.stdout, again.stdout
   assert 'updates; log' not in again.stdout and not (tmp_path / 'runs').exists()
+
+
+@pytest.mark.slow
+def test_the_threshold_protocol_replays_one_caps_training_and_judges_bc_at_each_l(
+    small_cheetah_data_dir, tmp_path):
+  """--thresholds protocol on the mixed data: CAPS trains once at l and is replayed at the
+  other two thresholds; BC-Safe, whose run depends on no l here, runs once and is judged
+  at each; the threshold table and figure have both at all three."""
+  tiny = 'hidden=32x32,batch_size=32,updates_per_call=5'
+  args = ('--agents', 'caps,bc_safe', '--thresholds', 'protocol', '--seeds', '0',
+          '--config', f'caps:{tiny}', '--config', f'bc_safe:{tiny}')
+  plan = _experiment(tmp_path, small_cheetah_data_dir, *args, '--plan')
+  assert plan.returncode == 0, plan.stderr[-3000:]
+  assert 'cheetah/caps seeds 0: ' in plan.stdout and '(replayed at l = 29, 54)' in plan.stdout
+  assert 'bc_safe_l' not in plan.stdout  # One run of BC-Safe, at l.
+  proc = _experiment(tmp_path, small_cheetah_data_dir, *args)
+  assert proc.returncode == 0, proc.stderr[-3000:]
+  results = tmp_path / 'results' / 'cheetah'
+  assert {'caps_seed0', 'caps_seed0_l29', 'caps_seed0_l54', 'bc_safe_seed0'} <= set(
+      os.listdir(results))
+  with open(tmp_path / 'results' / 'ledger.csv', newline='') as f:
+    assert sorted((r['agent'], r['threshold']) for r in csv.DictReader(f)) == [
+        ('bc_safe', ''), ('caps', '')]
+  with open(tmp_path / 'table_thresholds.csv', newline='') as f:
+    rows = list(csv.DictReader(f))
+  assert sorted((r['agent'], float(r['threshold'])) for r in rows) == [
+      (a, t) for a in ('bc_safe', 'caps') for t in (29.0, 35.0, 54.0)]
+  bc = [r for r in rows if r['agent'] == 'bc_safe']
+  assert len({r['episode_return_steady'] for r in bc}) == 1  # The same run at each l,
+  for r in rows:  # judged against each.
+    assert float(r['normalised_cost']) == pytest.approx(
+        float(r['discounted_cost_steady']) / float(r['threshold']))
+    assert (r['safe'] == 'True') == (float(r['normalised_cost']) <= 1.0)
+  text = (tmp_path / 'table_thresholds.md').read_text()
+  assert '| cheetah | CAPS | 29 35 54 |' in text and '| cheetah | BC-Safe | 29 35 54 |' in text
+  assert (tmp_path / 'results' / 'thresholds.png').stat().st_size > 10_000
+  # The table at l has each agent once: the replays are not runs at l.
+  with open(tmp_path / 'table.csv', newline='') as f:
+    assert sorted(r['agent'] for r in csv.DictReader(f)) == ['bc_safe', 'caps']
 
 
 def test_plan_splits_only_the_groups_too_long_for_one_run(tmp_path):
