@@ -45,8 +45,8 @@ class CAPSConfig:
     max_weight: each exponentiated advantage is clipped at this value before the heads
       mix them (100: CAPS' code's `EXP_ADV_MAX` and `EXP_ADVC_MAX`, IQL's).
     actor_learning_rate: Adam step size of the actor (3e-4: Table 14).
-    actor_decay_steps: the actor's step size follows a cosine decay to 0 over this many
-      updates, constant after (1e6: CAPS' code anneals over `max_steps` = 1e6 while
+    actor_decay_steps: the actor's step size falls along a cosine to 0 over this many
+      updates, and stays 0 after (1e6: CAPS' code anneals over `max_steps` = 1e6 while
       training 1e5 updates, so over a 1e5-update run the rate falls by 2.4% only; 0: a
       constant rate).
     critic_learning_rate: Adam step size of the reward and cost Q critics (3e-4: Table 14).
