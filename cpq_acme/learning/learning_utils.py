@@ -45,16 +45,19 @@ class Optimizers(NamedTuple):
     cvae: the CVAE's.
     fqe: Fitted Q Evaluation's network's (CBPL).
     temperature: SAC's entropy temperature's.
+    value: the in-sample state-value networks' (CAPS' IQL expectile values).
   """
   actor: Optional[optax.GradientTransformation] = None
   critic: Optional[optax.GradientTransformation] = None
   cvae: Optional[optax.GradientTransformation] = None
   fqe: Optional[optax.GradientTransformation] = None
   temperature: Optional[optax.GradientTransformation] = None
+  value: Optional[optax.GradientTransformation] = None
 
 
-def adam_optimizers(**learning_rates: float) -> Optimizers:
-  """`Optimizers` of Adam at the given step sizes, e.g. adam_optimizers(actor=1e-3, critic=3e-4)."""
+def adam_optimizers(**learning_rates) -> Optimizers:
+  """`Optimizers` of Adam at the given step sizes (a float or an optax schedule), e.g.
+  adam_optimizers(actor=1e-3, critic=3e-4)."""
   return Optimizers(**{name: optax.adam(rate) for name, rate in learning_rates.items()})
 
 

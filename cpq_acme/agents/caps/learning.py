@@ -62,18 +62,12 @@ class TrainingState(NamedTuple):
   steps: jnp.ndarray
 
 
-class _Optimizers(NamedTuple):
-  policy: optax.GradientTransformation
-  critic: optax.GradientTransformation
-  value: optax.GradientTransformation
-
-
-def _optimizers(config: caps_config.CAPSConfig) -> _Optimizers:
+def _optimizers(config: caps_config.CAPSConfig) -> learning_utils.Optimizers:
   rate = config.actor_learning_rate
   if config.actor_decay_steps > 0:  # CAPS' code: CosineAnnealingLR over max_steps.
     rate = optax.cosine_decay_schedule(rate, config.actor_decay_steps)
-  return _Optimizers(policy=optax.adam(rate), critic=optax.adam(config.critic_learning_rate),
-                     value=optax.adam(config.value_learning_rate))
+  return learning_utils.adam_optimizers(actor=rate, critic=config.critic_learning_rate,
+                                        value=config.value_learning_rate)
 
 
 def make_update_step(networks: caps_networks.CAPSNetworks, config: caps_config.CAPSConfig):
@@ -128,7 +122,7 @@ def make_update_step(networks: caps_networks.CAPSNetworks, config: caps_config.C
                                weights), heads.log_std
 
     policy_params, policy_opt, (actor_loss, log_std) = learning_utils.gradient_step(
-        actor_loss_fn, state.policy_params, state.policy_opt, opts.policy, has_aux=True)
+        actor_loss_fn, state.policy_params, state.policy_opt, opts.actor, has_aux=True)
     # 5. The targets.
     new_state = TrainingState(
         policy_params=policy_params,
@@ -204,7 +198,7 @@ def init_state(networks: caps_networks.CAPSNetworks, config: caps_config.CAPSCon
   return TrainingState(
       policy_params=policy, reward_params=reward, reward_target=reward, cost_params=cost,
       cost_target=cost, reward_value_params=reward_value, cost_value_params=cost_value,
-      policy_opt=opts.policy.init(policy), reward_opt=opts.critic.init(reward),
+      policy_opt=opts.actor.init(policy), reward_opt=opts.critic.init(reward),
       cost_opt=opts.critic.init(cost), reward_value_opt=opts.value.init(reward_value),
       cost_value_opt=opts.value.init(cost_value), steps=jnp.zeros((), jnp.int32))
 
@@ -221,9 +215,8 @@ class CAPSLearner(learning_utils.ScannedLearner):
                iterator: Iterator[types.Transition], observation_size: int,
                action_size: int, key):
     self._config = config
-    # One jitted call: far faster than initialising op by op.
-    state = jax.jit(lambda k: init_state(networks, config, observation_size, action_size,
-                                         k))(key)
+    state = learning_utils.jit_init_state(init_state, networks, config, observation_size,
+                                          action_size, key)
     super().__init__(iterator, config.updates_per_call, make_call(networks, config), state)
 
   def _variables(self):
