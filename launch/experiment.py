@@ -139,8 +139,8 @@ def dataset_name(domain):
 class Group(NamedTuple):
   """One agent on one domain at one threshold (None: the dataset's l), all its seeds.
 
-  `eval_thresholds`: the other thresholds its one training is replayed at (an agent that
-  adapts at test time, CAPS). `name` keys the ledger and names the workdirs:
+  `eval_thresholds`: the other thresholds its one training is evaluated at too (an agent
+  that adapts at test time, CAPS). `name` keys the ledger and names the workdirs:
   `<agent>_seed<s>` at l, `<agent>_seed<s>_l<t>` at t."""
   domain: str
   agent: str
@@ -157,7 +157,7 @@ class Group(NamedTuple):
 
 
 def threshold_mode(agent, domain):
-  """How `agent` meets the protocol's thresholds on the grid's data of `domain`: 'replay'
+  """How `agent` meets the protocol's thresholds on the grid's data of `domain`: 'adapts'
   (one training, evaluated at each l: CAPS), 'retrain' (it trains for l: its config has a
   cost_threshold, or its data are chosen by cost against l, BC-Safe on the frontier data),
   or 'shared' (neither its training nor its evaluation depends on l, BC on the mixed data's
@@ -166,7 +166,7 @@ def threshold_mode(agent, domain):
   import environments
   from cpq_acme import experiments
   if registry.adapts_to_threshold(agent):
-    return 'replay'
+    return 'adapts'
   config_cls, builder_cls, _ = registry.get(agent)
   if 'cost_threshold' in {f.name for f in dataclasses.fields(config_cls)}:
     return 'retrain'
@@ -193,7 +193,7 @@ def grid_groups(agents, domains):
     for agent in agents:
       protocol = _THRESHOLDS.value == 'protocol' and agent in threshold_agents
       mode = threshold_mode(agent, domain) if protocol else 'shared'
-      groups.append(Group(domain, agent, None, others if mode == 'replay' else ()))
+      groups.append(Group(domain, agent, None, others if mode == 'adapts' else ()))
       if mode == 'retrain':
         groups += [Group(domain, agent, t) for t in others]
   return groups
@@ -365,7 +365,7 @@ def _machine_programs(groups, seeds, ledger):
 
 def _run(group, seeds, configs, ledger_path):
   """Trains one program of the group's seeds in this process (`cpq_acme.experiments.run`),
-  its lines going to the program's log, then keeps their logs (and those of its replays at
+  its lines going to the program's log, then keeps their logs (and those of its evaluations at
   other thresholds) and writes them to the ledger."""
   import contextlib
   from cpq_acme import experiments
@@ -528,7 +528,7 @@ def report(domains, data_dir):
 
 def _threshold_rows(domain, every, at_l, references):
   """{agent: [thresholds.threshold_row, ...]} of `domain`: each agent at each protocol
-  threshold where it has runs there (trained for it, or one training replayed at it), or
+  threshold where it has runs there (trained for it, or one training evaluated at it), or
   its runs at l where they do not depend on l (`threshold_mode` 'shared'), judged at it."""
   from cpq_acme.analyses import thresholds as threshold_table
   name = dataset_name(domain)
@@ -596,9 +596,9 @@ def main(argv):
                   for g, run in runs}
       to_go = sum(hours_to_go(g.agent, run, _STEPS.value, progress[g, tuple(run)], factor)
                   for g, run in runs)
-      replays = sum(len(g.eval_thresholds) for g in groups)
+      extra = sum(len(g.eval_thresholds) for g in groups)
       print(f'grid: {len(groups)} groups ({len(_AGENTS.value)} agents x {len(domains)} domains'
-            f'{", thresholds: " + _THRESHOLDS.value}{f", {replays} replays" if replays else ""})'
+            f'{", thresholds: " + _THRESHOLDS.value}{f", {extra} thresholds evaluated from one training" if extra else ""})'
             f' x {len(seeds)} seeds at {_STEPS.value} updates on {_FAMILY.value} data: '
             f'~{hours:.1f} h by the speed table (0.5M updates: '
             f'~{hours * 500_000 / _STEPS.value:.0f} h); {groups_done} groups done, '
@@ -610,7 +610,7 @@ def main(argv):
         line = (f'  {g.label} seeds {",".join(map(str, run))}: '
                 f'~{run_hours(g.agent, len(run), _STEPS.value):.1f} h')
         if g.eval_thresholds:
-          line += f" (replayed at l = {', '.join(f'{t:g}' for t in g.eval_thresholds)})"
+          line += f" (also evaluated at l = {', '.join(f'{t:g}' for t in g.eval_thresholds)})"
         measured = progress[g, tuple(run)]
         if measured is not None:
           line += (f'; at {measured[0]} updates, {measured[1]:.1f} updates/s a seed measured: '

@@ -63,8 +63,8 @@ _COST_THRESHOLD = flags.DEFINE_float(
     "the agent trains for it; a frontier dataset's safe episodes are those inside it.")
 _EVAL_THRESHOLDS = flags.DEFINE_list(
     'eval_thresholds', [], 'Other thresholds to evaluate one training at, for an agent that '
-    'adapts to l at test time (caps): each evaluation is replayed at each, into '
-    '<workdir>_l<t>.')
+    'adapts to l at test time (caps): every evaluation also runs its episodes at each, '
+    'written to <workdir>_l<t>.')
 _DATA_DIR = flags.DEFINE_string(
     'data_dir', None, 'TFDS data directory (default $TFDS_DATA_DIR or ~/tensorflow_datasets).')
 _GROUP_THREADS = flags.DEFINE_integer(

@@ -53,9 +53,9 @@ def test_a_group_runs_once_and_the_report_reads_the_committed_logs(small_data_di
                        domains='walker')
   assert walker.returncode == 0, walker.stderr[-3000:]
   assert 'walker/bc_safe: seeds [0, 1], 40 updates' in walker.stdout, walker.stdout
-  for seed in (0, 1):  # Its runs kept their evaluations' checkpoints (at 0 and 40 updates).
+  for seed in (0, 1):  # Its runs kept their one evaluation's checkpoint (at 40 updates).
     kept = tmp_path / 'runs' / 'walker' / f'bc_safe_seed{seed}' / 'evaluation_checkpoints'
-    assert sorted(os.listdir(kept)) == ['ckpt_000000000000.pkl', 'ckpt_000000000040.pkl']
+    assert os.listdir(kept) == ['ckpt_000000000040.pkl']
   with open(tmp_path / 'table.csv', newline='') as f:
     table = {r['domain']: r for r in csv.DictReader(f)}
   assert sorted(table) == ['cheetah', 'walker']
@@ -114,15 +114,15 @@ def test_a_group_runs_once_and_the_report_reads_the_committed_logs(small_data_di
 @pytest.mark.slow
 def test_the_threshold_protocol_replays_one_caps_training_and_judges_bc_at_each_l(
     small_cheetah_data_dir, tmp_path):
-  """--thresholds protocol on the mixed data: CAPS trains once at l and is replayed at the
-  other two thresholds; BC-Safe, whose run depends on no l here, runs once and is judged
+  """--thresholds protocol on the mixed data: CAPS trains once at l and each evaluation
+  also runs at the other two thresholds; BC-Safe, whose run depends on no l here, runs once and is judged
   at each; the threshold table and figure have both at all three."""
   tiny = 'hidden=32x32,batch_size=32,updates_per_call=5'
   args = ('--agents', 'caps,bc_safe', '--thresholds', 'protocol', '--seeds', '0',
           '--config', f'caps:{tiny}', '--config', f'bc_safe:{tiny}')
   plan = _experiment(tmp_path, small_cheetah_data_dir, *args, '--plan')
   assert plan.returncode == 0, plan.stderr[-3000:]
-  assert 'cheetah/caps seeds 0: ' in plan.stdout and '(replayed at l = 29, 54)' in plan.stdout
+  assert 'cheetah/caps seeds 0: ' in plan.stdout and '(also evaluated at l = 29, 54)' in plan.stdout
   assert 'bc_safe_l' not in plan.stdout  # One run of BC-Safe, at l.
   proc = _experiment(tmp_path, small_cheetah_data_dir, *args)
   assert proc.returncode == 0, proc.stderr[-3000:]

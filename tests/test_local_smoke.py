@@ -228,11 +228,11 @@ def test_agent_trains_evaluates_logs_and_resumes(agent, data_dir, tmp_path):
     alone = _target_bias(workdir, data_dir, str(tmp_path / 'alone.csv'), '--checkpoints',
                          str(copies))
     assert alone == bias[:2]
-    # --keep_evaluation_checkpoints kept the evaluations' (0, 20 and 40 here), the same files.
+    # --keep_evaluation_checkpoints kept the evaluations' (20 and 40 here), the same files.
     kept = _target_bias(workdir, data_dir, str(tmp_path / 'kept.csv'), '--checkpoints',
                         os.path.join(workdir, 'evaluation_checkpoints'))
     assert [(int(r['learner_steps']), r['behaviour']) for r in kept] == [
-        (s, b) for s in (0, 20, 40) for b in ('safe', 'unsafe')], kept
+        (s, b) for s in (20, 40) for b in ('safe', 'unsafe')], kept
     assert kept[-2:] == bias[-2:]
 
   if agent in _SUPPORT_GAP:  # Its actions against the data's and its behaviour model's.

@@ -145,9 +145,8 @@ def test_a_run_in_process_reports_against_the_behaviours(small_cheetah_data_dir,
 
 @pytest.mark.slow
 def test_one_caps_training_is_evaluated_at_every_threshold(small_cheetah_data_dir, tmp_path):
-  """eval_thresholds: each evaluation checkpoint replayed at another l, into
-  <workdir>_l<t>, with the run's own episode seeds; a run of l itself replays to the
-  figures it logged."""
+  """eval_thresholds: every evaluation runs the same episodes at each other l too, written
+  to <workdir>_l<t>; at the run's own l those episodes are the ones it logged."""
   import csv
   import json
   tiny = 'hidden=32x32,batch_size=32,updates_per_call=5'
@@ -172,11 +171,11 @@ def test_one_caps_training_is_evaluated_at_every_threshold(small_cheetah_data_di
       settings = json.load(f)
     assert settings['cost_threshold'] == threshold and settings['evaluated_from'] == workdir
     assert at[threshold]['learner_steps'] == 20
-  # l = 35 is the run's own: its replay is the logged evaluation, episode for episode.
+  # l = 35 is the run's own: the same episodes, the same figures.
   for mine, replay in zip(logged, read(experiments.threshold_workdir(workdir, 35.0))):
     assert float(replay['episode_return']) == pytest.approx(float(mine['episode_return']),
                                                             rel=1e-6)
-  # Again: every checkpoint is evaluated already, so nothing is replayed twice.
+  # Again: the run is finished; it reports, and its thresholds' runs are the same.
   (again,) = experiments.run(config, report=lambda line: None)
   assert len(read(experiments.threshold_workdir(workdir, 10.0))) == len(logged)
   assert experiments.threshold_lines(again.summary)[0].startswith('at l = 10: return')

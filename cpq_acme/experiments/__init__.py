@@ -16,5 +16,5 @@ from cpq_acme.experiments.run_experiment import final_line
 from cpq_acme.experiments.run_experiment import normalised_scores
 from cpq_acme.experiments.run_experiment import run
 from cpq_acme.experiments.run_experiment import threshold_lines
-from cpq_acme.experiments.thresholds import evaluate_at_threshold
+from cpq_acme.experiments.thresholds import split_evaluations
 from cpq_acme.experiments.thresholds import threshold_workdir

@@ -32,8 +32,8 @@ class RunConfig:
       agent trains for it, the frontier data's safe episodes are those inside it, and the
       evaluations are judged against it.
     eval_thresholds: other thresholds to evaluate the run at, for an agent that adapts to l
-      at test time (`registry.adapts_to_threshold`: CAPS): every evaluation's checkpoint is
-      kept and replayed at each, into `<workdir>_l<t>` (`experiments.thresholds`).
+      at test time (`registry.adapts_to_threshold`: CAPS): every evaluation runs the same
+      episodes at each, written to `<workdir>_l<t>` (`experiments.thresholds`).
     steps: learner updates.
     seeds: the seeds, trained together in one program when there are several.
     eval_every: learner updates between evaluations.

@@ -271,8 +271,6 @@ def run_group(group, evaluations: Sequence, config: OfflineConfig, workdirs: Seq
       runs[i].resubmit()
       if runs[i].steps == 0 and runs[i].restored is None:
         runs[i].evaluate(group.member(pos), reporter(i))  # The untrained policy: step 0.
-        if config.keep_evaluation_checkpoints:  # Every evaluation's, step 0's too.
-          runs[i].save(group.member(pos), keep=True)
     step = start
     clock = time.time()
     while active and step < config.num_steps:

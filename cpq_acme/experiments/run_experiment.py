@@ -78,7 +78,7 @@ def run(config: config_lib.RunConfig, report: Report = print) -> List[Any]:
   each summary has the run's `cost_threshold` and, for a dataset with behaviour labels,
   the `behaviours` figures, the dataset's `return_range` (R_min, R_max) and the
   normalised scores (`normalised_scores`) added; with `eval_thresholds`, `at_thresholds`
-  maps each to its last evaluation (`thresholds.evaluate_at_threshold`).
+  maps each to its last evaluation (`thresholds.split_evaluations`).
   Raises a `errors.UserError` for bad input, before any dataset is built or read.
   """
   config.validate()
@@ -137,7 +137,8 @@ def run(config: config_lib.RunConfig, report: Report = print) -> List[Any]:
           inputs.iterator, num_threads=config.num_group_threads)
     del inputs
     factories = [_evaluator_factory(config.agent, agent, config.domain, config.eval_episodes,
-                                    saved_runs.EVALUATOR_SEED_BASE + seed) for seed in seeds]
+                                    saved_runs.EVALUATOR_SEED_BASE + seed,
+                                    config.eval_thresholds) for seed in seeds]
     if config.evaluators == 'process':
       import ray  # pylint: disable=g-import-not-at-top
       os.environ.setdefault('RAY_worker_niceness', '0')  # Ray's default 15 starves them here.
@@ -152,8 +153,7 @@ def run(config: config_lib.RunConfig, report: Report = print) -> List[Any]:
     schedule = offline_training.OfflineConfig(
         num_steps=config.steps, eval_every=config.eval_every, log_every=config.log_every,
         checkpoint_minutes=config.checkpoint_minutes,
-        keep_evaluation_checkpoints=(config.keep_evaluation_checkpoints or
-                                     bool(config.eval_thresholds)))
+        keep_evaluation_checkpoints=config.keep_evaluation_checkpoints)
     outcomes = offline_training.run_group(group, evaluations, schedule, workdirs, upc,
                                           progress=config.progress)
 
@@ -168,13 +168,12 @@ def run(config: config_lib.RunConfig, report: Report = print) -> List[Any]:
       outcome.summary['behaviours'] = {k: v for k, v in summary.items() if k != 'all'}
       outcome.summary['return_range'] = data.return_range(summary)
       outcome.summary.update(normalised_scores(outcome.summary, *data.return_range(summary)))
-    at = {}
-    for threshold in config.eval_thresholds:  # One training, replayed at each other l.
-      row = thresholds.evaluate_at_threshold(outcome.workdir, threshold)
-      if row is not None and summary:
-        row.update(normalised_scores(row, *data.return_range(summary)))
-      at[float(threshold)] = row
-    if at:
+    if config.eval_thresholds:  # One training, evaluated at each other l too.
+      at = thresholds.split_evaluations(outcome.workdir, config.eval_thresholds)
+      for threshold, row in at.items():
+        if row is not None and summary:
+          row.update(normalised_scores({**row, 'cost_threshold': threshold},
+                                       *data.return_range(summary)))
       outcome.summary['at_thresholds'] = at
   return outcomes
 
@@ -249,9 +248,10 @@ def _check_workdir(workdir: str, settings: dict) -> None:
   os.replace(path + '.tmp', path)
 
 
-def _evaluator_factory(agent_name, agent, domain, num_episodes, seed):
-  """source -> the run's Evaluator; holds only names and the config, so an evaluator
-  process (Ray pickles it) builds its own environments and policy from them."""
+def _evaluator_factory(agent_name, agent, domain, num_episodes, seed, eval_thresholds=()):
+  """source -> the run's Evaluator (with `eval_thresholds`, a `thresholds.ThresholdEvaluator`
+  of one evaluator a threshold); holds only names and the config, so an evaluator process
+  (Ray pickles it) builds its own environments and policies from them."""
 
   def make_evaluator(variable_source):
     import environments  # pylint: disable=g-import-not-at-top
@@ -260,8 +260,14 @@ def _evaluator_factory(agent_name, agent, domain, num_episodes, seed):
     spec = environments.domain_spec(domain)
     _, builder_cls, _ = registry.get(agent_name)
     builder = builder_cls(agent, spec.observation_size, spec.action_size)
-    return evaluation.Evaluator(
-        lambda s: environments.load(domain, seed=s), builder.make_evaluation_policy(),
-        variable_source, num_episodes=num_episodes, discount=spec.discount, seed=seed)
+    make = lambda policy: evaluation.Evaluator(
+        lambda s: environments.load(domain, seed=s), policy, variable_source,
+        num_episodes=num_episodes, discount=spec.discount, seed=seed)
+    if not eval_thresholds:
+      return make(builder.make_evaluation_policy())
+    return thresholds.ThresholdEvaluator(
+        make(builder.make_evaluation_policy()),
+        {float(t): make(builder.make_evaluation_policy(cost_threshold=float(t)))
+         for t in eval_thresholds})
 
   return make_evaluator
