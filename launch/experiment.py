@@ -53,6 +53,7 @@ from typing import NamedTuple, Optional, Tuple
 
 from absl import app
 from absl import flags
+from absl import logging
 
 from cpq_acme import errors
 
@@ -569,6 +570,8 @@ def _write_threshold_report(per_threshold):
 def main(argv):
   if len(argv) > 1:
     sys.exit(f"error: unexpected arguments {' '.join(argv[1:])}")
+  if not flags.FLAGS['verbosity'].present:  # Library INFO lines only with --verbosity=0.
+    logging.set_verbosity(logging.WARNING)
   import environments
   from rlds_builders import mixed
   try:
