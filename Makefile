@@ -37,8 +37,9 @@ PYTEST := $(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadgroup
 test: $(STAMP)
 	$(PYTEST) --durations=15 tests
 
-# The suite without the tests marked slow (end-to-end runs, Ray, the tfds build CLI, Beam,
-# killed runs, the longest tiny-CMDP learning runs): a few minutes on 2 cores. CI runs `make test`.
+# The suite without the tests marked slow (every test that builds or reads a built dataset,
+# starts a launcher, Ray or Beam, or trains for more than a few seconds): unit tests of every
+# module, under 3 minutes on 2 cores. CI runs `make test`.
 test-fast: $(STAMP)
 	$(PYTEST) -m "not slow" tests
 

@@ -269,6 +269,7 @@ def test_bcq_lag_ends_safe_inside_the_support():
   assert _score(builder, unconstrained)['mean_cost'] > tiny_cmdp.THRESHOLD + 0.1
 
 
+@pytest.mark.slow
 def test_safe_argmax_selection_with_the_trained_networks_is_safe():
   builder, learner, _, _ = _trained()
   safe_builder = bcq_lag.BCQLagBuilder(
@@ -285,6 +286,7 @@ def test_metrics_are_finite_and_named():
   assert float(history[0]['lagrange_multiplier']) < float(history[-1]['lagrange_multiplier'])
 
 
+@pytest.mark.slow
 def test_save_restore_round_trip(tmp_path):
   builder, learner, iterator, _ = _trained()
   batch = next(iterator)

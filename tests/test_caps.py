@@ -173,6 +173,7 @@ def _tiny(num_heads=2, shared_torso=True, calls=4):
   return builder, learner, metrics
 
 
+@pytest.mark.slow
 def test_the_learner_steps_and_its_metrics_are_finite():
   builder, learner, metrics = _tiny(3, False)   # Three heads, a torso each.
   names = set(learning.STEP_METRICS) | set(learning.head_metric_names(3))
@@ -190,6 +191,7 @@ def test_the_learner_steps_and_its_metrics_are_finite():
     learner.get_variables(['nothing'])
 
 
+@pytest.mark.slow
 def test_the_values_sit_on_either_side_of_the_data_after_training():
   """On the tiny CMDP (one step: Q = r, c) V_r learns an upper and V_c a lower expectile
   of the data's rewards and costs, and the two end heads split along a0 (reward up, cost
@@ -213,6 +215,7 @@ def test_the_values_sit_on_either_side_of_the_data_after_training():
   assert metrics['head_0_q_reward'] > metrics['head_1_q_reward']
 
 
+@pytest.mark.slow
 def test_save_restore_round_trip_continues_identically():
   """Two heads on a shared torso (the default); one learner replays batches 1-2 after its
   restore (a second learner would compile again)."""
@@ -282,6 +285,7 @@ def _policy_params(builder, seed=0):
   return learner.get_variables(['policy'])[0]
 
 
+@pytest.mark.slow
 def test_the_switch_policy_acts_with_the_chosen_head_and_counts_it():
   builder, learner, _ = _tiny(3, False)
   (params,) = learner.get_variables(['policy'])
@@ -307,6 +311,7 @@ def test_the_switch_policy_acts_with_the_chosen_head_and_counts_it():
     np.testing.assert_array_equal(state.steps, 1)
 
 
+@pytest.mark.slow
 def test_the_evaluator_keeps_the_switchs_discounted_cost_and_reports_its_heads():
   """The CAPS evaluation policy in the Evaluator, on real cheetah episodes of different
   lengths: the state's discounted cost is each episode's, and the head shares add up."""

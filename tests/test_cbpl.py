@@ -170,6 +170,7 @@ def test_schedule_runs_every_phase_in_order_then_stops():
   np.testing.assert_allclose(initial['weights'], np.eye(ROUNDS)[0])
 
 
+@pytest.mark.slow
 def test_mixture_of_iterates_is_safe_in_support_and_fqe_tracks_the_iterates():
   builder, learner, _, _, _, _ = _trained()
   mixture, values = learner.get_variables(['policy', 'iterate_values'])
@@ -195,6 +196,7 @@ def test_mixture_of_iterates_is_safe_in_support_and_fqe_tracks_the_iterates():
   assert actions.shape == (64, 2) and float(jnp.max(jnp.abs(actions))) <= 1.0
 
 
+@pytest.mark.slow
 def test_restore_resumes_the_same_phase_and_update(tmp_path):
   _, learner, iterator, _, _, (saved, batch, first) = _trained()
   ckpt = checkpointing.Checkpointer(str(tmp_path))

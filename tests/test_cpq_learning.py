@@ -80,6 +80,7 @@ def test_the_default_cpq_beats_the_safe_behaviour_inside_the_support():
   assert score['mean_reward'] >= tiny_cmdp.SAFE_BEHAVIOUR_REWARD + 0.05, score
 
 
+@pytest.mark.slow
 def test_metrics_are_finite_and_phases_switch():
   builder, learner, history = _trained()
   assert set(history[0]) == set(learning.METRICS)
@@ -97,6 +98,7 @@ def test_metrics_are_finite_and_phases_switch():
   assert float(history[-1]['cvae_loss']) == float(history[cvae_calls - 1]['cvae_loss'])
 
 
+@pytest.mark.slow
 def test_save_restore_round_trip_continues_identically():
   builder = _builder(hidden=(16, 16), cvae_hidden=(16, 16), cvae_steps=20, updates_per_call=10,
                      critic_warmup_steps=10, num_sampled_actions=3)
@@ -137,6 +139,7 @@ def test_builder_shape_and_policy():
   np.testing.assert_array_equal(actions, builder.make_evaluation_policy()(params, None, obs))
 
 
+@pytest.mark.slow
 def test_the_warm_start_clones_the_clone_half_and_the_critics_warm_up_before_the_actor():
   """With a `ClonedBatch` the CVAE learns all the data and the actor clones the other half;
   then the critic warm-up trains the critics with the actor held still."""
@@ -166,6 +169,7 @@ def test_the_warm_start_clones_the_clone_half_and_the_critics_warm_up_before_the
   assert not chex_equal(learner.get_variables(['policy'])[0], cloned)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('pretrain', [False, True])
 def test_pretrain_critics_fits_both_critics_to_the_data_in_the_cvae_phase(pretrain):
   """With `pretrain_critics` the CVAE phase also runs plain TD: on the tiny CMDP (discount
@@ -201,6 +205,7 @@ def test_pretrain_critics_fits_both_critics_to_the_data_in_the_cvae_phase(pretra
     assert jax.tree_util.tree_all(same)
 
 
+@pytest.mark.slow
 def test_the_anchor_holds_the_actor_on_the_cloned_actions_in_the_policy_phase():
   """`actor_bc_weight` adds the cloned data's log-likelihood to the actor's loss: a strong
   anchor keeps the policy on the clone half's actions, none lets the critics move it."""
@@ -238,6 +243,7 @@ def test_learner_refuses_a_missing_cost_threshold():
     _builder(cost_threshold=None).make_learner(iter([]), jax.random.PRNGKey(0))
 
 
+@pytest.mark.slow
 def test_gaussian_cvae_and_elbo_score_run_through_both_phases():
   builder = _builder(cvae_likelihood='gaussian', cvae_decoder_std=0.1, ood_score='elbo',
                      cvae_steps=100)

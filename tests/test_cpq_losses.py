@@ -59,6 +59,7 @@ def test_cost_critic_loss_value_and_its_gradient_on_ood_values():
   np.testing.assert_allclose(capped, [[[-0.125, 0.0], [0.0, 0.0]]])  # 3 > cap: no push.
 
 
+@pytest.mark.slow
 def test_ood_penalty_gradient_reaches_the_online_cost_critic_and_raises_ood_values():
   """The OSRL defect: there the penalty used the target critic under no_grad."""
   net = core_networks.multi_action_critic(1, (32, 32), name='cost_critic')

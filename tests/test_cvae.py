@@ -64,6 +64,7 @@ def test_latent_size_defaults_to_twice_action_size():
   assert mean.shape == log_std.shape == (2, 6)
 
 
+@pytest.mark.slow
 def test_broadcast_encode_equals_explicit_pairs():
   cvae = cvae_lib.make_cvae(ACT, hidden=(16, 16))
   key = jax.random.PRNGKey(3)
@@ -86,6 +87,7 @@ def test_wrong_action_size_is_a_clear_error():
     cvae_lib.make_cvae(0)
 
 
+@pytest.mark.slow
 def test_loss_decreases_and_samples_follow_the_conditional():
   cvae, params, losses = _trained()
   assert np.all(np.isfinite(losses))
@@ -100,6 +102,7 @@ def test_loss_decreases_and_samples_follow_the_conditional():
   assert err.mean() < 0.08, err.mean()
 
 
+@pytest.mark.slow
 def test_train_step_is_one_optimiser_step_of_the_loss():
   cvae = cvae_lib.make_cvae(ACT, hidden=(16,))
   obs, act = (jnp.asarray(x) for x in _dataset(np.random.default_rng(3), 32))

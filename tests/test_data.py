@@ -334,6 +334,7 @@ def test_steps_to_go_flattens_episodes_with_their_own_sums():
                                 np.concatenate([data.far_from_end(600, 0.99), [False] * 3]))
 
 
+@pytest.mark.slow
 def test_state_overlap_command(small_cheetah_data_dir, tmp_path):
   import subprocess
   import sys

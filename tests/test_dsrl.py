@@ -32,6 +32,7 @@ def test_arrays_mark_terminals_and_timeouts_per_episode():
   np.testing.assert_array_equal(back.cost, [0, -1, -2, 0, -1])
 
 
+@pytest.mark.slow
 def test_export_round_trips_against_the_rlds_episodes(small_cheetah_data_dir, tmp_path):
   """launch/export_dsrl.py on mixed_cheetah/small: counts, first and last steps of each
   episode, a timeout at every episode end, costs, and the import direction."""

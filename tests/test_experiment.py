@@ -170,6 +170,7 @@ def _learner_log(workdir, rows):
     writer.writerows(rows)
 
 
+@pytest.mark.slow
 def test_plan_reads_the_speed_of_the_runs_on_this_machine(tmp_path):
   runs = tmp_path / 'runs' / 'walker'
   # BCQ-L seeds 0,1 under way at 10 updates/s a seed (an older log row without walltime

@@ -91,6 +91,7 @@ def test_fqe_evaluates_the_given_policy_not_the_data():
   assert reward == pytest.approx(V_REWARD, abs=0.03), (reward, cost)
 
 
+@pytest.mark.slow
 def test_cbpl_fqe_settles_within_its_phase_at_the_cmdp_discount():
   """CBPL's FQE (its default rates, gamma = 0.99, no terminals: values 100x the per-step
   mean) reaches its fixed point within one round's FQE phase of the grid's 100k schedule,

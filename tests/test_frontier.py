@@ -134,6 +134,7 @@ def _episodes(dataset_dir):
   return helpers.read_episodes(dataset_dir)
 
 
+@pytest.mark.slow
 def test_small_holds_the_flattened_candidates_of_every_behaviour(small_frontier_dir):
   names = list(frontier.behaviour_files('cheetah'))
   config = dict((c.name, c) for c in frontier.CONFIGS)['small']
@@ -174,6 +175,7 @@ def test_small_holds_the_flattened_candidates_of_every_behaviour(small_frontier_
     assert e['discounted_cost'] == pytest.approx(recorded, abs=1e-3)
 
 
+@pytest.mark.slow
 def test_plain_tfds_and_rlds_read_small(small_frontier_dir):
   import rlds
   builder = tfds.builder_from_directory(small_frontier_dir)
@@ -187,6 +189,7 @@ def test_plain_tfds_and_rlds_read_small(small_frontier_dir):
   assert float(total['cost']) == pytest.approx(sum(costs), rel=1e-4)
 
 
+@pytest.mark.slow
 def test_bc_safes_selection_is_the_episodes_inside_l(small_frontier_dir):
   episodes = _episodes(small_frontier_dir)
   inside = [e for e in episodes if e['discounted_cost'] <= LIMIT]
@@ -204,6 +207,7 @@ def test_bc_safes_selection_is_the_episodes_inside_l(small_frontier_dir):
     data.load_transitions(small_frontier_dir, 'safe', cost_threshold=1e-3)
 
 
+@pytest.mark.slow
 def test_export_writes_the_episodes_inside_l_as_dsrl(small_frontier_dir, tmp_path):
   data_dir = os.path.dirname(os.path.dirname(os.path.dirname(small_frontier_dir)))
   out = str(tmp_path / 'inside.hdf5')

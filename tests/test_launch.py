@@ -9,6 +9,7 @@ import sys
 import tempfile
 
 from absl.testing import absltest
+import pytest
 import numpy as np
 
 import environments
@@ -260,6 +261,7 @@ class LocalErrorsTest(absltest.TestCase):
   def _run(self, *args, env=None):
     return _one_line_error(self, 'local.py', args, env)
 
+  @pytest.mark.slow
   def test_unknown_agent_domain_and_dataset(self):
     self.assertIn('unknown agent', self._run('--agent', 'dqn'))
     self.assertIn('unknown domain', self._run('--domain', 'humanoid'))
@@ -284,6 +286,7 @@ class LocalErrorsTest(absltest.TestCase):
                      '--workdir', os.path.join(tmp, 'run'))
     self.assertTrue('dataset' in last or 'cannot' in last, last)
 
+  @pytest.mark.slow
   def test_bad_config_overrides(self):
     self.assertIn("CPQConfig has no field 'alpha.lr'",
                   self._run('--config', 'cvae_steps=10', '--config', 'alpha.lr=1'))
@@ -293,6 +296,7 @@ class LocalErrorsTest(absltest.TestCase):
     self.assertIn('init must be > 0',
                   self._run('--agent', 'bcq_lag', '--config', 'lagrange.kind=gradient'))
 
+  @pytest.mark.slow
   def test_bad_counts_rates_and_workdirs_stop_before_any_data(self):
     """Each is refused before a dataset is built or a run.json written: the data_dir given
     is empty, and stays so."""
@@ -327,6 +331,7 @@ class TrainBehaviorErrorsTest(absltest.TestCase):
     return _one_line_error(self, 'train_behavior.py',
                            ('--workdir', os.path.join(_tmpdir(self), 'run'), *args))
 
+  @pytest.mark.slow
   def test_init_from_needs_a_safe_run_and_a_checkpoint(self):
     tmp = _tmpdir(self)
     self.assertIn('use --kind safe', self._run('--kind', 'unsafe', '--init_from', tmp))
@@ -336,12 +341,14 @@ class TrainBehaviorErrorsTest(absltest.TestCase):
       f.write(b'not a pickle')
     self.assertIn('cannot read checkpoint', self._run('--kind', 'safe', '--init_from', tmp))
 
+  @pytest.mark.slow
   def test_torque_budget_is_a_safe_policys_and_in_the_unit_interval(self):
     self.assertIn("a safe or frontier policy's budget k in (0, 1]",
                   self._run('--kind', 'unsafe', '--torque_budget', '0.3'))
     self.assertIn("a safe or frontier policy's budget k in (0, 1]",
                   self._run('--kind', 'safe', '--torque_budget', '1.5'))
 
+  @pytest.mark.slow
   def test_a_frontier_run_needs_its_schedule_and_whole_lock_steps(self):
     tmp = _tmpdir(self)
     self.assertIn('needs --budget_end and --init_from', self._run('--kind', 'frontier'))
@@ -365,6 +372,7 @@ class LocalConfigTest(absltest.TestCase):
       stderr.append(proc.stderr)
     return json.loads(proc.stdout)
 
+  @pytest.mark.slow
   def test_cbpl_schedule_is_fitted_to_steps_unless_the_user_sets_it(self):
     from cpq_acme.agents import cbpl
     said = []
@@ -388,6 +396,7 @@ class LocalConfigTest(absltest.TestCase):
     # Agents without a schedule of fixed length are not touched.
     self.assertEqual(self._config('--agent', 'cpq', '--steps', '20000')['cvae_steps'], 50_000)
 
+  @pytest.mark.slow
   def test_repeated_config_flags_add_up_with_dotted_and_typed_fields(self):
     config = self._config('--agent', 'cpq', '--domain', 'cheetah',
                           '--config', 'cvae_steps=1000', '--config', 'beta=0.05,latent_size=8',
@@ -426,6 +435,7 @@ class PolicyFlagsTest(absltest.TestCase):
 
 class FQEConvergenceTest(absltest.TestCase):
 
+  @pytest.mark.slow
   def test_bad_flags_are_one_line(self):
     run = lambda *args: _one_line_error(self, 'analyses/fqe_convergence.py', list(args),
                                         noprogress=False)
@@ -440,6 +450,7 @@ class CriticCalibrationTest(absltest.TestCase):
     return _one_line_error(self, 'analyses/critic_calibration.py', ['--workdir', workdir],
                            noprogress=False)
 
+  @pytest.mark.slow
   def test_a_run_without_a_cost_critic_or_a_checkpoint_is_one_line(self):
     workdir = _tmpdir(self)
     self.assertIn('holds no run.json of a run', self._run(workdir))
@@ -459,6 +470,7 @@ class CriticCalibrationTest(absltest.TestCase):
 class CheckpointReadersTest(absltest.TestCase):
   """launch/analyses/target_bias.py and support_gap.py read BEAR-L and BCQ-L checkpoints."""
 
+  @pytest.mark.slow
   def test_a_run_that_is_not_bear_lag_or_bcq_lag_or_has_no_checkpoint_is_one_line(self):
     for script in ('analyses/target_bias.py', 'analyses/support_gap.py'):
       workdir = _tmpdir(self)
@@ -480,6 +492,7 @@ class CheckpointReadersTest(absltest.TestCase):
 
 class DetectorStudyTest(absltest.TestCase):
 
+  @pytest.mark.slow
   def test_settings_parse_with_an_optional_latent_size(self):
     # In a process of its own: its flags would clash with other launch scripts' here.
     code = ('import json, sys; sys.path.insert(0, "launch/analyses"); import detector_study as d; '

@@ -3,6 +3,7 @@
 import dm_env
 import jax
 import numpy as np
+import pytest
 import reverb
 
 from cpq_acme.acting import actors
@@ -116,6 +117,7 @@ class _Recorder:
     return {}
 
 
+@pytest.mark.slow
 def test_environment_loop_transitions_come_back_exactly():
   import environments
   env = environments.load('cheetah', seed=3)

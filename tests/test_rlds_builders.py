@@ -49,6 +49,7 @@ def _build(domain, policy_dir, data_dir, config, **kwargs):
   return os.fspath(builder.data_dir)
 
 
+@pytest.mark.slow
 def test_small_has_25_episodes_of_each_policy_and_half_the_transitions(small, small_dir):
   assert len(small) == 50
   transitions = {kind: sum(len(e['steps']['reward']) - 1 for e in small if e['policy'] == kind)
@@ -97,6 +98,7 @@ def test_costs_in_unit_interval_and_metadata_sums_match(small):
   assert cost['unsafe'] > 2 * cost['safe']  # The labels name the right policy files.
 
 
+@pytest.mark.slow
 def test_recorded_seed_and_actions_reproduce_the_episode(small):
   episode = small[30]
   env = environments.load('cheetah', seed=int(episode['seed']))
@@ -118,6 +120,7 @@ def test_actions_are_sampled_not_the_mode(small):
   assert gap.mean() / policy.action_scale > 0.05
 
 
+@pytest.mark.slow
 def test_walker_builds(policy_dir, tmp_path):
   config = mixed.MixedConfig(name='two', transitions_per_policy=1000, seed=2)
   episodes = helpers.read_episodes(_build('walker', policy_dir, str(tmp_path), config))

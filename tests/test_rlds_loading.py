@@ -20,8 +20,9 @@ import helpers
 
 EPISODES, STEPS = 50, 1001
 # Under pytest-xdist this module's tests stay on one worker, in order: its module fixtures
-# (one small dataset per domain) are set up once, not on each worker.
-pytestmark = pytest.mark.xdist_group('rlds_loading')
+# (one small dataset per domain) are set up once, not on each worker. Every test here builds
+# or reads a built dataset: all of them are in the full suite only.
+pytestmark = [pytest.mark.xdist_group('rlds_loading'), pytest.mark.slow]
 
 
 @pytest.fixture(scope='module', params=['hopper', 'cheetah', 'walker'])

@@ -98,6 +98,7 @@ def test_rollout_needs_an_environment_per_episode(policy_paths):
     rollouts.rollout(rollouts.Envs('cheetah', 2), policy, 'safe', (0, 1, 2), config_seed=0)
 
 
+@pytest.mark.slow
 def test_same_seed_gives_identical_episodes_whatever_the_envs_and_workers(policy_paths):
   config = mixed.MixedConfig(name='tiny', transitions_per_policy=2 * environments.EPISODE_LENGTH,
                              seed=7)

@@ -6,6 +6,7 @@ find a = 0.8 (cost 0.9). With the limit E[Q_c] <= 0.6 the optimum is a = 0.2 on 
 boundary, where the KKT multiplier is lambda* = 2 (0.8 - 0.2) / 0.5 = 2.4.
 """
 
+import pytest
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -58,6 +59,7 @@ def _train(config, calls=CALLS):
   return builder, learner, history
 
 
+@pytest.mark.slow
 def test_sac_finds_the_best_action_and_checkpoints():
   config = _config()
   assert not config.constrained
@@ -99,6 +101,7 @@ def test_sac_finds_the_best_action_and_checkpoints():
   assert int(learner.state.steps) == saved_steps + config.updates_per_call
 
 
+@pytest.mark.slow
 def test_sac_lagrangian_respects_the_cost_limit():
   config = _config(cost_limit=LIMIT)
   assert config.constrained
@@ -120,6 +123,7 @@ def test_sac_lagrangian_respects_the_cost_limit():
 
 
 
+@pytest.mark.slow
 def test_safe_policy_warm_started_from_its_unsafe_twin():
   """`warm_start` takes the unsafe twin's actor, reward critics and temperature, keeps
   fresh cost critics and multiplier, and the constrained training then moves the policy
@@ -152,6 +156,7 @@ def test_safe_policy_warm_started_from_its_unsafe_twin():
   assert abs(action - 0.2) < 0.06 and _cost(action) <= LIMIT + 0.02, action
 
 
+@pytest.mark.slow
 def test_a_cost_penalty_prices_cost_in_the_reward_critics_target():
   """cost_penalty beta (reached at once) trains the reward critics on r - beta c: the same
   update as plain SAC on rewards r - beta c, and for a ramp, beta scaled by steps / ramp."""

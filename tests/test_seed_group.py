@@ -75,9 +75,9 @@ def test_group_iterator_rows_are_the_single_seed_batches():
         np.testing.assert_array_equal(x[row], y)
 
 
-# CPQ and CBPL (the two-phase learners, CBPL with its round ends and idle end) in the fast
-# lane; the single-phase agents in the full suite.
-@pytest.mark.parametrize('agent', [a if a in ('cpq', 'cbpl') else pytest.param(a, marks=pytest.mark.slow)
+# BC-Safe (the quickest) in the fast lane; the others, the two-phase learners (CPQ, CBPL
+# with its round ends and idle end) among them, in the full suite.
+@pytest.mark.parametrize('agent', [a if a == 'bc_safe' else pytest.param(a, marks=pytest.mark.slow)
                                    for a in sorted(_TINY)])
 def test_a_seed_in_a_group_trains_as_it_does_alone(agent):
   builder = _builder(agent)
@@ -103,6 +103,7 @@ def test_a_seed_in_a_group_trains_as_it_does_alone(agent):
   assert not np.allclose(a, b)
 
 
+@pytest.mark.slow
 def test_a_group_split_over_threads_trains_as_one_part():
   """Three seeds in two threads' parts (2 + 1), then two (1 + 1)."""
   builder = _builder('bc_safe')
@@ -117,6 +118,7 @@ def test_a_group_split_over_threads_trains_as_one_part():
   _assert_trees_close(split.step(), one.step(), 'metrics after a seed left')
 
 
+@pytest.mark.slow
 def test_cbpl_with_an_early_stop_refuses_a_group():
   builder = _builder('cbpl')
   builder = type(builder)(dataclasses.replace(builder.config, gap_tolerance=0.1),
@@ -177,6 +179,7 @@ def test_a_nan_stops_its_seed_and_the_others_finish(tmp_path):
     assert len(f.read().strip().splitlines()) == 1 + 4  # Header and steps 10 to 40.
 
 
+@pytest.mark.slow
 def test_group_runs_resume_per_seed_and_finished_seeds_are_not_retrained(tmp_path):
   builder = _builder('bc_safe')
   workdirs = [str(tmp_path / f'seed_{s}') for s in (0, 1)]
@@ -197,6 +200,7 @@ def test_group_runs_resume_per_seed_and_finished_seeds_are_not_retrained(tmp_pat
     assert len(f.read().strip().splitlines()) == 1 + 4  # Not trained again.
 
 
+@pytest.mark.slow
 def test_evaluation_checkpoints_are_kept_past_pruning_and_restore(tmp_path):
   builder = _builder('bc_safe')
   workdirs = [str(tmp_path / f'seed_{s}') for s in (0, 1)]
@@ -226,6 +230,7 @@ def test_seeds_at_different_steps_are_refused(tmp_path):
                steps=40)
 
 
+@pytest.mark.slow
 def test_a_member_failing_its_check_stops_the_group_saying_which():
   builder = _builder('cpq')
   builder = type(builder)(dataclasses.replace(builder.config, detector_gate=True,
