@@ -634,6 +634,8 @@ def main(argv):
     report(DOMAINS, data_dir)  # Every domain's committed groups, not only this call's.
   except errors.UserError as e:
     sys.exit(f'error: {e}')
+  except KeyboardInterrupt:
+    sys.exit('interrupted: run the same command again to resume from the last checkpoints')
 
 
 if __name__ == '__main__':
