@@ -448,7 +448,7 @@ def return_floor(rows, references):
   """The return a learner must reach to count as earning more than BC-Safe: BC-Safe's final
   return plus FLOOR_SPAN of the two behaviours' return span (so that noise around BC-Safe's
   return does not count); None without a BC-Safe row."""
-  safe = [r['episode_return'] for r in rows if r['agent'] == 'bc_safe']
+  safe = [r['episode_return'] for r in rows if registry.is_reference(r['agent'])]
   if not safe:
     return None
   return safe[0] + FLOOR_SPAN * (references['behaviour_return_high'] -
