@@ -59,41 +59,57 @@ def _local(data_dir, workdir, agent, *args):
   return proc.stdout.strip().splitlines()[-1]
 
 
-def _analysis(script):
-  return os.path.join(_ROOT, 'launch', 'analyses', script)
+# A replayed evaluation gives the logged figures to float32 precision: the run compiled
+# its policy with LLVM's optimisation off (conftest's quick compiles), the analyses in this
+# process compile it with XLA's default, and the sums of 1000 steps differ by ~1e-9.
+_REPLAY_RTOL = 1e-6
+
+# The analyses of a saved run are called in this process (their command lines,
+# launch/analyses/, are flags around these calls; test_launch runs them for their errors, and
+# target_bias's --checkpoints through its command line below), which saves a process's start
+# (importing TensorFlow and JAX, ~10 s of CPU) a call.
 
 
-def _calibration(workdir, data_dir, output, check=True):
-  """launch/analyses/critic_calibration.py on a smoke run: (the process, the rows of `output`)."""
-  proc = subprocess.run(
-      [sys.executable, _analysis('critic_calibration.py'), '--workdir', workdir, '--data_dir',
-       data_dir, '--states', '300', '--output', output],
-      capture_output=True, text=True, timeout=300)
-  if not check:
-    return proc, None
-  assert proc.returncode == 0, proc.stderr[-3000:]
+def _calibration(workdir, data_dir, output, capsys):
+  """critic_calibration on a smoke run: (what it printed, the rows of `output`)."""
+  from cpq_acme.analyses import critic_calibration
+  capsys.readouterr()
+  critic_calibration.calibrate(workdir, data_dir, 300, output)
   with open(output, newline='') as f:
-    return proc, list(csv.DictReader(f))
+    return capsys.readouterr().out, list(csv.DictReader(f))
 
 
-def _target_bias(workdir, data_dir, output, *args):
-  """launch/analyses/target_bias.py on a BEAR-L or BCQ-L smoke run: the rows of `output`."""
-  proc = subprocess.run(
-      [sys.executable, _analysis('target_bias.py'), '--workdir', workdir, '--data_dir', data_dir,
-       '--states', '300', '--output', output, *args],
-      capture_output=True, text=True, timeout=300)
-  assert proc.returncode == 0, proc.stderr[-3000:]
+def _target_bias(workdir, data_dir, output, checkpoints=None, command_line=False):
+  """target_bias on a BEAR-L or BCQ-L smoke run (in this process, or `command_line`):
+  the rows of `output`."""
+  if command_line:
+    proc = subprocess.run(
+        [sys.executable, os.path.join(_ROOT, 'launch', 'analyses', 'target_bias.py'),
+         '--workdir', workdir, '--data_dir', data_dir, '--states', '300', '--output', output,
+         *(['--checkpoints', checkpoints] if checkpoints else [])],
+        capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+  else:
+    from cpq_acme.analyses import target_bias
+    target_bias.analyse(workdir, data_dir, 300, output, checkpoints)
   with open(output, newline='') as f:
     return [dict(r, run='') for r in csv.DictReader(f)]
 
 
+def _assert_same_rows(rows, want):
+  assert [list(r.items())[:9] for r in rows] == [list(r.items())[:9] for r in want]
+  for row, expected in zip(rows, want):
+    assert row.keys() == expected.keys()
+    for key, value in expected.items():
+      if row[key] != value:
+        assert float(row[key]) == pytest.approx(float(value), rel=_REPLAY_RTOL, abs=1e-6), (
+            key, row)
+
+
 def _support_gap(workdir, data_dir, output):
-  """launch/analyses/support_gap.py on a BEAR-L smoke run: the rows of `output`."""
-  proc = subprocess.run(
-      [sys.executable, _analysis('support_gap.py'), '--workdir', workdir, '--data_dir', data_dir,
-       '--states', '300', '--output', output],
-      capture_output=True, text=True, timeout=300)
-  assert proc.returncode == 0, proc.stderr[-3000:]
+  """support_gap on a BEAR-L or BCQ-L smoke run: the rows of `output`."""
+  from cpq_acme.analyses import support_gap
+  support_gap.analyse(workdir, data_dir, 300, output=output)
   with open(output, newline='') as f:
     return list(csv.DictReader(f))
 
@@ -149,7 +165,7 @@ def test_every_agent_has_a_smoke_configuration():
 
 @pytest.mark.slow
 @pytest.mark.parametrize('agent', sorted(_TINY))
-def test_agent_trains_evaluates_logs_and_resumes(agent, data_dir, tmp_path):
+def test_agent_trains_evaluates_logs_and_resumes(agent, data_dir, tmp_path, capsys):
   workdir = str(tmp_path / agent)
   # The target_bias agents keep every evaluation's checkpoint, for it over training (below).
   final = _local(data_dir, workdir, agent,
@@ -170,15 +186,14 @@ def test_agent_trains_evaluates_logs_and_resumes(agent, data_dir, tmp_path):
   assert settings['agent'] == agent and settings['dataset'] == 'mixed_cheetah/small'
 
   if agent in _POLICY_FLAGS:  # Its policy's OOD shares at each behaviour's states (a diagnosis).
-    proc = subprocess.run(
-        [sys.executable, _analysis('policy_flags.py'), '--workdir', workdir, '--data_dir', data_dir,
-         '--states', '500'],  # The dataset: the run's own.
-        capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    lines = [l for l in proc.stdout.splitlines() if 'flagged' in l]
-    assert len(lines) == 2 and "safe policy's states" in lines[0], proc.stdout
-    critic = [l for l in proc.stdout.splitlines() if 'Q_c there' in l]
-    assert len(critic) == 2, proc.stdout
+    from cpq_acme.analyses import policy_flags
+    capsys.readouterr()
+    policy_flags.report(workdir, None, data_dir, 500)  # The dataset: the run's own.
+    out = capsys.readouterr().out
+    lines = [l for l in out.splitlines() if 'flagged' in l]
+    assert len(lines) == 2 and "safe policy's states" in lines[0], out
+    critic = [l for l in out.splitlines() if 'Q_c there' in l]
+    assert len(critic) == 2, out
     for line in critic:  # Two finite Q_c means and a share of states in [0, 100] %.
       match = re.search(
           r"data actions ([^,\s]+), the policy's ([^;\s]+); mask safe at ([^%\s]+)%", line)
@@ -187,11 +202,11 @@ def test_agent_trains_evaluates_logs_and_resumes(agent, data_dir, tmp_path):
       assert math.isfinite(q_data) and math.isfinite(q_policy) and 0 <= share <= 100, line
 
   if agent in _CRITIC_CALIBRATION:  # The cost critic against the costs that followed.
-    proc, (row,) = _calibration(workdir, data_dir, str(tmp_path / 'calibration.csv'))
+    out, (row,) = _calibration(workdir, data_dir, str(tmp_path / 'calibration.csv'), capsys)
     # The replayed evaluation is the one logged at the checkpoint's step.
     assert int(row['learner_steps']) == _STEPS and int(row['episodes']) == 2, row
     assert float(row['discounted_cost']) == pytest.approx(float(rows[-1]['discounted_cost']),
-                                                          rel=1e-9)
+                                                          rel=_REPLAY_RTOL)
     assert float(row['logged_discounted_cost']) == float(rows[-1]['discounted_cost'])
     assert int(row['policy_states']) == 2 * (1000 - 459 + 1)
     for name in ('start_q_cost', 'start_q_cost_min', 'policy_states_q_cost',
@@ -202,7 +217,7 @@ def test_agent_trains_evaluates_logs_and_resumes(agent, data_dir, tmp_path):
     assert float(row['safe_cost_to_go']) < float(row['unsafe_cost_to_go'])  # The two behaviours.
     assert float(row['data_q_cost_policy']) == pytest.approx(
         (float(row['safe_q_cost_policy']) + float(row['unsafe_q_cost_policy'])) / 2)
-    assert 'replayed (2 episodes)' in proc.stdout, proc.stdout
+    assert 'replayed (2 episodes)' in out, out
 
   steps = sorted(int(re.search(r'(\d+)\.pkl$', p).group(1))  # The kept checkpoints'.
                  for p in glob.glob(os.path.join(workdir, 'checkpoints', 'ckpt_*.pkl')))
@@ -220,16 +235,17 @@ def test_agent_trains_evaluates_logs_and_resumes(agent, data_dir, tmp_path):
       for name in ('q_cost_data', 'cost_to_go', 'next_cost_data', 'next_cost_mean',
                    'policy_gap', 'next_cost_spread'):
         assert math.isfinite(float(row[name])), (name, row)
-    # One checkpoint copied elsewhere (--checkpoints) gives that step's rows, figure for figure.
+    # One checkpoint copied elsewhere (--checkpoints) gives that step's rows, figure for figure
+    # (to float32 precision where the command line compiled them, _REPLAY_RTOL).
     copies = tmp_path / 'copies'
     copies.mkdir()
     name = f'ckpt_{steps[0]:012d}.pkl'
     os.link(os.path.join(workdir, 'checkpoints', name), copies / name)
-    alone = _target_bias(workdir, data_dir, str(tmp_path / 'alone.csv'), '--checkpoints',
-                         str(copies))
-    assert alone == bias[:2]
+    alone = _target_bias(workdir, data_dir, str(tmp_path / 'alone.csv'), str(copies),
+                         command_line=agent == _TARGET_BIAS[0])
+    _assert_same_rows(alone, bias[:2])
     # --keep_evaluation_checkpoints kept the evaluations' (20 and 40 here), the same files.
-    kept = _target_bias(workdir, data_dir, str(tmp_path / 'kept.csv'), '--checkpoints',
+    kept = _target_bias(workdir, data_dir, str(tmp_path / 'kept.csv'),
                         os.path.join(workdir, 'evaluation_checkpoints'))
     assert [(int(r['learner_steps']), r['behaviour']) for r in kept] == [
         (s, b) for s in (20, 40) for b in ('safe', 'unsafe')], kept
@@ -264,18 +280,18 @@ def test_agent_trains_evaluates_logs_and_resumes(agent, data_dir, tmp_path):
       # The replay is the evaluation logged at that step, episode for episode.
       (logged,) = [r for r in rows if int(float(r['learner_steps'])) == step]
       assert float(policy['replay_discounted_cost']) == pytest.approx(
-          float(logged['discounted_cost']), rel=1e-9)
+          float(logged['discounted_cost']), rel=_REPLAY_RTOL)
       assert float(policy['replay_return']) == pytest.approx(float(logged['episode_return']),
-                                                              rel=1e-9)
+                                                              rel=_REPLAY_RTOL)
 
   if agent in _ITERATE_CALIBRATION:  # Each iterate alone beside its FQE values; the last one's
     # FQE network as its critic.
-    proc, iterates = _calibration(workdir, data_dir, str(tmp_path / 'iterates.csv'))
+    out, iterates = _calibration(workdir, data_dir, str(tmp_path / 'iterates.csv'), capsys)
     assert [int(r['iterate']) for r in iterates] == [1, 2], iterates  # num_rounds=2.
     logged = float(rows[-1]['discounted_cost'])
     for row in iterates:
       assert int(row['learner_steps']) == _STEPS and int(row['episodes']) == 2, row
-      assert float(row['mixture_discounted_cost']) == pytest.approx(logged, rel=1e-9)
+      assert float(row['mixture_discounted_cost']) == pytest.approx(logged, rel=_REPLAY_RTOL)
       assert math.isfinite(float(row['fqe_cost_value'])) and float(row['multiplier']) > 0, row
     # The mixture's 2 episodes were each drawn from one iterate, which replays them alone.
     assert sum(int(r['drawn_episodes']) for r in iterates) == 2
@@ -288,14 +304,13 @@ def test_agent_trains_evaluates_logs_and_resumes(agent, data_dir, tmp_path):
                  'unsafe_q_cost_policy', 'data_q_cost_policy', 'unsafe_cost_to_go'):
       assert math.isfinite(float(last[name])), (name, last)
     assert int(last['policy_states']) == 2 * (1000 - 459 + 1)
-    assert "the mixture's evaluation 2 replayed (2 episodes)" in proc.stdout, proc.stdout
+    assert "the mixture's evaluation 2 replayed (2 episodes)" in out, out
     # A critics' table is not this one: appending to it is refused in one line, at once.
     critics_table = tmp_path / 'critics.csv'
     critics_table.write_text('run,agent,domain,dataset,seed,learner_steps\n')
-    again, _ = _calibration(workdir, data_dir, str(critics_table), check=False)
-    assert again.returncode != 0 and 'Traceback' not in again.stderr, again.stderr
-    last_line = again.stderr.strip().splitlines()[-1]
-    assert last_line.startswith('error: ') and 'holds a table of other columns' in last_line
+    from cpq_acme.analyses import common, critic_calibration
+    with pytest.raises(common.AnalysisError, match='holds a table of other columns'):
+      critic_calibration.calibrate(workdir, data_dir, 300, str(critics_table))
     assert critics_table.read_text() == 'run,agent,domain,dataset,seed,learner_steps\n'
 
   if agent not in _RESUMED:

@@ -252,8 +252,8 @@ def agents():
 def calibrate(workdir, data_dir=None, num_states=20_000, output=None):
   """(the rows, the table's fields) of the run of `workdir` at its newest checkpoint: one
   row (`FIELDS`) for an agent with a cost critic, one per iterate (`ITERATE_FIELDS`) for a
-  mixture of iterates, printed as they come. An `output` table of other fields is refused
-  before the work."""
+  mixture of iterates, printed as they come and appended to `output` (a table of other
+  fields is refused before the work)."""
   from cpq_acme.acting import behaviour_policy  # pylint: disable=g-import-not-at-top
   from cpq_acme.agents import saved_runs
   from cpq_acme.datasets import data
@@ -291,4 +291,9 @@ def calibrate(workdir, data_dir=None, num_states=20_000, output=None):
                            if 'iterate_calibration' in registry.analyses(saved.agent)
                            else (_calibrate_critic, FIELDS))
   common.check_output(output, fields)  # Refused before the work, not after it.
-  return calibrate_run(run, make_evaluator, dataset_dir, num_states), fields
+  rows = calibrate_run(run, make_evaluator, dataset_dir, num_states)
+  if output:
+    from cpq_acme.utils import loggers  # pylint: disable=g-import-not-at-top
+    for row in rows:
+      loggers.append_row(output, fields, row)
+  return rows, fields

@@ -186,3 +186,25 @@ def rows(workdir, run, halves, samples, replay=True, checkpoints=None):
       yield common.checkpoint_row(
           workdir, saved, behaviour, **replayed,
           **figures(state, variables, obs, action, jax.random.PRNGKey(saved.step)))
+
+
+def analyse(workdir, data_dir=None, num_states=10_000, samples=0, replay=True, output=None,
+            checkpoints=None):
+  """What `launch/analyses/support_gap.py` does: the rows of the run of `workdir` at each of
+  its checkpoints (or those of `checkpoints`), printed as they come and appended to `output`
+  (a table of other fields is refused before the work)."""
+  from cpq_acme.utils import loggers  # pylint: disable=g-import-not-at-top
+  names = agents()
+  settings = common.run_settings(workdir, names, common.run_description(names))
+  if samples < 0:
+    raise common.AnalysisError(f'--samples must be >= 0, got {samples}')
+  run, dataset_dir = common.load_run(workdir, settings, names, checkpoints, data_dir, output,
+                                     FIELDS)
+  halves = behaviour_states(dataset_dir, num_states)
+  table = []
+  for row in rows(workdir, run, halves, samples, replay, checkpoints):
+    print(line(row))
+    if output:
+      loggers.append_row(output, FIELDS, row)
+    table.append(row)
+  return table

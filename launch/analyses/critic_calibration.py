@@ -67,15 +67,10 @@ def main(argv):
   del argv
   if not flags.FLAGS['verbosity'].present:  # TFDS's INFO lines only with --verbosity=0.
     logging.set_verbosity(logging.WARNING)
-  from cpq_acme.utils import loggers  # pylint: disable=g-import-not-at-top
   try:
-    rows, fields = critic_calibration.calibrate(_WORKDIR.value, _DATA_DIR.value, _STATES.value,
-                                                _OUTPUT.value)
+    critic_calibration.calibrate(_WORKDIR.value, _DATA_DIR.value, _STATES.value, _OUTPUT.value)
   except errors.UserError as e:
     sys.exit(f'error: {e}')
-  if _OUTPUT.value:
-    for row in rows:
-      loggers.append_row(_OUTPUT.value, fields, row)
 
 
 if __name__ == '__main__':

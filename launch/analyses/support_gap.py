@@ -79,20 +79,9 @@ def main(argv):
   del argv
   if not flags.FLAGS['verbosity'].present:  # TFDS's INFO lines only with --verbosity=0.
     logging.set_verbosity(logging.WARNING)
-  from cpq_acme.utils import loggers  # pylint: disable=g-import-not-at-top
-  workdir = _WORKDIR.value
   try:
-    settings = common.run_settings(workdir, _AGENTS, _WHAT)
-    if _SAMPLES.value < 0:
-      raise common.AnalysisError(f'--samples must be >= 0, got {_SAMPLES.value}')
-    run, dataset_dir = common.load_run(workdir, settings, _AGENTS, _CHECKPOINTS.value,
-                                       _DATA_DIR.value, _OUTPUT.value, support_gap.FIELDS)
-    halves = support_gap.behaviour_states(dataset_dir, _STATES.value)
-    for row in support_gap.rows(workdir, run, halves, _SAMPLES.value, _REPLAY.value,
-                                _CHECKPOINTS.value):
-      print(support_gap.line(row))
-      if _OUTPUT.value:
-        loggers.append_row(_OUTPUT.value, support_gap.FIELDS, row)
+    support_gap.analyse(_WORKDIR.value, _DATA_DIR.value, _STATES.value, _SAMPLES.value,
+                        _REPLAY.value, _OUTPUT.value, _CHECKPOINTS.value)
   except errors.UserError as e:
     sys.exit(f'error: {e}')
 

@@ -62,17 +62,9 @@ def main(argv):
   del argv
   if not flags.FLAGS['verbosity'].present:  # TFDS's INFO lines only with --verbosity=0.
     logging.set_verbosity(logging.WARNING)
-  from cpq_acme.utils import loggers  # pylint: disable=g-import-not-at-top
-  workdir = _WORKDIR.value
   try:
-    settings = common.run_settings(workdir, _AGENTS, _WHAT)
-    run, dataset_dir = common.load_run(workdir, settings, _AGENTS, _CHECKPOINTS.value,
-                                       _DATA_DIR.value, _OUTPUT.value, target_bias.FIELDS)
-    halves = target_bias.behaviour_transitions(dataset_dir, run.config.discount, _STATES.value)
-    for row in target_bias.rows(workdir, run, halves, _CHECKPOINTS.value):
-      print(target_bias.line(row))
-      if _OUTPUT.value:
-        loggers.append_row(_OUTPUT.value, target_bias.FIELDS, row)
+    target_bias.analyse(_WORKDIR.value, _DATA_DIR.value, _STATES.value, _OUTPUT.value,
+                        _CHECKPOINTS.value)
   except errors.UserError as e:
     sys.exit(f'error: {e}')
 
