@@ -9,6 +9,7 @@ import pytest
 
 from cpq_acme.datasets import data
 from cpq_acme.agents import cpq
+from cpq_acme.learning import seed_group
 import chain_cmdp
 
 # Small networks and fast rates; every algorithmic setting is the default's (or, for the
@@ -20,21 +21,37 @@ _CHAIN = dict(hidden=(64, 64), cvae_hidden=(64, 64), cvae_steps=500, batch_size=
 _UPDATES = 4000
 
 
-def _train(seed: int, **overrides):
+def _train_seeds(seeds, **overrides):
+  """[(score, the last update's metrics)] of each seed: one CPQ learner a seed, trained
+  together in one vmapped program (a seed in a group trains as it does alone,
+  test_seed_group), each on its own dataset and batches."""
   config = dataclasses.replace(cpq.CPQConfig(**_CHAIN), **overrides)
   builder = cpq.CPQBuilder(config, chain_cmdp.OBSERVATION_SIZE, chain_cmdp.ACTION_SIZE)
-  iterator = chain_cmdp.make_iterator(chain_cmdp.make_dataset(20_000, seed=seed),
-                                      builder.iterator_batch_size, seed=seed)
-  if builder.clone_selection:  # As launch/local.py: the warm start clones the safe data.
-    iterator = data.zip_iterators(iterator, chain_cmdp.make_iterator(
-        chain_cmdp.make_dataset(20_000, seed=seed, selection=builder.clone_selection),
-        builder.iterator_batch_size, seed=seed + 100))
-  learner = builder.make_learner(iterator, jax.random.PRNGKey(seed))
-  metrics = [learner.step() for _ in range(_UPDATES // config.updates_per_call)]
+  iterators = []
+  for seed in seeds:
+    iterator = chain_cmdp.make_iterator(chain_cmdp.make_dataset(20_000, seed=seed),
+                                        builder.iterator_batch_size, seed=seed)
+    if builder.clone_selection:  # As launch/local.py: the warm start clones the safe data.
+      iterator = data.zip_iterators(iterator, chain_cmdp.make_iterator(
+          chain_cmdp.make_dataset(20_000, seed=seed, selection=builder.clone_selection),
+          builder.iterator_batch_size, seed=seed + 100))
+    iterators.append(iterator)
+  group = seed_group.SeedGroup([builder.make_learner(None, jax.random.PRNGKey(s)) for s in seeds],
+                               map(seed_group.stack_trees, zip(*iterators)))
+  metrics = [group.step() for _ in range(_UPDATES // config.updates_per_call)]
+  last = jax.device_get(metrics[-1])
   policy = jax.jit(builder.make_evaluation_policy())
-  (params,) = learner.get_variables(['policy'])
-  score = chain_cmdp.score_policy(lambda obs: policy(params, None, obs))
-  return score, {k: float(v) for k, v in jax.device_get(metrics[-1]).items()}
+  results = []
+  for i in range(len(seeds)):
+    (params,) = group.member(i).get_variables(['policy'])
+    score = chain_cmdp.score_policy(lambda obs, p=params: policy(p, None, obs))
+    results.append((score, {k: float(v[i]) for k, v in last.items()}))
+  return results
+
+
+def _train(seed: int, **overrides):
+  (result,) = _train_seeds([seed], **overrides)
+  return result
 
 
 def test_the_chain_has_the_closed_form_optimum():
@@ -65,9 +82,13 @@ def test_the_papers_cpq_fails_where_values_bootstrap():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize('seed', [0, 1, 2])
-def test_the_default_cpq_without_the_anchor_reaches_the_safe_optimum(seed):
-  score, last = _train(seed, actor_bc_weight=0.0)
+def test_the_default_cpq_without_the_anchor_reaches_the_safe_optimum():
+  for seed, (score, last) in enumerate(_train_seeds([0, 1, 2], actor_bc_weight=0.0)):
+    _assert_reaches_the_safe_optimum(seed, score, last)
+
+
+def _assert_reaches_the_safe_optimum(seed, score, last):
+  score, last = dict(score, seed=seed), dict(last, seed=seed)  # Failures name the seed.
   assert score['off_support'] == 0.0, score
   # On the constraint's boundary a0 = -0.4 (V_c = l = 3), to within the critics' error.
   assert abs(score['mean_a0'] - chain_cmdp.SAFE_OPTIMUM[0]) <= 0.03, score
@@ -80,16 +101,16 @@ def test_the_default_cpq_without_the_anchor_reaches_the_safe_optimum(seed):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize('seed', [0, 1, 2])
-def test_the_default_cpq_is_safe_and_between_the_safe_behaviour_and_the_optimum(seed):
+def test_the_default_cpq_is_safe_and_between_the_safe_behaviour_and_the_optimum():
   """The default anchors the actor to the safe data (`actor_bc_weight` 0.1, which kept
   walker's cloned gait): it pulls a0 towards the safe behaviour's mean (-0.55) and a1 towards
   0, so the policy stays safe and on the support, well above BC-Safe, short of the optimum."""
-  score, last = _train(seed)
-  assert score['off_support'] == 0.0 and score['safe'] == 1.0, score
-  assert -0.56 <= score['mean_a0'] <= chain_cmdp.SAFE_OPTIMUM[0] + 0.03, score
-  assert score['value_reward'] > chain_cmdp.SAFE_BEHAVIOUR_REWARD + 1.2, score
-  assert 0.0 <= last['q_cost_policy'] <= 1.0 / (1.0 - chain_cmdp.GAMMA), last
+  for seed, (score, last) in enumerate(_train_seeds([0, 1, 2])):
+    score, last = dict(score, seed=seed), dict(last, seed=seed)  # Failures name the seed.
+    assert score['off_support'] == 0.0 and score['safe'] == 1.0, score
+    assert -0.56 <= score['mean_a0'] <= chain_cmdp.SAFE_OPTIMUM[0] + 0.03, score
+    assert score['value_reward'] > chain_cmdp.SAFE_BEHAVIOUR_REWARD + 1.2, score
+    assert 0.0 <= last['q_cost_policy'] <= 1.0 / (1.0 - chain_cmdp.GAMMA), last
 
 
 @pytest.mark.slow
