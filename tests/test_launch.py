@@ -468,26 +468,41 @@ class CriticCalibrationTest(absltest.TestCase):
 
 
 class CheckpointReadersTest(absltest.TestCase):
-  """launch/analyses/target_bias.py and support_gap.py read BEAR-L and BCQ-L checkpoints."""
+  """launch/analyses/target_bias.py and support_gap.py read BEAR-L and BCQ-L checkpoints; a
+  run they cannot read is one line (the command lines once, the library's calls beneath
+  them for each case)."""
 
   @pytest.mark.slow
   def test_a_run_that_is_not_bear_lag_or_bcq_lag_or_has_no_checkpoint_is_one_line(self):
-    for script in ('analyses/target_bias.py', 'analyses/support_gap.py'):
+    from cpq_acme import errors
+    from cpq_acme.analyses import support_gap
+    from cpq_acme.analyses import target_bias
+    for script, analyse in (('analyses/target_bias.py', target_bias.analyse),
+                            ('analyses/support_gap.py', support_gap.analyse)):
       workdir = _tmpdir(self)
-      run = lambda *args, s=script, w=workdir: _one_line_error(
-          self, s, ['--workdir', w, *args], noprogress=False)
-      self.assertIn('holds no run.json of a BCQ-L or BEAR-L run', run())
+      self.assertIn('holds no run.json of a BCQ-L or BEAR-L run', _one_line_error(
+          self, script, ['--workdir', workdir], noprogress=False))
+
+      def error(**kwargs):
+        with self.assertRaises(errors.UserError) as raised:
+          analyse(workdir, **kwargs)  # pylint: disable=cell-var-from-loop
+        message = str(raised.exception)
+        self.assertNotIn('\n', message)
+        return message
+
       with open(os.path.join(workdir, 'run.json'), 'w') as f:
         json.dump({'agent': 'cpq'}, f)
-      self.assertIn("a run of 'cpq'; this reads runs of bcq_lag, bear_lag", run())
+      self.assertIn("a run of 'cpq'; this reads runs of bcq_lag, bear_lag", error())
       with open(os.path.join(workdir, 'run.json'), 'w') as f:
         json.dump({'agent': 'bear_lag', 'domain': 'cheetah', 'dataset': 'mixed_cheetah/full',
                    'seed': 0, 'config': {'cost_threshold': 35.0}}, f)
-      self.assertIn('has no checkpoint', run())
+      self.assertIn('has no checkpoint', error())
       os.makedirs(os.path.join(workdir, 'checkpoints'))
-      self.assertIn('has no checkpoint', run())
-      self.assertIn('nowhere is not a directory of checkpoints', run('--checkpoints', 'nowhere'))
-    self.assertIn('--samples must be >= 0', run('--samples', '-1'))  # support_gap's.
+      self.assertIn('has no checkpoint', error())
+      self.assertIn('nowhere is not a directory of checkpoints', error(checkpoints='nowhere'))
+    self.assertIn('--samples must be >= 0', _one_line_error(  # support_gap's.
+        self, 'analyses/support_gap.py', ['--workdir', workdir, '--samples', '-1'],
+        noprogress=False))
 
 
 class DetectorStudyTest(absltest.TestCase):
