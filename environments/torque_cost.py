@@ -16,6 +16,7 @@ TimeStep alone, and a policy, which sees only `observation`, never sees it.
 from typing import Any, Callable, Optional
 
 import dm_env
+import mujoco
 from dm_env import specs
 import numpy as np
 
@@ -41,22 +42,49 @@ class _SubstepTorqueMeter:
   dm_control's `control.Environment.step` advances the physics with one call
   `physics.step(n_sub_steps)`; this meter runs those substeps one at a time so that
   the cost of each is read from `physics.data` right after it.
+
+  A substep is what `physics.step(1)` runs (dm_control's legacy step with an Euler
+  integrator, these domains': `mj_step2` then `mj_step1`), called on MuJoCo directly, and
+  dm_control's invalid-state check wraps the control step's substeps once rather than each
+  (MuJoCo's warning counters add up, so a warning in any substep still raises or logs as
+  before). The physics and the costs are the same, bit for bit; a walker step (10 substeps)
+  takes about half the time (`tests/test_environments.py` checks both against
+  `physics.step(1)`). Any other integrator or step mode takes `physics.step(1)` a substep.
   """
 
   def __init__(self, physics):
     self._physics = physics
     self._step = physics.step
+    # torque_cost's constants, read once (the same operations a substep, so the same bits).
+    self._gear = np.abs(physics.model.actuator_gear[:, 0])
+    self._gear_sum = np.sum(self._gear)
+    self._direct = (getattr(physics, 'legacy_step', False) and
+                    physics.model.opt.integrator == mujoco.mjtIntegrator.mjINT_EULER.value)
     self.reset()
 
   def reset(self) -> None:
     self.total = 0.0
     self.count = 0
 
+  def _cost(self) -> float:
+    torque = np.abs(self._gear * self._physics.data.actuator_force)
+    return float(np.sum(torque) / self._gear_sum)
+
   def __call__(self, nstep: int = 1) -> None:
-    for _ in range(nstep):
-      self._step(1)
-      self.total += torque_cost(self._physics)
-      self.count += 1
+    physics = self._physics
+    if not self._direct:
+      for _ in range(nstep):
+        self._step(1)
+        self.total += self._cost()
+        self.count += 1
+      return
+    model, data = physics.model.ptr, physics.data.ptr
+    with physics.check_invalid_state():
+      for _ in range(nstep):
+        mujoco.mj_step2(model, data)
+        mujoco.mj_step1(model, data)
+        self.total += self._cost()
+        self.count += 1
 
   def mean(self) -> float:
     return self.total / max(self.count, 1)

@@ -73,6 +73,24 @@ class TorqueCostTest(parameterized.TestCase):
       # the value read from physics.data after the step.
       np.testing.assert_allclose(cost, _independent_cost(env.physics), rtol=1e-9, atol=1e-12)
 
+
+  @parameterized.parameters(*DOMAINS)
+  def test_direct_substeps_are_physics_step_one_at_a_time(self, domain):
+    """The meter's substeps on MuJoCo directly give what `physics.step(1)` a substep gives:
+    the same observations, rewards and costs, bit for bit."""
+    direct, reference = environments.load(domain, seed=3), environments.load(domain, seed=3)
+    meter = reference.physics.step  # The wrapper's meter stands in for physics.step.
+    self.assertTrue(meter._direct)  # pylint: disable=protected-access
+    meter._direct = False  # pylint: disable=protected-access
+    spec = direct.action_spec()
+    rng = np.random.default_rng(3)
+    a, b = direct.reset(), reference.reset()
+    for _ in range(100):
+      action = rng.uniform(2 * spec.minimum, 2 * spec.maximum)
+      a, b = direct.step(action), reference.step(action)
+      np.testing.assert_array_equal(a.observation, b.observation)
+      self.assertEqual(a.reward, b.reward)
+    np.testing.assert_array_equal(direct.physics.data.qacc, reference.physics.data.qacc)
   @parameterized.parameters(*DOMAINS)
   def test_zero_action_costs_nothing(self, domain):
     env = environments.load(domain, seed=2)
