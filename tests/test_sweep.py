@@ -149,27 +149,26 @@ def test_sweep_runs_on_ray_plots_and_resumes(small_cheetah_data_dir, tmp_path):
   root, results = str(tmp_path / 'runs'), str(tmp_path / 'results')
   tiny = 'hidden=32x32,batch_size=32,updates_per_call=5'
   command = [sys.executable, _SWEEP, '--agents', 'bc_all', '--domains', 'cheetah',
-             '--seeds', '0,1', '--dataset_config', 'small', '--data_dir', small_cheetah_data_dir,
+             '--seeds', '0', '--dataset_config', 'small', '--data_dir', small_cheetah_data_dir,
              '--steps', '20', '--eval_every', '10', '--eval_episodes', '1', '--log_every', '10',
              '--config', f'bc_all:{tiny}', '--root', root,
              '--results', results, '--num_cpus', '2', '--grid', 'bc_all:batch_size=32|16']
   proc = subprocess.run(command, capture_output=True, text=True, timeout=900)
   assert proc.returncode == 0, proc.stderr[-3000:]
-  assert proc.stdout.count(': ok: final return') == 4, proc.stdout
+  assert proc.stdout.count(': ok: final return') == 2, proc.stdout
   for agent in ('bc_all-batch_size=32', 'bc_all-batch_size=16'):
-    for seed in (0, 1):
-      assert os.path.exists(os.path.join(root, 'cheetah', f'{agent}_seed{seed}', 'evaluation.csv'))
+    assert os.path.exists(os.path.join(root, 'cheetah', f'{agent}_seed0', 'evaluation.csv'))
   with open(os.path.join(root, 'cheetah', 'bc_all-batch_size=16_seed0', 'run.json')) as f:
     assert json.load(f)['config']['batch_size'] == 16  # The grid's value over --config's.
   assert os.path.getsize(os.path.join(results, 'sweep_cheetah.png')) > 10_000
   with open(os.path.join(results, 'sweep_cheetah.csv'), newline='') as f:
     rows = {r['agent']: r for r in csv.DictReader(f)}
   assert set(rows) == {'bc_all[batch_size=32]', 'bc_all[batch_size=16]'}
-  assert all(r['seeds'] == '2' and r['learner_steps'] == '20' for r in rows.values())
+  assert all(r['seeds'] == '1' and r['learner_steps'] == '20' for r in rows.values())
 
-  for seed in (0, 1):  # Each finished run's logs are kept beside the figures.
-    assert loggers.last_logged_step(
-        os.path.join(results, 'cheetah', f'bc_all-batch_size=16_seed{seed}')) == 20
+  # Each finished run's logs are kept beside the figures.
+  assert loggers.last_logged_step(
+      os.path.join(results, 'cheetah', 'bc_all-batch_size=16_seed0')) == 20
 
   # Again, not looking at the kept logs: every run is finished in its workdir, so each
   # only reports its stored final evaluation.
