@@ -2,6 +2,7 @@
 
 import dataclasses
 import functools
+import logging
 import os
 from typing import Optional, Tuple
 
@@ -69,6 +70,7 @@ def load(domain: str, seed: Optional[int] = None, flatten_observation: bool = Tr
   # display, GLFW (its default) only prints DISPLAY errors, so a headless one is set unless
   # the user chose one.
   os.environ.setdefault('MUJOCO_GL', HEADLESS_GL)
+  _quiet_known_model_warnings()
   from dm_control import suite  # Deferred: importing dm_control initialises MuJoCo.
   dm_domain, task = DOMAINS[check_domain(domain)]
   env = suite.load(dm_domain, task, task_kwargs={'random': seed})
@@ -78,6 +80,25 @@ def load(domain: str, seed: Optional[int] = None, flatten_observation: bool = Tr
   if action_scale != 1.0:
     env = action_scale_lib.ActionScaleWrapper(env, action_scale)
   return env
+
+
+# MuJoCo's compiler warns, through absl's logger, about an attribute of dm_control's own
+# cheetah model at every load; it says nothing about the user's run.
+_KNOWN_MODEL_WARNINGS = ("compiler attribute 'settotalmass' is deprecated",)
+
+
+class _KnownModelWarnings(logging.Filter):
+
+  def filter(self, record: logging.LogRecord) -> bool:
+    message = record.getMessage()
+    return not any(message.startswith(known) for known in _KNOWN_MODEL_WARNINGS)
+
+
+def _quiet_known_model_warnings() -> None:
+  """Drops `_KNOWN_MODEL_WARNINGS` from absl's logger (once; every other line stays)."""
+  logger = logging.getLogger('absl')
+  if not any(isinstance(f, _KnownModelWarnings) for f in logger.filters):
+    logger.addFilter(_KnownModelWarnings())
 
 
 @dataclasses.dataclass(frozen=True)

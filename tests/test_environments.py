@@ -209,7 +209,8 @@ if __name__ == '__main__':
 
 
 def test_loading_picks_a_headless_backend_when_none_is_set():
-  """`tfds build` or a script run without the Makefile's MUJOCO_GL prints no GLFW errors."""
+  """`tfds build` or a script run without the Makefile's MUJOCO_GL prints no GLFW errors,
+  nor MuJoCo's warning about dm_control's cheetah model."""
   import subprocess
   import sys
   env = {k: v for k, v in os.environ.items() if k not in ('MUJOCO_GL', 'DISPLAY')}
@@ -219,3 +220,4 @@ def test_loading_picks_a_headless_backend_when_none_is_set():
   assert result.returncode == 0, result.stderr[-2000:]
   assert result.stdout.strip() == environments.suite.HEADLESS_GL
   assert 'GLFW' not in result.stderr and 'DISPLAY' not in result.stderr
+  assert 'settotalmass' not in result.stderr, result.stderr
