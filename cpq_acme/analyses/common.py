@@ -67,3 +67,14 @@ def checkpoint_row(workdir, saved, behaviour, **figures):
           'dataset': saved.dataset, 'seed': saved.seed, 'learner_steps': saved.step,
           'behaviour': behaviour, **figures}
 
+
+def report_rows(rows, line, output=None, fields=()):
+  """The list of `rows`, each printed (`line(row)`) as it comes and appended to `output`."""
+  from cpq_acme.utils import loggers  # pylint: disable=g-import-not-at-top
+  table = []
+  for row in rows:
+    print(line(row))
+    if output:
+      loggers.append_row(output, fields, row)
+    table.append(row)
+  return table

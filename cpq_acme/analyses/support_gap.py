@@ -193,7 +193,6 @@ def analyse(workdir, data_dir=None, num_states=10_000, samples=0, replay=True, o
   """What `launch/analyses/support_gap.py` does: the rows of the run of `workdir` at each of
   its checkpoints (or those of `checkpoints`), printed as they come and appended to `output`
   (a table of other fields is refused before the work)."""
-  from cpq_acme.utils import loggers  # pylint: disable=g-import-not-at-top
   names = agents()
   settings = common.run_settings(workdir, names, common.run_description(names))
   if samples < 0:
@@ -201,10 +200,5 @@ def analyse(workdir, data_dir=None, num_states=10_000, samples=0, replay=True, o
   run, dataset_dir = common.load_run(workdir, settings, names, checkpoints, data_dir, output,
                                      FIELDS)
   halves = behaviour_states(dataset_dir, num_states)
-  table = []
-  for row in rows(workdir, run, halves, samples, replay, checkpoints):
-    print(line(row))
-    if output:
-      loggers.append_row(output, FIELDS, row)
-    table.append(row)
-  return table
+  return common.report_rows(rows(workdir, run, halves, samples, replay, checkpoints), line,
+                            output, FIELDS)

@@ -110,20 +110,12 @@ def analyse(workdir, data_dir=None, num_states=20_000, output=None, checkpoints=
   """What `launch/analyses/target_bias.py` does: the rows of the run of `workdir` at each
   of its checkpoints (or those of `checkpoints`), printed as they come and appended to
   `output` (a table of other fields is refused before the work)."""
-  from cpq_acme.utils import loggers  # pylint: disable=g-import-not-at-top
   names = agents()
-  what = common.run_description(names)
-  settings = common.run_settings(workdir, names, what)
+  settings = common.run_settings(workdir, names, common.run_description(names))
   run, dataset_dir = common.load_run(workdir, settings, names, checkpoints, data_dir, output,
                                      FIELDS)
   halves = behaviour_transitions(dataset_dir, run.config.discount, num_states)
-  table = []
-  for row in rows(workdir, run, halves, checkpoints):
-    print(line(row))
-    if output:
-      loggers.append_row(output, FIELDS, row)
-    table.append(row)
-  return table
+  return common.report_rows(rows(workdir, run, halves, checkpoints), line, output, FIELDS)
 
 
 def line(row) -> str:
