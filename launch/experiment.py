@@ -56,8 +56,8 @@ from absl import flags
 from absl import logging
 
 from cpq_acme import errors
-
 from cpq_acme.agents import registry
+from cpq_acme.utils import interrupts
 
 _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 AGENTS = registry.AGENTS
@@ -570,6 +570,7 @@ def _write_threshold_report(per_threshold):
 def main(argv):
   if len(argv) > 1:
     sys.exit(f"error: unexpected arguments {' '.join(argv[1:])}")
+  interrupts.stop_on_signals()
   if not flags.FLAGS['verbosity'].present:  # Library INFO lines only with --verbosity=0.
     logging.set_verbosity(logging.WARNING)
   import environments

@@ -43,6 +43,7 @@ from absl import logging
 
 from cpq_acme import errors
 from cpq_acme import experiments
+from cpq_acme.utils import interrupts
 
 _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -126,6 +127,7 @@ def run_config() -> experiments.RunConfig:
 def main(argv):
   if len(argv) > 1:
     sys.exit(f"error: unexpected arguments {' '.join(argv[1:])}")
+  interrupts.stop_on_signals()
   # The run prints its own progress; library INFO lines (TFDS, XLA backends) appear only
   # when asked for with --verbosity=0.
   if not flags.FLAGS['verbosity'].present:

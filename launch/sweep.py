@@ -42,6 +42,7 @@ from absl import flags
 from absl import logging
 
 from cpq_acme import errors
+from cpq_acme.utils import interrupts
 
 _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 GRID_DESIGNS = ('product', 'axes')
@@ -237,26 +238,30 @@ def _run_on_ray(todo, kept):
         f'{_CPUS_PER_RUN.value:g} a run); logs beside each workdir under {_RUN_ROOT.value}',
         flush=True)
   start, failed = time.time(), []
-  while pending:
-    done, _ = ray.wait(list(pending), num_returns=1)
-    run = pending.pop(done[0])
-    code, lines = ray.get(done[0])
-    elapsed = f'[{len(todo) - len(pending)}/{len(todo)}, {(time.time() - start) / 60:.1f} min]'
-    if code == 0:
-      for seed, workdir, line in zip(run['seeds'], run['workdirs'], lines):
-        if kept:
-          loggers.keep_run_logs(workdir, kept(run, workdir))
-        print(f"{elapsed} {run['domain']}/{run['agent']}_seed{seed}: ok: {line}", flush=True)
-    else:
-      print(f"{elapsed} {run['name']}: FAILED: {lines[-1]}", flush=True)
-      failed.append(run['name'])
-  ray.shutdown()
+  try:
+    while pending:
+      done, _ = ray.wait(list(pending), num_returns=1)
+      run = pending.pop(done[0])
+      code, lines = ray.get(done[0])
+      elapsed = (f'[{len(todo) - len(pending)}/{len(todo)}, '
+                 f'{(time.time() - start) / 60:.1f} min]')
+      if code == 0:
+        for seed, workdir, line in zip(run['seeds'], run['workdirs'], lines):
+          if kept:
+            loggers.keep_run_logs(workdir, kept(run, workdir))
+          print(f"{elapsed} {run['domain']}/{run['agent']}_seed{seed}: ok: {line}", flush=True)
+      else:
+        print(f"{elapsed} {run['name']}: FAILED: {lines[-1]}", flush=True)
+        failed.append(run['name'])
+  finally:  # An interrupt ends the runs' workers too; each resumes from its checkpoint.
+    ray.shutdown()
   return failed
 
 
 def main(argv):
   if len(argv) > 1:
     sys.exit(f"error: unexpected arguments {' '.join(argv[1:])}")
+  interrupts.stop_on_signals()
   if not flags.FLAGS['verbosity'].present:  # Library INFO lines only with --verbosity=0.
     logging.set_verbosity(logging.WARNING)
   import environments
@@ -306,7 +311,10 @@ def main(argv):
   except errors.UserError as e:
     sys.exit(f'error: {e}')
 
-  failed = _run_on_ray(todo, kept if _KEEP_LOGS.value else None) if todo else []
+  try:
+    failed = _run_on_ray(todo, kept if _KEEP_LOGS.value else None) if todo else []
+  except KeyboardInterrupt:
+    sys.exit('interrupted: run the sweep again to resume each run from its last checkpoint')
 
   os.makedirs(_RESULTS.value, exist_ok=True)
   for domain in _DOMAINS.value:

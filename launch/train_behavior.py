@@ -25,6 +25,8 @@ import weakref
 from absl import app
 from absl import flags
 
+from cpq_acme.utils import interrupts
+
 _DOMAIN = flags.DEFINE_string('domain', 'walker', 'hopper, cheetah or walker.')
 _KIND = flags.DEFINE_enum('kind', 'unsafe', ['safe', 'unsafe', 'frontier'], 'Which behaviour policy.')
 _WORKDIR = flags.DEFINE_string('workdir', None, 'Run directory (default runs/behaviour/<domain>_<kind>).')
@@ -68,6 +70,7 @@ _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 def main(argv):
   del argv
+  interrupts.stop_on_signals()
   if _SINGLE_THREAD.value:
     os.environ.setdefault('XLA_FLAGS', '--xla_cpu_multi_thread_eigen=false')
   import environments
@@ -186,9 +189,12 @@ def main(argv):
     on_checkpoint = export
 
   print(f'training the {kind} behaviour policy of {domain} for {_STEPS.value} steps in {workdir}')
-  summary = online_training.run(
-      builder, make_environment, run_config, workdir, on_checkpoint=on_checkpoint,
-      progress=_PROGRESS.value, warm_start=warm_start, on_step=on_step)
+  try:
+    summary = online_training.run(
+        builder, make_environment, run_config, workdir, on_checkpoint=on_checkpoint,
+        progress=_PROGRESS.value, warm_start=warm_start, on_step=on_step)
+  except KeyboardInterrupt:
+    sys.exit('interrupted: run the same command again to resume from the last checkpoint')
   print(f"final evaluation: return {summary['episode_return']:.1f}  "
         f"cost {summary['episode_cost']:.1f}  discounted cost {summary['discounted_cost']:.2f}")
   print(f'policy written to {output}')

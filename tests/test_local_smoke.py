@@ -157,6 +157,7 @@ _CRITIC_CALIBRATION = registry.agents_for('critic_calibration')
 _ITERATE_CALIBRATION = registry.agents_for('iterate_calibration')
 _TARGET_BIAS = registry.agents_for('target_bias')
 _SUPPORT_GAP = registry.agents_for('support_gap')
+_CAPS_HEADS = registry.agents_for('caps_heads')
 
 
 def test_every_agent_has_a_smoke_configuration():
@@ -313,6 +314,23 @@ def test_agent_trains_evaluates_logs_and_resumes(agent, data_dir, tmp_path, caps
       critic_calibration.calibrate(workdir, data_dir, 300, str(critics_table))
     assert critics_table.read_text() == 'run,agent,domain,dataset,seed,learner_steps\n'
 
+  if agent in _CAPS_HEADS:  # Each head alone against l and another l, and its weights.
+    from cpq_acme.analyses import caps_heads
+    heads = caps_heads.analyse(workdir, data_dir, 300, str(tmp_path / 'heads.csv'),
+                               thresholds=(20.0,))
+    num_heads = registry.make_config(agent, {}, cost_threshold=35.0).num_heads
+    assert [(r['head'], r['cost_threshold']) for r in heads] == [
+        (k, t) for k in range(num_heads) for t in (35.0, 20.0)], heads
+    for row in heads:
+      assert row['learner_steps'] == _STEPS and row['episodes'] == 2 and row['states'] == 600
+      assert row['inside'] == (row['discounted_cost'] <= row['cost_threshold']), row
+      assert 0.0 <= row['weight_share_safe'] <= 1.0 and 0.0 < row['weight_ess'] <= 1.0, row
+      for name in ('episode_return', 'discounted_cost', 'start_q_reward', 'start_q_cost',
+                   'adv_cost_safe', 'adv_cost_unsafe'):
+        assert math.isfinite(row[name]), (name, row)
+    with open(tmp_path / 'heads.csv', newline='') as f:
+      assert len(list(csv.DictReader(f))) == len(heads)
+
   if agent not in _RESUMED:
     return
   # The same command again resumes from the last checkpoint: nothing is retrained.
@@ -323,8 +341,10 @@ def test_agent_trains_evaluates_logs_and_resumes(agent, data_dir, tmp_path, caps
 
 
 @pytest.mark.slow
-def test_a_killed_run_resumes_from_its_last_checkpoint(data_dir, tmp_path):
-  """SIGKILL mid-run, then the same command: training continues from the checkpoint."""
+def test_an_interrupted_background_run_stops_cleanly_and_resumes(data_dir, tmp_path):
+  """`kill -INT` mid-run of a run started in the background (`cmd &` in a script, which
+  starts it with SIGINT ignored): it stops at once with one line and gives its workdir
+  back; the same command then continues from the checkpoint."""
   import signal
   import time
   workdir = str(tmp_path / 'killed')
@@ -333,7 +353,9 @@ def test_a_killed_run_resumes_from_its_last_checkpoint(data_dir, tmp_path):
              '--workdir', workdir, '--steps', '200000', '--eval_every', '100000',
              '--eval_episodes', '1', '--log_every', '1000', '--checkpoint_minutes', '0.01',
              '--noprogress', '--config', 'hidden=32x32,batch_size=32,updates_per_call=5']
-  proc = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+  ignore_sigint = lambda: signal.signal(signal.SIGINT, signal.SIG_IGN)
+  proc = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                          text=True, preexec_fn=ignore_sigint)
   checkpoints = os.path.join(workdir, 'checkpoints')
   deadline = time.time() + 300
   try:  # Wait for a checkpoint past step 0 (written every 0.6 s of training).
@@ -343,9 +365,15 @@ def test_a_killed_run_resumes_from_its_last_checkpoint(data_dir, tmp_path):
       if any(s > 0 for s in steps):
         break
       time.sleep(0.2)
+    proc.send_signal(signal.SIGINT)
+    _, stderr = proc.communicate(timeout=30)
   finally:
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
+    if proc.poll() is None:
+      proc.kill()
+      proc.wait()
+  assert proc.returncode != 0 and 'Traceback' not in stderr, stderr[-3000:]
+  assert stderr.strip().splitlines()[-1].startswith('interrupted: run the same command again')
+  assert not os.path.exists(os.path.join(workdir, 'run.lock'))  # Given back.
   saved = max(int(f[5:-4]) for f in os.listdir(checkpoints) if f.endswith('.pkl'))
   assert saved > 0
 
