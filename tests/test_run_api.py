@@ -136,11 +136,25 @@ def test_a_run_in_process_reports_against_the_behaviours(small_cheetah_data_dir,
   assert summary['normalised_reward'] == pytest.approx(
       (summary['episode_return'] - r_min) / (r_max - r_min))
   assert 'safe return' in experiments.final_line(summary)
-  # The same config again resumes the finished run: it only reports, and the workdir's
-  # lock was released by the first run.
+  # The same config again resumes the finished run: it only reports (no learner is built
+  # and no batch drawn), and the workdir's lock was released by the first run.
   assert not os.path.exists(tmp_path / 'run' / 'run.lock')
-  (again,) = experiments.run(config, report=lambda line: None)
-  assert again.summary['episode_return'] == summary['episode_return']
+  from cpq_acme.agents.bc import builder as bc_builder
+
+  def refuse(*args, **kwargs):
+    raise AssertionError('a finished run built its data or learner')
+
+  with pytest.MonkeyPatch.context() as patch:
+    patch.setattr(bc_builder.BCBuilder, 'make_dataset_iterator', refuse)
+    patch.setattr(bc_builder.BCBuilder, 'make_learner', refuse)
+    lines = []
+    (again,) = experiments.run(config, report=lines.append)
+  assert again.summary == summary
+  assert lines == [f"bc_safe on mixed_cheetah/small: finished at learner step 20; its last "
+                   f"evaluation ({tmp_path / 'run'})"]
+  # A longer schedule is not finished: it trains on from the checkpoint.
+  (longer,) = experiments.run(dataclasses.replace(config, steps=30), report=lambda line: None)
+  assert longer.summary['learner_steps'] == 30
 
 
 @pytest.mark.slow

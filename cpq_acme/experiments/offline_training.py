@@ -68,6 +68,23 @@ def resume_step(workdir: str) -> int:
   return 0 if restored is None else int(restored[2]['counters']['learner_steps'])
 
 
+def finished_summary(workdir: str, num_steps: int) -> Optional[Dict[str, float]]:
+  """The last evaluation of a run in `workdir` that has nothing left to do, else None.
+
+  A run has nothing left when its newest checkpoint is at `num_steps` or later, holds its
+  last evaluation and no evaluation it asked for and did not receive: `run_group` would
+  only return that evaluation, so a launcher can too, without the data or a learner.
+  """
+  restored = checkpointing.Checkpointer(os.path.join(workdir, 'checkpoints')).restore_latest()
+  if restored is None:
+    return None
+  extra = restored[2]
+  if (int(extra['counters']['learner_steps']) < num_steps or extra.get('pending_evaluations')
+      or extra.get('last_evaluation') is None):
+    return None
+  return extra['last_evaluation']
+
+
 @dataclasses.dataclass
 class SeedOutcome:
   """How one seed of a group ended: its last evaluation, or the error that stopped it."""

@@ -82,15 +82,9 @@ def run(config: config_lib.RunConfig, report: Report = print) -> List[Any]:
   Raises a `errors.UserError` for bad input, before any dataset is built or read.
   """
   config.validate()
-  import jax  # pylint: disable=g-import-not-at-top
-
   import environments  # pylint: disable=g-import-not-at-top
   from cpq_acme.agents import registry  # pylint: disable=g-import-not-at-top
-  from cpq_acme.agents import saved_runs  # pylint: disable=g-import-not-at-top
-  from cpq_acme.datasets import data  # pylint: disable=g-import-not-at-top
-  from cpq_acme.evaluators import remote_evaluation  # pylint: disable=g-import-not-at-top
   from cpq_acme.experiments import offline_training  # pylint: disable=g-import-not-at-top
-  from cpq_acme.learning import seed_group  # pylint: disable=g-import-not-at-top
   from cpq_acme.utils import workdir_lock  # pylint: disable=g-import-not-at-top
 
   source = sources.make_source(config)
@@ -114,49 +108,75 @@ def run(config: config_lib.RunConfig, report: Report = print) -> List[Any]:
                   'episode_cost_limit': spec.episode_cost_limit}
       _check_workdir(workdir, json.loads(json.dumps(settings, default=str)))
 
-    builder = builder_cls(agent, spec.observation_size, spec.action_size)
-    # Seed s: its learner key and data seed as a single-seed run derives them.
-    keys = [jax.random.split(jax.random.PRNGKey(seed)) for seed in seeds]
-    data_seeds = [int(jax.random.randint(k_data, (), 0, 2**31 - 1)) for _, k_data in keys]
-    upc = builder.config.updates_per_call
-    start = min(offline_training.resume_step(w) for w in workdirs) // upc
-    inputs = builder.make_dataset_iterator(source, data_seeds, start)
-    where = workdirs[0] if len(seeds) == 1 else f"{len(seeds)} seeds ({', '.join(workdirs)})"
-    report(f'{config.agent} on {source.name} ({builder.data_selection} data: '
-           f'{inputs.num_transitions} transitions), threshold l = {spec.cost_threshold:g} '
-           f'discounted (~{spec.episode_cost_limit:.0f} per episode); workdir {where}')
-    if builder.clone_selection:
-      report(f'{config.agent} warm start clones the {builder.clone_selection} data '
-             f'({inputs.num_clone_transitions} transitions)')
-    if len(seeds) == 1:
-      group = seed_group.SingleLearner(
-          builder.make_learner(inputs.iterator, keys[0][0], **inputs.learner_kwargs))
+    finished = [offline_training.finished_summary(w, config.steps) for w in workdirs]
+    if all(f is not None for f in finished):  # Nothing to train or evaluate: no data read.
+      report(f'{config.agent} on {source.name}: finished at learner step {config.steps}; '
+             f"its last evaluation ({', '.join(workdirs)})")
+      outcomes = [offline_training.SeedOutcome(w, f) for w, f in zip(workdirs, finished)]
     else:
-      group = seed_group.SeedGroup(
-          [builder.make_learner(None, k, **inputs.learner_kwargs) for k, _ in keys],
-          inputs.iterator, num_threads=config.num_group_threads)
-    del inputs
-    factories = [_evaluator_factory(config.agent, agent, config.domain, config.eval_episodes,
-                                    saved_runs.EVALUATOR_SEED_BASE + seed,
-                                    config.eval_thresholds) for seed in seeds]
-    if config.evaluators == 'process':
-      import ray  # pylint: disable=g-import-not-at-top
-      os.environ.setdefault('RAY_worker_niceness', '0')  # Ray's default 15 starves them here.
-      ray.init(include_dashboard=False, log_to_driver=False, configure_logging=False)
-      stack.callback(ray.shutdown)
-      evaluations = [remote_evaluation.RayEvaluations(f, config.num_evaluators)
-                     for f in factories]
-    else:
-      evaluations = [remote_evaluation.InlineEvaluations(f) for f in factories]
-    for e in evaluations:
-      stack.callback(e.close)
-    schedule = offline_training.OfflineConfig(
-        num_steps=config.steps, eval_every=config.eval_every, log_every=config.log_every,
-        checkpoint_minutes=config.checkpoint_minutes,
-        keep_evaluation_checkpoints=config.keep_evaluation_checkpoints)
-    outcomes = offline_training.run_group(group, evaluations, schedule, workdirs, upc,
-                                          progress=config.progress)
+      outcomes = _train(config, source, spec, agent, builder_cls, stack, report)
+  return _with_references(config, source, spec, outcomes)
 
+
+def _train(config, source, spec, agent, builder_cls, stack, report):
+  """Trains and evaluates the seeds of `config` in their (held) workdirs."""
+  import jax  # pylint: disable=g-import-not-at-top
+
+  from cpq_acme.agents import saved_runs  # pylint: disable=g-import-not-at-top
+  from cpq_acme.evaluators import remote_evaluation  # pylint: disable=g-import-not-at-top
+  from cpq_acme.experiments import offline_training  # pylint: disable=g-import-not-at-top
+  from cpq_acme.learning import seed_group  # pylint: disable=g-import-not-at-top
+
+  seeds = list(config.seeds)
+  workdirs = list(config.workdirs(source.folder))
+  builder = builder_cls(agent, spec.observation_size, spec.action_size)
+  # Seed s: its learner key and data seed as a single-seed run derives them.
+  keys = [jax.random.split(jax.random.PRNGKey(seed)) for seed in seeds]
+  data_seeds = [int(jax.random.randint(k_data, (), 0, 2**31 - 1)) for _, k_data in keys]
+  upc = builder.config.updates_per_call
+  start = min(offline_training.resume_step(w) for w in workdirs) // upc
+  inputs = builder.make_dataset_iterator(source, data_seeds, start)
+  where = workdirs[0] if len(seeds) == 1 else f"{len(seeds)} seeds ({', '.join(workdirs)})"
+  report(f'{config.agent} on {source.name} ({builder.data_selection} data: '
+         f'{inputs.num_transitions} transitions), threshold l = {spec.cost_threshold:g} '
+         f'discounted (~{spec.episode_cost_limit:.0f} per episode); workdir {where}')
+  if builder.clone_selection:
+    report(f'{config.agent} warm start clones the {builder.clone_selection} data '
+           f'({inputs.num_clone_transitions} transitions)')
+  if len(seeds) == 1:
+    group = seed_group.SingleLearner(
+        builder.make_learner(inputs.iterator, keys[0][0], **inputs.learner_kwargs))
+  else:
+    group = seed_group.SeedGroup(
+        [builder.make_learner(None, k, **inputs.learner_kwargs) for k, _ in keys],
+        inputs.iterator, num_threads=config.num_group_threads)
+  del inputs
+  factories = [_evaluator_factory(config.agent, agent, config.domain, config.eval_episodes,
+                                  saved_runs.EVALUATOR_SEED_BASE + seed,
+                                  config.eval_thresholds) for seed in seeds]
+  if config.evaluators == 'process':
+    import ray  # pylint: disable=g-import-not-at-top
+    os.environ.setdefault('RAY_worker_niceness', '0')  # Ray's default 15 starves them here.
+    ray.init(include_dashboard=False, log_to_driver=False, configure_logging=False)
+    stack.callback(ray.shutdown)
+    evaluations = [remote_evaluation.RayEvaluations(f, config.num_evaluators)
+                   for f in factories]
+  else:
+    evaluations = [remote_evaluation.InlineEvaluations(f) for f in factories]
+  for e in evaluations:
+    stack.callback(e.close)
+  schedule = offline_training.OfflineConfig(
+      num_steps=config.steps, eval_every=config.eval_every, log_every=config.log_every,
+      checkpoint_minutes=config.checkpoint_minutes,
+      keep_evaluation_checkpoints=config.keep_evaluation_checkpoints)
+  return offline_training.run_group(group, evaluations, schedule, workdirs, upc,
+                                    progress=config.progress)
+
+
+def _with_references(config, source, spec, outcomes):
+  """Each outcome's summary with l, and the dataset's behaviours, return range and the
+  normalised scores where the dataset has behaviour labels."""
+  from cpq_acme.datasets import data  # pylint: disable=g-import-not-at-top
   summary = None
   if any(o.summary is not None for o in outcomes):
     summary = source.summary()
