@@ -37,15 +37,20 @@ def jax_compilation_cache(tmp_path_factory):
   the program, the XLA flags and the versions, and an executable loaded from it is the one
   compiled (a chain-CMDP run gives the same figures, bit for bit, with a cold or a warm
   cache). A size limit turns on its file lock, for the processes that share it. The
-  directory is new for each run, so a run never reads another's.
+  directory is new for each run, so a run never reads another's. Every compilation is
+  kept, not only those over JAX's default of a second: the tests' learners are tiny and
+  most of their programs compile in less (measured on `test_seed_group`, `test_chain_cmdp`
+  and `test_caps` in one process: 213 s of CPU against 229 s at the default).
   """
   import jax
   path = str(_run_dir(tmp_path_factory) / 'jax_cache')
   size = str(4 << 30)
   os.environ['JAX_COMPILATION_CACHE_DIR'] = path
   os.environ['JAX_COMPILATION_CACHE_MAX_SIZE'] = size
+  os.environ['JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS'] = '0'
   jax.config.update('jax_compilation_cache_dir', path)
   jax.config.update('jax_compilation_cache_max_size', int(size))
+  jax.config.update('jax_persistent_cache_min_compile_time_secs', 0.0)
 
 
 @pytest.fixture(scope='session', autouse=True)

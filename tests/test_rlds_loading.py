@@ -120,12 +120,24 @@ def test_the_tfds_cli_build_holds_the_generators_episodes(small_data_dir):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize('builder_domain', ['hopper', 'cheetah', 'walker'])
-def test_tfds_build_without_policies_fails_in_one_line(builder_domain, tmp_path):
-  result = helpers.tfds_build(str(tmp_path / 'tfds'), builder_domain,
+def test_tfds_build_without_policies_fails_in_one_line(tmp_path):
+  """The README's command (`tfds build rlds_builders/mixed_walker`) without its policies:
+  one line naming the file; each builder stops on its own domain's file before building."""
+  result = helpers.tfds_build(str(tmp_path / 'tfds'), 'walker',
                               policy_dir=str(tmp_path / 'no_policies'))
   assert result.returncode != 0
   assert 'Traceback' not in result.stderr
   last = result.stderr.strip().splitlines()[-1]
   assert last.startswith('error: behaviour policy file not found:') and (
-      f'{builder_domain}_safe.npz' in last), last
+      'walker_safe.npz' in last), last
+  # The other builders through the Python API (the command line's one-line exit is the
+  # shared `mixed.MixedBuilder`'s): the same error, raised, and nothing written.
+  from cpq_acme.acting import behaviour_policy
+  from rlds_builders import mixed
+  for domain in ('hopper', 'cheetah'):
+    builder = mixed.builder_class(domain)(config='small', data_dir=str(tmp_path / domain),
+                                          policy_dir=str(tmp_path / 'no_policies'))
+    with pytest.raises(behaviour_policy.PolicyFileError,
+                       match=f'behaviour policy file not found: .*{domain}_safe.npz'):
+      builder.download_and_prepare()
+    assert not list((tmp_path / domain).rglob('*.tfrecord*'))
