@@ -431,3 +431,51 @@ def test_one_training_serves_every_threshold():
   loose = scores[7.0]
   assert loose['max_value_cost'] < 7.0
   np.testing.assert_array_equal(np.asarray(loose['state'].head_steps)[:, 1], 0)
+
+
+def test_the_heads_weight_figures():
+  """caps_heads' share of a head's weight on the safe transitions and its effective sample
+  size, (sum w)^2 / (N sum w^2)."""
+  from cpq_acme.analyses import caps_heads
+  weights = np.array([[1.0, 1.0, 1.0, 1.0],    # Uniform: half on the safe two, ESS 1.
+                      [3.0, 1.0, 0.0, 0.0],    # Only on the safe two.
+                      [0.0, 0.0, 0.0, 2.0]])   # One transition carries it all: ESS 1/N.
+  share, ess = caps_heads.weight_figures(weights, np.array([True, True, False, False]))
+  np.testing.assert_allclose(share, [0.5, 1.0, 0.0])
+  np.testing.assert_allclose(ess, [1.0, 16 / (4 * 10), 0.25])
+
+
+@pytest.mark.slow
+def test_the_analysis_hooks_are_one_head_alone_and_the_updates_weights():
+  """caps' analysis hooks: head k's policy acts with head k's (clipped) action, the values
+  are the switch's, and the weights are those the update forms from the advantages."""
+  from cpq_acme.agents.caps import analysis
+  builder, learner, _ = _tiny(3, False)
+  networks, config = builder.networks, builder.config
+  (params,) = learner.get_variables(['policy'])
+  obs = jnp.asarray(np.random.default_rng(0).uniform(-1, 1, (6, 2)), jnp.float32)
+  heads = np.asarray(networks.head_actions(params['actor'], obs))
+  for k in range(3):
+    np.testing.assert_allclose(analysis.head_policy(networks, k)(params, None, obs),
+                               np.clip(heads[k], -1, 1), rtol=1e-6)
+  q_reward, q_cost = analysis.head_values(networks, params, obs)
+  np.testing.assert_allclose(q_cost, np.max(np.asarray(networks.cost_critic.apply(
+      params['cost_critic'], obs, jnp.asarray(heads))), axis=0), rtol=1e-6)
+  np.testing.assert_allclose(q_reward, np.min(np.asarray(networks.reward_critic.apply(
+      params['reward_critic'], obs, jnp.asarray(heads))), axis=0), rtol=1e-6)
+  names = ('reward_critic', 'cost_critic', 'reward_value', 'cost_value')
+  variables = dict(zip(names, learner.get_variables(list(names))))
+  action = jnp.asarray(np.random.default_rng(1).uniform(-1, 1, (6, 2)), jnp.float32)
+  out = analysis.data_weights(config, networks, variables, obs, action)
+  adv_r = (np.min(np.asarray(networks.reward_critic.apply(variables['reward_critic'], obs,
+                                                          action)), axis=0)
+           - np.asarray(networks.reward_value.apply(variables['reward_value'], obs)))
+  adv_c = (np.max(np.asarray(networks.cost_critic.apply(variables['cost_critic'], obs,
+                                                        action)), axis=0)
+           - np.asarray(networks.cost_value.apply(variables['cost_value'], obs)))
+  np.testing.assert_allclose(out['adv_reward'], adv_r, rtol=1e-5, atol=1e-6)
+  np.testing.assert_allclose(out['adv_cost'], adv_c, rtol=1e-5, atol=1e-6)
+  w_r = np.minimum(np.exp(config.beta * adv_r), config.max_weight)
+  w_c = np.minimum(np.exp(-config.cost_beta * adv_c), config.max_weight)
+  a, b = losses.head_coefficients(3)
+  np.testing.assert_allclose(out['weights'], a[:, None] * w_r + b[:, None] * w_c, rtol=1e-4)

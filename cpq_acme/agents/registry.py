@@ -61,17 +61,19 @@ _FACTS: Dict[str, Dict[str, Any]] = {
     # CAPS adapts to the threshold at test time: one training, evaluated at every l
     # (`make_evaluation_policy(cost_threshold)`).
     'caps': {'display_name': 'CAPS', 'colour': 'C5', 'updates_per_second': 75.0,
+             'analyses': ('caps_heads',),
              'benchmark': {'cost_threshold': 20.0}, 'adapts_to_threshold': True},
 }
 # The analyses of a saved run (cpq_acme.analyses, launch/analyses/) an agent can have:
 # policy_flags, where CPQ's detector flags the policy's actions; critic_calibration, a cost
 # critic against the costs that followed; iterate_calibration, a mixture of iterates' FQE cost
 # values against their costs (critic_calibration.py's other mode); target_bias, where the cost
-# targets' next values come from; support_gap, how far the actions are from the data's. The
-# agent-specific parts of target_bias and support_gap are in the agent's package, module
-# `analysis` (`analysis_hooks`).
+# targets' next values come from; support_gap, how far the actions are from the data's;
+# caps_heads, each of CAPS' heads alone against l and what its weights clone. The
+# agent-specific parts of target_bias, support_gap and caps_heads are in the agent's package,
+# module `analysis` (`analysis_hooks`).
 ANALYSES = ('policy_flags', 'critic_calibration', 'iterate_calibration', 'target_bias',
-            'support_gap')
+            'support_gap', 'caps_heads')
 
 
 class UnknownAgentError(errors.ConfigError):
@@ -149,7 +151,8 @@ def benchmark_fields(name: str, phase: str = 'policy') -> Dict[str, Any]:
 
 def analysis_hooks(name: str):
   """The module `analysis` of agent `name`'s package: what the analyses need of that agent
-  (its `target_bias_parts`, `support_gap_samples`, `support_gap_actor`)."""
+  (its `target_bias_parts`, `support_gap_samples`, `support_gap_actor`; CAPS' head
+  policies and weights)."""
   module_name = f'{_AGENTS[check_agent(name)][0]}.analysis'
   try:
     return importlib.import_module(module_name)

@@ -49,6 +49,23 @@ def load_run(workdir, settings, agents, checkpoints=None, data_dir=None, output=
     raise AnalysisError(str(e)) from None
 
 
+def behaviour_states(dataset_dir, num_states):
+  """{behaviour: (states [N, O], the data's actions there [N, A])}: up to `num_states` of
+  each behaviour's transitions."""
+  import numpy as np  # pylint: disable=g-import-not-at-top
+  from cpq_acme.datasets import data  # pylint: disable=g-import-not-at-top
+  halves = {}
+  try:
+    for behaviour in BEHAVIOURS:
+      transitions = data.load_transitions(dataset_dir, selection=behaviour)
+      pick = np.sort(np.random.default_rng(0).choice(
+          len(transitions.action), min(num_states, len(transitions.action)), replace=False))
+      halves[behaviour] = (transitions.observation[pick], transitions.action[pick])
+  except data.DatasetError as e:
+    raise AnalysisError(str(e)) from None
+  return halves
+
+
 def check_output(output: Optional[str], fields: Sequence[str]) -> None:
   """Refuses, before the work, an `output` table that holds rows of other `fields`."""
   from cpq_acme.utils import loggers  # pylint: disable=g-import-not-at-top

@@ -144,22 +144,6 @@ def agents():
   return registry.agents_for(ANALYSIS)
 
 
-def behaviour_states(dataset_dir, num_states):
-  """{behaviour: (states [N, O], the data's actions there [N, A])}: up to `num_states` of
-  each behaviour's transitions."""
-  from cpq_acme.datasets import data
-  halves = {}
-  try:
-    for behaviour in common.BEHAVIOURS:
-      transitions = data.load_transitions(dataset_dir, selection=behaviour)
-      pick = np.sort(np.random.default_rng(0).choice(
-          len(transitions.action), min(num_states, len(transitions.action)), replace=False))
-      halves[behaviour] = (transitions.observation[pick], transitions.action[pick])
-  except data.DatasetError as e:
-    raise common.AnalysisError(str(e)) from None
-  return halves
-
-
 def rows(workdir, run, halves, samples, replay=True, checkpoints=None):
   """The rows (`FIELDS`) of each checkpoint of `run` (restored in turn into its one learner)
   and behaviour, then (with `replay`) of the policy's own states in the evaluation the run
@@ -199,6 +183,6 @@ def analyse(workdir, data_dir=None, num_states=10_000, samples=0, replay=True, o
     raise common.AnalysisError(f'--samples must be >= 0, got {samples}')
   run, dataset_dir = common.load_run(workdir, settings, names, checkpoints, data_dir, output,
                                      FIELDS)
-  halves = behaviour_states(dataset_dir, num_states)
+  halves = common.behaviour_states(dataset_dir, num_states)
   return common.report_rows(rows(workdir, run, halves, samples, replay, checkpoints), line,
                             output, FIELDS)

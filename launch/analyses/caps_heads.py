@@ -1,0 +1,57 @@
+"""CAPS' heads one at a time: does the cheapest head fit l (CAPS' Assumption 1), and what
+does each head's weighted regression clone? Reads a CAPS run at its newest checkpoint.
+
+    python launch/analyses/caps_heads.py --workdir runs/experiment/cheetah/caps_seed0
+    python launch/analyses/caps_heads.py --workdir ... --thresholds 29,54 \
+        --output results/caps_heads.csv
+
+One row a head (and a threshold): the head acting alone for the episodes of the evaluation
+the run logged at that checkpoint (its environment seeds), with its return and discounted
+cost against l; the critics' Q_r and Q_c of its action at those episodes' first states
+(what the switch compares with l at t = 0); and, at states of each behaviour's data, the
+share of the head's regression weight on the safe behaviour's transitions, the weights'
+effective sample size, and the mean cost advantage on each behaviour's transitions. The
+library: `cpq_acme.analyses.caps_heads`; what is CAPS' own, in
+`cpq_acme/agents/caps/analysis.py`.
+"""
+
+import os
+import sys
+
+from absl import app
+from absl import flags
+from absl import logging
+
+from cpq_acme import errors
+from cpq_acme.analyses import caps_heads
+from cpq_acme.analyses import common
+
+_WORKDIR = flags.DEFINE_string('workdir', None, 'The directory of a CAPS run (run.json, '
+                               'checkpoints/).')
+_DATA_DIR = flags.DEFINE_string('data_dir', None, 'TFDS data dir (default ~/tensorflow_datasets).')
+_STATES = flags.DEFINE_integer('states', 10_000, "States sampled from each behaviour policy's "
+                               'episodes, for the weights.')
+_THRESHOLDS = flags.DEFINE_list('thresholds', [], 'Other thresholds l to judge each head '
+                                "against, beside the run's own.")
+_OUTPUT = flags.DEFINE_string('output', None, 'A CSV file to append the rows to.')
+
+
+def main(argv):
+  del argv
+  if not flags.FLAGS['verbosity'].present:  # TFDS's INFO lines only with --verbosity=0.
+    logging.set_verbosity(logging.WARNING)
+  try:
+    try:
+      thresholds = [float(t) for t in _THRESHOLDS.value]
+    except ValueError as e:
+      raise common.AnalysisError(f'bad --thresholds: {e}') from None
+    caps_heads.analyse(_WORKDIR.value, _DATA_DIR.value, _STATES.value, _OUTPUT.value,
+                       thresholds)
+  except errors.UserError as e:
+    sys.exit(f'error: {e}')
+
+
+if __name__ == '__main__':
+  os.environ.setdefault('MUJOCO_GL', 'egl')
+  os.environ.setdefault('TF_CPP_MIN_LOG_LEVEL', '2')
+  app.run(main)
