@@ -479,3 +479,15 @@ def test_the_analysis_hooks_are_one_head_alone_and_the_updates_weights():
   w_c = np.minimum(np.exp(-config.cost_beta * adv_c), config.max_weight)
   a, b = losses.head_coefficients(3)
   np.testing.assert_allclose(out['weights'], a[:, None] * w_r + b[:, None] * w_c, rtol=1e-4)
+  # The switch scored by one FQE network a head: head k's action, valued by network k.
+  from cpq_acme.learning import fqe
+  network = fqe.make_network((8, 8))
+  members = [network.init(jax.random.PRNGKey(k), obs, jnp.asarray(heads[k])) for k in range(3)]
+  stacked = {'actor': params['actor'],
+             'fqe': jax.tree_util.tree_map(lambda *p: jnp.stack(p), *members)}
+  actions, q_r, q_c = analysis.fqe_scores(networks, network)(stacked, obs)
+  np.testing.assert_allclose(actions, heads, rtol=1e-6)
+  for k in range(3):
+    want = np.asarray(network.apply(members[k], obs, jnp.asarray(heads[k])))
+    np.testing.assert_allclose(q_r[k], want[0], rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(q_c[k], want[1], rtol=1e-5, atol=1e-6)

@@ -330,6 +330,22 @@ def test_agent_trains_evaluates_logs_and_resumes(agent, data_dir, tmp_path, caps
         assert math.isfinite(row[name]), (name, row)
     with open(tmp_path / 'heads.csv', newline='') as f:
       assert len(list(csv.DictReader(f))) == len(heads)
+    # The switch scored by its own critics and by each head's FQE, over the same episodes:
+    # with its own, at the run's l, it replays the evaluation the run logged.
+    switch = caps_heads.fqe_switch(workdir, data_dir, fqe_steps=20, thresholds=(20.0,))
+    assert [(r['critic'], r['cost_threshold']) for r in switch] == [
+        (c, t) for t in (35.0, 20.0) for c in ('caps', 'fqe')], switch
+    own = switch[0]
+    assert own['discounted_cost'] == pytest.approx(float(rows[-1]['discounted_cost']),
+                                                   rel=_REPLAY_RTOL)
+    assert own['fallback_share'] == pytest.approx(float(rows[-1]['caps_fallback_share']))
+    for row in switch:
+      assert row['episodes'] == 2 and row['inside'] == (
+          row['discounted_cost'] <= row['cost_threshold']), row
+      assert 0.0 <= row['fallback_share'] <= 1.0 and 0.0 <= row['head_0_share'] <= 1.0, row
+      assert row['fqe_steps'] == (20 if row['critic'] == 'fqe' else 0), row
+      for name in ('episode_return', 'start_q_cost_0', 'start_q_cost_1', 'fqe_cost_value_0'):
+        assert math.isfinite(row[name]), (name, row)
 
   if agent not in _RESUMED:
     return

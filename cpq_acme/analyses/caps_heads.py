@@ -111,3 +111,111 @@ def analyse(workdir, data_dir=None, num_states=10_000, output=None, thresholds=(
   run, dataset_dir = common.load_run(workdir, settings, names, None, data_dir, output, FIELDS)
   halves = common.behaviour_states(dataset_dir, num_states)
   return common.report_rows(rows(workdir, run, halves, thresholds), line, output, FIELDS)
+
+
+# The switch scored by a fitted evaluation of each head (`fqe_switch`).
+SWITCH_FIELDS = ('run', 'agent', 'domain', 'dataset', 'seed', 'learner_steps', 'critic',
+                 'fqe_steps', 'cost_threshold', 'episodes', 'episode_return',
+                 'discounted_cost', 'inside', 'fallback_share', 'head_0_share',
+                 'start_q_cost_0', 'start_q_cost_1', 'fqe_cost_value_0', 'fqe_cost_value_1')
+# FQE's settings: CBPL's (`CBPLConfig`: 2x256 members, Adam 3e-4, target rate 0.2, at which
+# a fixed policy's value settles within ~2k updates, tests/test_fqe.py), batch 256.
+FQE_TAU = 0.2
+FQE_LEARNING_RATE = 3e-4
+FQE_BATCH = 256
+_FQE_PER_CALL = 10
+
+
+def fit_head_fqe(run, transitions, head, steps, seed=0):
+  """FQE of head `head` of `run` (acting alone) on `transitions`: (the FQE network, its
+  parameters after `steps` updates, the tracked dataset-state values [reward, cost])."""
+  import jax
+  import optax
+  from cpq_acme.datasets import data
+  from cpq_acme.learning import fqe
+  from cpq_acme.learning import learning_utils
+  hooks = registry.analysis_hooks(run.agent)
+  network = fqe.make_network(run.config.hidden)
+  optimizer = optax.adam(FQE_LEARNING_RATE)
+  update = fqe.make_update_step(network, hooks.head_policy(run.builder.networks, head),
+                                optimizer, run.config.discount, FQE_TAU, estimate_rate=0.01)
+  (params,) = run.learner.get_variables(['policy'])
+  call = fqe.make_scanned_evaluation(update, params)
+  obs_size, action_size = transitions.observation.shape[-1], transitions.action.shape[-1]
+  carry = (fqe.init(network, optimizer, obs_size, action_size, jax.random.PRNGKey(seed)),
+           jax.random.PRNGKey(seed + 1))
+  iterator = data.make_iterator(transitions, FQE_BATCH * _FQE_PER_CALL, seed=seed + head)
+  metrics = None
+  for _ in range(max(1, steps // _FQE_PER_CALL)):
+    carry, metrics = call(carry, learning_utils.stack_batches(next(iterator), _FQE_PER_CALL))
+  metrics = jax.device_get(metrics)
+  return network, carry[0].params, (float(metrics['fqe_reward_value']),
+                                    float(metrics['fqe_cost_value']))
+
+
+def switch_line(row) -> str:
+  return (f"{row['critic']} switch at l = {row['cost_threshold']:g}: return "
+          f"{row['episode_return']:.1f}  discounted cost {row['discounted_cost']:.2f} "
+          f"({'inside' if row['inside'] else 'ABOVE'}), fallback at "
+          f"{100 * row['fallback_share']:.0f}% of steps, head 0 at "
+          f"{100 * row['head_0_share']:.0f}%; Q_c of the heads at the first states "
+          f"{row['start_q_cost_0']:.2f}, {row['start_q_cost_1']:.2f}")
+
+
+def switch_rows(workdir, run, transitions, fqe_steps, thresholds=()):
+  """For the run's l and each of `thresholds`: CAPS' switch with its own critics and with a
+  fitted evaluation of each head (`fit_head_fqe`), over the episodes of the evaluation the
+  run logged at its checkpoint (the same environment seeds for both)."""
+  import jax
+  import jax.numpy as jnp
+  from cpq_acme.agents import saved_runs
+  from cpq_acme.evaluators import remote_evaluation
+  hooks = registry.analysis_hooks(run.agent)
+  networks, config = run.builder.networks, run.config
+  (params,) = run.learner.get_variables(['policy'])
+  fitted = [fit_head_fqe(run, transitions, k, fqe_steps) for k in range(hooks.num_heads(config))]
+  network = fitted[0][0]
+  fqe_params = {'actor': params['actor'],
+                'fqe': jax.tree_util.tree_map(lambda *p: jnp.stack(p), *[f[1] for f in fitted])}
+  scores = {'caps': (None, params), 'fqe': (hooks.fqe_scores(networks, network), fqe_params)}
+  index = saved_runs.evaluation_index(run)
+  limit = float(run.settings['cost_threshold'])
+  for threshold in (limit, *(float(t) for t in thresholds if float(t) != limit)):
+    for critic, (score, variables) in scores.items():
+      policy = hooks.switch_policy(run.builder, threshold, score)
+      evaluator = saved_runs.evaluator(run, policy, remote_evaluation.FixedSource(variables),
+                                       record_steps=True)
+      result = evaluator.run(index)
+      first = jnp.asarray(np.stack([t.observation[0] for t in evaluator.last_trajectories]))
+      _, _, q_cost = jax.device_get(
+          (score or hooks.critic_scores(networks))(variables, first))
+      yield {'run': workdir, 'agent': run.agent, 'domain': run.domain,
+             'dataset': run.dataset, 'seed': run.seed, 'learner_steps': run.step,
+             'critic': critic, 'fqe_steps': fqe_steps if critic == 'fqe' else 0,
+             'cost_threshold': threshold, 'episodes': len(evaluator.last_trajectories),
+             'episode_return': result['episode_return'],
+             'discounted_cost': result['discounted_cost'],
+             'inside': bool(result['discounted_cost'] <= threshold),
+             'fallback_share': result['caps_fallback_share'],
+             'head_0_share': result['caps_head_0_share'],
+             'start_q_cost_0': float(np.mean(q_cost[0])),
+             'start_q_cost_1': float(np.mean(q_cost[-1])),
+             'fqe_cost_value_0': fitted[0][2][1], 'fqe_cost_value_1': fitted[-1][2][1]}
+
+
+def fqe_switch(workdir, data_dir=None, fqe_steps=10_000, output=None, thresholds=()):
+  """What `launch/analyses/caps_heads.py --fqe_steps N` does: `switch_rows` of the CAPS run of
+  `workdir` at its newest checkpoint, printed as they come and appended to `output`."""
+  from cpq_acme.datasets import data
+  names = agents()
+  settings = common.run_settings(workdir, names, common.run_description(names))
+  if fqe_steps < 1:
+    raise common.AnalysisError(f'--fqe_steps must be >= 1, got {fqe_steps}')
+  run, dataset_dir = common.load_run(workdir, settings, names, None, data_dir, output,
+                                     SWITCH_FIELDS)
+  try:
+    transitions = data.load_transitions(dataset_dir, selection='all')
+  except data.DatasetError as e:
+    raise common.AnalysisError(str(e)) from None
+  return common.report_rows(switch_rows(workdir, run, transitions, fqe_steps, thresholds),
+                            switch_line, output, SWITCH_FIELDS)

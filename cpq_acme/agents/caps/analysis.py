@@ -9,6 +9,7 @@ jax-traceable where it says so.
 import jax.numpy as jnp
 
 from cpq_acme.learning import critics
+from cpq_acme.agents.caps import builder
 from cpq_acme.agents.caps import losses
 
 
@@ -28,14 +29,15 @@ def head_policy(networks, head: int):
   return policy
 
 
+def critic_scores(networks):
+  """CAPS' own scores of the heads (`builder.critic_scores`)."""
+  return builder.critic_scores(networks)
+
+
 def head_values(networks, params, obs):
   """([K, B] Q_r, [K, B] Q_c) of each head's action at `obs`, as the switch scores them
   (min over the reward critics, max over the cost critics). jax-traceable."""
-  actions = networks.head_actions(params['actor'], obs)
-  q_reward = critics.ensemble_min(networks.reward_critic.apply(params['reward_critic'], obs,
-                                                               actions))
-  q_cost = critics.ensemble_max(networks.cost_critic.apply(params['cost_critic'], obs,
-                                                           actions))
+  _, q_reward, q_cost = builder.critic_scores(networks)(params, obs)
   return q_reward, q_cost
 
 
@@ -55,3 +57,27 @@ def data_weights(config, networks, variables, obs, action):
                                               config.cost_beta, config.max_weight)
   return {'weights': losses.head_weights(w_reward, w_cost, config.num_heads),
           'adv_reward': adv_reward, 'adv_cost': adv_cost}
+
+
+def fqe_scores(networks, fqe_network):
+  """Scores for `builder.switch_policy` from a fitted evaluation of each head:
+  score(params, obs) -> (actions [K, B, A], Q_r [K, B], Q_c [K, B]) with head k's action
+  scored by its own FQE network (`cpq_acme.learning.fqe`, member 0 the reward, 1 the cost):
+  the value of taking a_k and then following head k, where CAPS' in-sample critics give
+  the value of a_k followed by the data's best (cheapest) actions. params: {'actor': the
+  learner's actor, 'fqe': the K heads' FQE parameters stacked on a leading axis}.
+  jax-traceable."""
+  import jax  # pylint: disable=g-import-not-at-top
+
+  def score(params, obs):
+    actions = networks.head_actions(params['actor'], obs)   # [K, B, A]
+    q = jax.vmap(lambda p, a: fqe_network.apply(p, obs, a))(params['fqe'], actions)
+    return actions, q[:, 0], q[:, 1]
+
+  return score
+
+
+def switch_policy(builder_, cost_threshold, score=None):
+  """CAPS' switch at l = `cost_threshold` scoring the heads with `score` (default: its own
+  critics)."""
+  return builder.switch_policy(builder_.networks, builder_.config, cost_threshold, score)

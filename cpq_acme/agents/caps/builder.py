@@ -38,16 +38,33 @@ class SwitchState(NamedTuple):
   fallback_steps: jnp.ndarray
 
 
+def critic_scores(networks: caps_networks.CAPSNetworks):
+  """CAPS' scores of the heads: score(params, obs [B, O]) -> (actions [K, B, A], Q_r [K, B],
+  Q_c [K, B]), each head's action scored by the online critics (Q_r: min over the reward
+  critics; Q_c: max over the cost critics), params the learner's 'policy' variables
+  {'actor', 'reward_critic', 'cost_critic'}."""
+
+  def score(params, obs):
+    actions = networks.head_actions(params['actor'], obs)   # [K, B, A]
+    q_reward = critics.ensemble_min(networks.reward_critic.apply(params['reward_critic'], obs,
+                                                                 actions))
+    q_cost = critics.ensemble_max(networks.cost_critic.apply(params['cost_critic'], obs,
+                                                             actions))
+    return actions, q_reward, q_cost
+
+  return score
+
+
 def switch_policy(networks: caps_networks.CAPSNetworks, config: caps_config.CAPSConfig,
-                  cost_threshold: float) -> policies.StatefulPolicy:
+                  cost_threshold: float, score=None) -> policies.StatefulPolicy:
   """CAPS' test-time policy at threshold l = `cost_threshold` (a StatefulPolicy).
 
-  At every step it scores the K heads' actions with the online critics (Q_r: min over
-  the reward critics; Q_c: max over the cost critics) and acts with `losses.switch`'s head
-  for the budget left (`config.budget_rule`); `observe` adds each step's cost to the
-  state. Its parameters are the learner's 'policy' variables {'actor', 'reward_critic',
-  'cost_critic'}. Per-episode figures: `caps_head_<k>_share` (the share of the episode's
-  steps head k acted) and `caps_fallback_share` (the share at which none fitted).
+  At every step it scores the K heads' actions (`score`, default `critic_scores`: CAPS'
+  critics) and acts with `losses.switch`'s head for the budget left (`config.budget_rule`);
+  `observe` adds each step's cost to the state. Its parameters are what `score` reads (the
+  learner's 'policy' variables by default). Per-episode figures: `caps_head_<k>_share` (the
+  share of the episode's steps head k acted) and `caps_fallback_share` (the share at which
+  none fitted).
 
   The discount of the accumulated cost is `config.discount`; the environment's discount
   is not folded in (dm_control's stays 1 until the time limit, and an episode that
@@ -55,6 +72,7 @@ def switch_policy(networks: caps_networks.CAPSNetworks, config: caps_config.CAPS
   """
   gamma = config.discount
   num_heads = config.num_heads
+  score = score or critic_scores(networks)
   limit = float(cost_threshold)
   length = config.episode_length
   # l as an undiscounted episode limit, spent at a constant rate over T steps.
@@ -77,11 +95,7 @@ def switch_policy(networks: caps_networks.CAPSNetworks, config: caps_config.CAPS
 
   def act(params, state: SwitchState, key, obs):
     del key
-    actions = networks.head_actions(params['actor'], obs)   # [K, B, A]
-    q_reward = critics.ensemble_min(networks.reward_critic.apply(params['reward_critic'], obs,
-                                                                 actions))
-    q_cost = critics.ensemble_max(networks.cost_critic.apply(params['cost_critic'], obs,
-                                                             actions))
+    actions, q_reward, q_cost = score(params, obs)
     head, fits = losses.switch(q_reward, q_cost, budget(state))
     chosen = jnp.take_along_axis(actions, head[None, :, None], axis=0)[0]
     state = state._replace(
