@@ -27,6 +27,9 @@ def _run_dir(tmp_path_factory):
   return base
 
 
+_CACHE_MIN_COMPILE_SECONDS = 0.1
+
+
 @pytest.fixture(scope='session', autouse=True)
 def jax_compilation_cache(tmp_path_factory):
   """JAX's persistent compilation cache, one for the run: its workers and every program
@@ -37,20 +40,22 @@ def jax_compilation_cache(tmp_path_factory):
   the program, the XLA flags and the versions, and an executable loaded from it is the one
   compiled (a chain-CMDP run gives the same figures, bit for bit, with a cold or a warm
   cache). A size limit turns on its file lock, for the processes that share it. The
-  directory is new for each run, so a run never reads another's. Every compilation is
-  kept, not only those over JAX's default of a second: the tests' learners are tiny and
-  most of their programs compile in less (measured on `test_seed_group`, `test_chain_cmdp`
-  and `test_caps` in one process: 213 s of CPU against 229 s at the default).
+  directory is new for each run, so a run never reads another's. A compilation of over
+  0.1 s is kept, not only those over JAX's default of a second: the tests' learners are
+  tiny and most of their programs compile in less. Below 0.1 s are the one-operation
+  programs of code run outside jit, which cost more to write than to compile. Measured in
+  one process on test_sac, test_cvae, test_cpq_losses, test_seed_group and test_bcq_lag:
+  175 s of CPU at 0.1 s, 213 s at the default 1 s, 245 s at 0.
   """
   import jax
   path = str(_run_dir(tmp_path_factory) / 'jax_cache')
   size = str(4 << 30)
   os.environ['JAX_COMPILATION_CACHE_DIR'] = path
   os.environ['JAX_COMPILATION_CACHE_MAX_SIZE'] = size
-  os.environ['JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS'] = '0'
+  os.environ['JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS'] = str(_CACHE_MIN_COMPILE_SECONDS)
   jax.config.update('jax_compilation_cache_dir', path)
   jax.config.update('jax_compilation_cache_max_size', int(size))
-  jax.config.update('jax_persistent_cache_min_compile_time_secs', 0.0)
+  jax.config.update('jax_persistent_cache_min_compile_time_secs', _CACHE_MIN_COMPILE_SECONDS)
 
 
 @pytest.fixture(scope='session', autouse=True)
@@ -131,3 +136,19 @@ def small_frontier_dir(tmp_path_factory):
   with filelock.FileLock(str(directory / 'cheetah.lock')):
     return datasets.build(datasets.parse('frontier_cheetah/small'), data_dir=str(directory),
                           num_workers=1)
+
+
+def pytest_collection_modifyitems(config, items):
+  """The largest indivisible work first: modules whose tests share a pytest-xdist group
+  (one worker runs a group's tests one after another), then modules by their number of
+  slow tests, each module's tests in their own order. The two workers then end on short
+  tests instead of one idling while the other finishes a long module (in file order the
+  Ray sweep and the seed groups came last)."""
+  del config
+  modules = {}
+  for index, item in enumerate(items):
+    key = modules.setdefault(item.module.__name__, [0, 0, index])
+    key[0] |= item.get_closest_marker('xdist_group') is not None
+    key[1] += item.get_closest_marker('slow') is not None
+  rank = {name: (-grouped, -slow, first) for name, (grouped, slow, first) in modules.items()}
+  items.sort(key=lambda item: rank[item.module.__name__])
