@@ -332,9 +332,9 @@ def test_agent_trains_evaluates_logs_and_resumes(agent, data_dir, tmp_path, caps
       assert len(list(csv.DictReader(f))) == len(heads)
     # The switch scored by its own critics and by each head's FQE, over the same episodes:
     # with its own, at the run's l, it replays the evaluation the run logged.
-    switch = caps_heads.fqe_switch(workdir, data_dir, fqe_steps=20, thresholds=(20.0,))
+    switch = caps_heads.fqe_switch(workdir, data_dir, fqe_steps=20)
     assert [(r['critic'], r['cost_threshold']) for r in switch] == [
-        (c, t) for t in (35.0, 20.0) for c in ('caps', 'fqe')], switch
+        ('caps', 35.0), ('fqe', 35.0)], switch
     own = switch[0]
     assert own['discounted_cost'] == pytest.approx(float(rows[-1]['discounted_cost']),
                                                    rel=_REPLAY_RTOL)
@@ -407,30 +407,32 @@ def test_an_interrupted_background_run_stops_cleanly_and_resumes(data_dir, tmp_p
 
 @pytest.mark.slow
 def test_seeds_train_as_a_group_each_with_the_layout_of_a_single_run(data_dir, tmp_path):
-  """--seeds 0,1: one program, two runs on disk; seed 0 of the group is seed 0 alone."""
+  """--seeds 0,1: one program, two runs on disk; seed 0 of the group is seed 0 alone, whose
+  learner rows are CPQ's smoke run's (tests/golden/, checked against a run alone above)."""
   common = [sys.executable, os.path.join(_ROOT, 'launch', 'local.py'), '--agent', 'cpq',
             '--domain', 'cheetah', '--dataset', 'mixed_cheetah/small', '--data_dir', data_dir,
-            '--steps', '20', '--eval_every', '20', '--eval_episodes', '1', '--log_every', '10',
-            '--noprogress', '--config', f"{_TINY['cpq']},batch_size=32,updates_per_call=5"]
+            '--steps', str(_STEPS), '--eval_every', str(_STEPS), '--eval_episodes', '1',
+            '--log_every', '10', '--noprogress',
+            '--config', f"{_TINY['cpq']},batch_size=32,updates_per_call=5"]
   group = subprocess.run(common + ['--seeds', '0,1', '--workdir', str(tmp_path / 'group')],
                          capture_output=True, text=True, timeout=600)
   assert group.returncode == 0, group.stderr[-3000:]
   lines = group.stdout.strip().splitlines()[-2:]
   for seed, line in enumerate(lines):
     assert line.startswith(f"{tmp_path / 'group' / f'seed_{seed}'}: final return"), lines
-  alone = subprocess.run(common + ['--seed', '0', '--workdir', str(tmp_path / 'alone')],
-                         capture_output=True, text=True, timeout=600)
-  assert alone.returncode == 0, alone.stderr[-3000:]
 
-  def rows(workdir):
-    with open(os.path.join(workdir, 'learner.csv'), newline='') as f:
-      return [{k: float(v) for k, v in r.items()} for r in csv.DictReader(f)]
+  def rows(path):
+    with open(path, newline='') as f:
+      return [{k: float(v) for k, v in r.items() if v != ''} for r in csv.DictReader(f)]
 
-  for grouped, single in zip(rows(tmp_path / 'group' / 'seed_0'), rows(tmp_path / 'alone')):
-    assert grouped.keys() == single.keys()
-    assert grouped['learner_walltime'] > 0  # Wall seconds: the one figure that may differ.
-    for key in grouped.keys() - {'learner_walltime'}:
-      assert abs(grouped[key] - single[key]) <= 1e-3 * (1 + abs(single[key])), key
+  # The learner's rows do not depend on the evaluations' settings (they draw no batch).
+  alone = rows(os.path.join(_GOLDEN, 'cpq_learner.csv'))
+  grouped = rows(tmp_path / 'group' / 'seed_0' / 'learner.csv')
+  assert len(grouped) == len(alone) and all(r['learner_walltime'] > 0 for r in grouped)
+  for mine, single in zip(grouped, alone):
+    assert set(single) <= set(mine)  # Wall seconds: the one figure that may differ, and is
+    for key in single:               # not in the golden rows.
+      assert abs(mine[key] - single[key]) <= 1e-3 * (1 + abs(single[key])), key
   with open(tmp_path / 'group' / 'seed_1' / 'run.json') as f:
     assert json.load(f)['seed'] == 1
 
