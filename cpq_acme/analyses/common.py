@@ -18,6 +18,20 @@ class AnalysisError(errors.UserError, ValueError):
   """A run, table or flag an analysis cannot read (one-line message)."""
 
 
+def run_command_line(call) -> None:
+  """An analysis' command line (its absl `main`) around `call()`: library INFO lines (TFDS's)
+  only with --verbosity=0, and a user error as one line `error: ...` with exit status 1."""
+  import sys  # pylint: disable=g-import-not-at-top
+  from absl import flags  # pylint: disable=g-import-not-at-top
+  from absl import logging  # pylint: disable=g-import-not-at-top
+  if not flags.FLAGS['verbosity'].present:
+    logging.set_verbosity(logging.WARNING)
+  try:
+    call()
+  except errors.UserError as e:
+    sys.exit(f'error: {e}')
+
+
 def run_description(agents: Sequence[str]) -> str:
   """'a BCQ-L or BEAR-L run': the kind of run of `agents`, by their display names."""
   return f"a {' or '.join(registry.display_name(a) for a in agents)} run"

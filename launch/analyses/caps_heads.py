@@ -20,13 +20,10 @@ and by each head's FQE values (the cost of following that head). The library: `c
 """
 
 import os
-import sys
 
 from absl import app
 from absl import flags
-from absl import logging
 
-from cpq_acme import errors
 from cpq_acme.analyses import caps_heads
 from cpq_acme.analyses import common
 
@@ -45,9 +42,8 @@ _FQE_STEPS = flags.DEFINE_integer(
 
 def main(argv):
   del argv
-  if not flags.FLAGS['verbosity'].present:  # TFDS's INFO lines only with --verbosity=0.
-    logging.set_verbosity(logging.WARNING)
-  try:
+
+  def call():
     try:
       thresholds = [float(t) for t in _THRESHOLDS.value]
     except ValueError as e:
@@ -58,8 +54,8 @@ def main(argv):
     else:
       caps_heads.analyse(_WORKDIR.value, _DATA_DIR.value, _STATES.value, _OUTPUT.value,
                          thresholds)
-  except errors.UserError as e:
-    sys.exit(f'error: {e}')
+
+  common.run_command_line(call)
 
 
 if __name__ == '__main__':

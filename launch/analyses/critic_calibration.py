@@ -44,13 +44,11 @@ and at the data's states (where its average is C_K). The library:
 """
 
 import os
-import sys
 
 from absl import app
 from absl import flags
-from absl import logging
 
-from cpq_acme import errors
+from cpq_acme.analyses import common
 from cpq_acme.analyses import critic_calibration
 
 _WORKDIR = flags.DEFINE_string('workdir', None, 'A run directory (run.json, checkpoints/, '
@@ -65,12 +63,8 @@ _OUTPUT = flags.DEFINE_string('output', None, 'A CSV file to append the figures 
 
 def main(argv):
   del argv
-  if not flags.FLAGS['verbosity'].present:  # TFDS's INFO lines only with --verbosity=0.
-    logging.set_verbosity(logging.WARNING)
-  try:
-    critic_calibration.calibrate(_WORKDIR.value, _DATA_DIR.value, _STATES.value, _OUTPUT.value)
-  except errors.UserError as e:
-    sys.exit(f'error: {e}')
+  common.run_command_line(lambda: critic_calibration.calibrate(
+      _WORKDIR.value, _DATA_DIR.value, _STATES.value, _OUTPUT.value))
 
 
 if __name__ == '__main__':

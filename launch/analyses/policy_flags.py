@@ -18,13 +18,11 @@ policy's states, where the data hold only the unsafe policy's actions
 """
 
 import os
-import sys
 
 from absl import app
 from absl import flags
-from absl import logging
 
-from cpq_acme import errors
+from cpq_acme.analyses import common
 from cpq_acme.analyses import policy_flags
 
 _WORKDIR = flags.DEFINE_string('workdir', None, 'A CPQ run directory (run.json, checkpoints/).')
@@ -35,12 +33,8 @@ _STATES = flags.DEFINE_integer('states', 20_000, 'States sampled from each polic
 
 def main(argv):
   del argv
-  if not flags.FLAGS['verbosity'].present:  # TFDS's INFO lines only with --verbosity=0.
-    logging.set_verbosity(logging.WARNING)
-  try:
-    policy_flags.report(_WORKDIR.value, _DATASET.value, _DATA_DIR.value, _STATES.value)
-  except errors.UserError as e:
-    sys.exit(f'error: {e}')
+  common.run_command_line(lambda: policy_flags.report(
+      _WORKDIR.value, _DATASET.value, _DATA_DIR.value, _STATES.value))
 
 
 if __name__ == '__main__':

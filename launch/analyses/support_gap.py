@@ -46,13 +46,10 @@ library: `cpq_acme.analyses.support_gap`; what is each agent's own, in its packa
 """
 
 import os
-import sys
 
 from absl import app
 from absl import flags
-from absl import logging
 
-from cpq_acme import errors
 from cpq_acme.analyses import common
 from cpq_acme.analyses import support_gap
 
@@ -77,13 +74,9 @@ _CHECKPOINTS = flags.DEFINE_string('checkpoints', None, "A directory of the run'
 
 def main(argv):
   del argv
-  if not flags.FLAGS['verbosity'].present:  # TFDS's INFO lines only with --verbosity=0.
-    logging.set_verbosity(logging.WARNING)
-  try:
-    support_gap.analyse(_WORKDIR.value, _DATA_DIR.value, _STATES.value, _SAMPLES.value,
-                        _REPLAY.value, _OUTPUT.value, _CHECKPOINTS.value)
-  except errors.UserError as e:
-    sys.exit(f'error: {e}')
+  common.run_command_line(lambda: support_gap.analyse(
+      _WORKDIR.value, _DATA_DIR.value, _STATES.value, _SAMPLES.value, _REPLAY.value,
+      _OUTPUT.value, _CHECKPOINTS.value))
 
 
 if __name__ == '__main__':

@@ -34,13 +34,10 @@ taken while it ran, to follow the figures through training. The library:
 """
 
 import os
-import sys
 
 from absl import app
 from absl import flags
-from absl import logging
 
-from cpq_acme import errors
 from cpq_acme.analyses import common
 from cpq_acme.analyses import target_bias
 
@@ -60,13 +57,8 @@ _CHECKPOINTS = flags.DEFINE_string('checkpoints', None, "A directory of the run'
 
 def main(argv):
   del argv
-  if not flags.FLAGS['verbosity'].present:  # TFDS's INFO lines only with --verbosity=0.
-    logging.set_verbosity(logging.WARNING)
-  try:
-    target_bias.analyse(_WORKDIR.value, _DATA_DIR.value, _STATES.value, _OUTPUT.value,
-                        _CHECKPOINTS.value)
-  except errors.UserError as e:
-    sys.exit(f'error: {e}')
+  common.run_command_line(lambda: target_bias.analyse(
+      _WORKDIR.value, _DATA_DIR.value, _STATES.value, _OUTPUT.value, _CHECKPOINTS.value))
 
 
 if __name__ == '__main__':
