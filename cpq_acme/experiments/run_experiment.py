@@ -114,12 +114,13 @@ def run(config: config_lib.RunConfig, report: Report = print) -> List[Any]:
              f"its last evaluation ({', '.join(workdirs)})")
       outcomes = [offline_training.SeedOutcome(w, f) for w, f in zip(workdirs, finished)]
     else:
-      outcomes = _train(config, source, spec, agent, builder_cls, stack, report)
+      outcomes = _train(config, source, spec, agent, builder_cls, seeds, workdirs, stack,
+                        report)
   return _with_references(config, source, spec, outcomes)
 
 
-def _train(config, source, spec, agent, builder_cls, stack, report):
-  """Trains and evaluates the seeds of `config` in their (held) workdirs."""
+def _train(config, source, spec, agent, builder_cls, seeds, workdirs, stack, report):
+  """Trains and evaluates `seeds` in their (held) `workdirs`."""
   import jax  # pylint: disable=g-import-not-at-top
 
   from cpq_acme.agents import saved_runs  # pylint: disable=g-import-not-at-top
@@ -127,8 +128,6 @@ def _train(config, source, spec, agent, builder_cls, stack, report):
   from cpq_acme.experiments import offline_training  # pylint: disable=g-import-not-at-top
   from cpq_acme.learning import seed_group  # pylint: disable=g-import-not-at-top
 
-  seeds = list(config.seeds)
-  workdirs = list(config.workdirs(source.folder))
   builder = builder_cls(agent, spec.observation_size, spec.action_size)
   # Seed s: its learner key and data seed as a single-seed run derives them.
   keys = [jax.random.split(jax.random.PRNGKey(seed)) for seed in seeds]
