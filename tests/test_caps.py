@@ -10,6 +10,8 @@ import pytest
 
 import environments
 from cpq_acme.agents import caps
+from cpq_acme.agents.caps import builder as caps_builder
+from cpq_acme.agents.caps import config as caps_config
 from cpq_acme.agents.caps import learning
 from cpq_acme.agents.caps import losses
 from cpq_acme.evaluators import evaluation
@@ -145,7 +147,8 @@ def test_budgets():
 @pytest.mark.parametrize('field, value', [
     ('num_heads', 1), ('batch_size', 0), ('hidden', ()), ('reward_expectile', 1.5),
     ('cost_expectile', -0.1), ('beta', -1.0), ('max_weight', 0.0), ('discount', 1.0),
-    ('actor_learning_rate', 0.0), ('budget_rule', 'sum'), ('cost_threshold', -1.0)])
+    ('actor_learning_rate', 0.0), ('budget_rule', 'sum'), ('cost_threshold', -1.0),
+    ('switch_critic', 'fqe'), ('fqe_tau', 1.5), ('fqe_learning_rate', 0.0)])
 def test_config_rejects_bad_values(field, value):
   with pytest.raises(caps.CAPSConfigError):
     caps.CAPSConfig(**{field: value})
@@ -267,6 +270,50 @@ def test_a_seed_in_a_group_trains_as_it_does_alone():
                                  rtol=2e-4, atol=2e-5)
 
 
+@pytest.mark.slow
+def test_the_heads_evaluations_change_nothing_else_and_resume():
+  """`switch_critic='head_fqe'` adds every head's evaluation beside the rest: the in-sample
+  learner's parameters and figures are those of the default run (the evaluations have a
+  key of their own and nothing reads them in training), the evaluations' figures are
+  finite, the 'policy' variables carry them, and a restore continues identically."""
+  data = tiny_cmdp.make_dataset(2000, seed=0)
+  runs = {}
+  for critic in caps_config.SWITCH_CRITICS:
+    config = caps.CAPSConfig(switch_critic=critic, **_SMALL)
+    builder = caps.CAPSBuilder(config, tiny_cmdp.OBSERVATION_SIZE, tiny_cmdp.ACTION_SIZE)
+    batches = [b for _, b in zip(range(3), tiny_cmdp.make_iterator(
+        data, builder.iterator_batch_size))]
+    learner = builder.make_learner(iter(batches + batches[1:]), jax.random.PRNGKey(0))
+    first = jax.device_get(learner.step())
+    runs[critic] = (builder, learner, first, batches)
+  (_, plain, plain_first, _), (builder, learner, first, _) = runs['in_sample'], runs['head_fqe']
+  assert set(first) == (set(learning.STEP_METRICS) | set(learning.HEAD_FQE_METRICS)
+                        | set(learning.head_metric_names(2, head_fqe=True)))
+  assert all(np.isfinite(float(v)) for v in first.values()), first
+  for name, value in plain_first.items():
+    np.testing.assert_array_equal(value, first[name], err_msg=name)
+  for field in learning.TrainingState._fields[:-1]:
+    for x, y in zip(jax.tree_util.tree_leaves(getattr(plain.state, field)),
+                    jax.tree_util.tree_leaves(getattr(learner.state, field))):
+      np.testing.assert_array_equal(x, y, err_msg=field)
+  assert plain.state.head_fqe is None
+  (policy,) = learner.get_variables(['policy'])
+  assert set(policy) == {'actor', 'reward_critic', 'cost_critic', 'head_fqe'}
+  obs = jnp.asarray(data.observation[:4])
+  actions, q_reward, q_cost = caps_builder.head_fqe_scores(builder.networks)(policy, obs)
+  own = jax.vmap(lambda p, a: builder.networks.head_fqe.apply(p, obs, a))(
+      policy['head_fqe'], actions)
+  np.testing.assert_allclose(q_reward, own[:, 0], rtol=1e-6)
+  np.testing.assert_allclose(q_cost, own[:, 1], rtol=1e-6)
+  saved = jax.device_get(learner.save())
+  after = [jax.device_get(learner.step()) for _ in range(2)]
+  learner.restore(saved)
+  again = [jax.device_get(learner.step()) for _ in range(2)]
+  for a, b in zip(after, again):
+    for name in a:
+      np.testing.assert_allclose(a[name], b[name], rtol=1e-6, err_msg=name)
+
+
 def test_builder_shape():
   config = caps.CAPSConfig(**_SMALL)
   builder = caps.CAPSBuilder(config, 3, 2)
@@ -380,8 +427,8 @@ def score_switch(builder, params, threshold):
 
 
 @functools.lru_cache(maxsize=None)
-def _chain(seed):
-  config = caps.CAPSConfig(**_CHAIN)
+def _chain(seed, switch_critic='in_sample'):
+  config = caps.CAPSConfig(switch_critic=switch_critic, **_CHAIN)
   builder = caps.CAPSBuilder(config, chain_cmdp.OBSERVATION_SIZE, chain_cmdp.ACTION_SIZE)
   iterator = chain_cmdp.make_iterator(chain_cmdp.make_dataset(20_000, seed=seed),
                                       builder.iterator_batch_size, seed=seed)
@@ -413,6 +460,34 @@ def test_caps_reaches_the_chains_safe_optimum(seed):
     assert 0.0 <= last[f'head_{k}_q_cost'] <= 1.0 / (1.0 - chain_cmdp.GAMMA), last
   assert last['head_0_q_reward'] > last['head_1_q_reward'], last
   assert last['head_0_q_cost'] > last['head_1_q_cost'], last
+
+
+@pytest.mark.slow
+def test_the_heads_evaluations_know_each_heads_value_and_keep_the_chains_limit():
+  """With `switch_critic='head_fqe'` each head's evaluation learns that head's own exact
+  values on the chain (chain_cmdp.score_policy of the head acting alone, averaged over the
+  ring), where the in-sample Q_c of the reward head gives its action followed by the data's
+  cheapest; the switch that reads them keeps l at every start state and earns more than
+  the safe behaviour."""
+  builder, params, last = _chain(0, 'head_fqe')
+  networks = builder.networks
+  for k in range(builder.config.num_heads):
+    head = lambda obs, k=k: np.clip(np.asarray(networks.head_actions(
+        params['actor'], jnp.asarray(obs)))[k], -1.0, 1.0)
+    exact = chain_cmdp.score_policy(head)
+    # Measured at seed 0: reward 13.13 / 5.76 against 12.69 / 5.70, cost 6.54 / 2.98
+    # against 6.51 / 3.02 (the reward head's rare-bonus neighbours lift its reward a little).
+    assert last[f'head_{k}_fqe_reward'] == pytest.approx(exact['value_reward'], rel=0.06), (
+        k, exact, last)
+    assert last[f'head_{k}_fqe_cost'] == pytest.approx(exact['value_cost'], abs=0.15), (
+        k, exact, last)
+    assert 0.0 <= last[f'head_{k}_fqe_cost'] <= 1.0 / (1.0 - chain_cmdp.GAMMA), last
+    if k == 0:   # The in-sample Q_c of the reward head: its action, then the cheapest (3.32).
+      assert last['head_0_q_cost'] < exact['value_cost'] - 2.0, (exact, last)
+  score = score_switch(builder, params, chain_cmdp.THRESHOLD)
+  assert score['max_value_cost'] <= chain_cmdp.THRESHOLD * 1.02, score
+  assert score['off_support'] == 0.0, score
+  assert score['value_reward'] > chain_cmdp.SAFE_BEHAVIOUR_REWARD + 1.5, score
 
 
 @pytest.mark.slow

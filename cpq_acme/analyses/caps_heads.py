@@ -188,7 +188,7 @@ def switch_rows(workdir, run, transitions, fqe_steps, thresholds=()):
       result = evaluator.run(index)
       first = jnp.asarray(np.stack([t.observation[0] for t in evaluator.last_trajectories]))
       _, _, q_cost = jax.device_get(
-          (score or hooks.critic_scores(networks))(variables, first))
+          (score or hooks.own_scores(run.builder))(variables, first))
       yield {'run': workdir, 'agent': run.agent, 'domain': run.domain,
              'dataset': run.dataset, 'seed': run.seed, 'learner_steps': run.step,
              'critic': critic, 'fqe_steps': fqe_steps if critic == 'fqe' else 0,

@@ -6,6 +6,8 @@ head alone, and the heads' regression weights at given transitions. Each functio
 jax-traceable where it says so.
 """
 
+import dataclasses
+
 import jax.numpy as jnp
 
 from cpq_acme.learning import critics
@@ -29,9 +31,10 @@ def head_policy(networks, head: int):
   return policy
 
 
-def critic_scores(networks):
-  """CAPS' own scores of the heads (`builder.critic_scores`)."""
-  return builder.critic_scores(networks)
+def own_scores(builder_):
+  """The scores the run's switch reads (`builder.default_scores`: the in-sample critics,
+  or each head's evaluation for a `switch_critic='head_fqe'` run)."""
+  return builder.default_scores(builder_.networks, builder_.config)
 
 
 def head_values(networks, params, obs):
@@ -60,21 +63,12 @@ def data_weights(config, networks, variables, obs, action):
 
 
 def fqe_scores(networks, fqe_network):
-  """Scores for `builder.switch_policy` from a fitted evaluation of each head:
-  score(params, obs) -> (actions [K, B, A], Q_r [K, B], Q_c [K, B]) with head k's action
-  scored by its own FQE network (`cpq_acme.learning.fqe`, member 0 the reward, 1 the cost):
-  the value of taking a_k and then following head k, where CAPS' in-sample critics give
-  the value of a_k followed by the data's best (cheapest) actions. params: {'actor': the
-  learner's actor, 'fqe': the K heads' FQE parameters stacked on a leading axis}.
-  jax-traceable."""
-  import jax  # pylint: disable=g-import-not-at-top
-
-  def score(params, obs):
-    actions = networks.head_actions(params['actor'], obs)   # [K, B, A]
-    q = jax.vmap(lambda p, a: fqe_network.apply(p, obs, a))(params['fqe'], actions)
-    return actions, q[:, 0], q[:, 1]
-
-  return score
+  """Scores for `builder.switch_policy` from a fitted evaluation of each head made after
+  training (`builder.head_fqe_scores` with `fqe_network`, `cpq_acme.learning.fqe`'s):
+  params {'actor': the learner's actor, 'fqe': the K heads' FQE parameters stacked on a
+  leading axis}. jax-traceable."""
+  score = builder.head_fqe_scores(dataclasses.replace(networks, head_fqe=fqe_network))
+  return lambda params, obs: score({'actor': params['actor'], 'head_fqe': params['fqe']}, obs)
 
 
 def switch_policy(builder_, cost_threshold, score=None):

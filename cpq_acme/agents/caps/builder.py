@@ -55,12 +55,36 @@ def critic_scores(networks: caps_networks.CAPSNetworks):
   return score
 
 
+def head_fqe_scores(networks: caps_networks.CAPSNetworks):
+  """Scores from each head's own evaluation (`switch_critic='head_fqe'`): score(params, obs)
+  -> (actions [K, B, A], Q_r [K, B], Q_c [K, B]) with head k's clipped action scored by
+  head k's FQE network: the value of taking a_k and then following head k, where the
+  in-sample critics give a_k followed by the data's best (cheapest) actions. params:
+  {'actor', 'head_fqe': the K heads' evaluations' parameters stacked on a leading axis}
+  (the learner's 'policy' variables of a 'head_fqe' run)."""
+
+  def score(params, obs):
+    actions = networks.head_actions(params['actor'], obs)   # [K, B, A]
+    values = learning.head_fqe_values(networks, params['head_fqe'],
+                                      jnp.clip(actions, -1.0, 1.0), obs)   # [K, 2, B]
+    return actions, values[:, 0], values[:, 1]
+
+  return score
+
+
+def default_scores(networks: caps_networks.CAPSNetworks, config: caps_config.CAPSConfig):
+  """The scores `config.switch_critic` names: `critic_scores` or `head_fqe_scores`."""
+  if config.switch_critic == 'head_fqe':
+    return head_fqe_scores(networks)
+  return critic_scores(networks)
+
+
 def switch_policy(networks: caps_networks.CAPSNetworks, config: caps_config.CAPSConfig,
                   cost_threshold: float, score=None) -> policies.StatefulPolicy:
   """CAPS' test-time policy at threshold l = `cost_threshold` (a StatefulPolicy).
 
-  At every step it scores the K heads' actions (`score`, default `critic_scores`: CAPS'
-  critics) and acts with `losses.switch`'s head for the budget left (`config.budget_rule`);
+  At every step it scores the K heads' actions (`score`, default `default_scores`: CAPS'
+  critics, or each head's evaluation with `switch_critic='head_fqe'`) and acts with `losses.switch`'s head for the budget left (`config.budget_rule`);
   `observe` adds each step's cost to the state. Its parameters are what `score` reads (the
   learner's 'policy' variables by default). Per-episode figures: `caps_head_<k>_share` (the
   share of the episode's steps head k acted) and `caps_fallback_share` (the share at which
@@ -72,7 +96,7 @@ def switch_policy(networks: caps_networks.CAPSNetworks, config: caps_config.CAPS
   """
   gamma = config.discount
   num_heads = config.num_heads
-  score = score or critic_scores(networks)
+  score = score or default_scores(networks, config)
   limit = float(cost_threshold)
   length = config.episode_length
   # l as an undiscounted episode limit, spent at a constant rate over T steps.

@@ -8,6 +8,8 @@ from cpq_acme import errors
 from cpq_acme.utils import config_utils
 
 BUDGET_RULES = ('discounted', 'undiscounted')
+# What scores the heads at test time (`CAPSConfig.switch_critic`).
+SWITCH_CRITICS = ('in_sample', 'head_fqe')
 
 
 class CAPSConfigError(errors.ConfigError):
@@ -70,6 +72,19 @@ class CAPSConfig:
       budget left spent at a constant rate over the T - t steps left, with L = l T (1 -
       gamma) / (1 - gamma^T), the undiscounted equivalent of l (both rules give l at t = 0).
     episode_length: T of the 'undiscounted' rule (1000: dm_control).
+    switch_critic: what scores head k's action a_k for the switch.
+      'in_sample' (CAPS' code): the in-sample critics, Q(s, a_k) = x(s, a_k) + gamma
+      V(s'), where V_c is the cost-to-go of the data's *cheapest* actions (the lower
+      expectile), not of head k's; so the reward head's Q_c promises the cost head's
+      future, and the switch overspends (`results/findings/caps.md`).
+      'head_fqe' (this suite's departure): every head also gets a fitted Q evaluation
+      of itself acting alone (`cpq_acme.learning.fqe`, one reward and one cost member per
+      head), learned beside the rest from the same batches, and the switch reads Q_r and
+      Q_c of head k from head k's own evaluation: the value of a_k *and then following
+      head k*.
+    fqe_learning_rate: Adam step size of the heads' evaluations (3e-4: CBPL's FQE).
+    fqe_tau: Polyak rate of the heads' evaluations' targets (0.2: CBPL's FQE, at which a
+      fixed policy's value settles within ~2k updates, `tests/test_fqe.py`).
     updates_per_call: updates run in one jitted `lax.scan` call (10, as every agent).
 
   Rewards and costs are used as the data hold them: CAPS' code scales DSRL's rewards by 0.1
@@ -96,20 +111,25 @@ class CAPSConfig:
   cost_threshold: Optional[float] = None
   budget_rule: str = 'discounted'
   episode_length: int = 1000
+  switch_critic: str = 'in_sample'
+  fqe_learning_rate: float = 3e-4
+  fqe_tau: float = 0.2
   updates_per_call: int = 10
 
   def __post_init__(self):
     config_utils.check(
-        self, CAPSConfigError, choices={'budget_rule': BUDGET_RULES},
+        self, CAPSConfigError, choices={'budget_rule': BUDGET_RULES,
+                                        'switch_critic': SWITCH_CRITICS},
         at_least_one=('num_heads', 'num_reward_critics', 'num_cost_critics', 'batch_size',
                       'episode_length', 'updates_per_call'),
         non_negative=('beta', 'cost_beta', 'actor_decay_steps', 'cost_threshold'),
-        unit_interval=('reward_expectile', 'cost_expectile', 'tau'), widths=('hidden',))
+        unit_interval=('reward_expectile', 'cost_expectile', 'tau', 'fqe_tau'),
+        widths=('hidden',))
     if self.num_heads < 2:
       raise CAPSConfigError(f'num_heads must be >= 2 (a reward head and a cost head), '
                             f'got {self.num_heads}')
     for name in ('actor_learning_rate', 'critic_learning_rate', 'value_learning_rate',
-                 'max_weight'):
+                 'fqe_learning_rate', 'max_weight'):
       if not getattr(self, name) > 0:
         raise CAPSConfigError(f'{name} must be > 0, got {getattr(self, name)}')
     if not 0.0 < self.discount < 1.0:

@@ -5,15 +5,18 @@ The actor is CAPS' `MHGaussianPolicy` (its IQL actor): one torso MLP shared by t
 mean of a Gaussian over the action, with a log standard deviation of its own that does not
 depend on the state (IQL's policy). It acts with the mean. The Q critics are the core's
 `multi_action_critic`s, so the switch scores all K heads' actions in one pass; the values
-are MLPs of the state alone.
+are MLPs of the state alone. With `switch_critic='head_fqe'` each head also has a fitted
+evaluation of itself (`cpq_acme.learning.fqe`'s network: a reward and a cost member), one
+parameter set a head, stacked on a leading axis.
 """
 
 import dataclasses
-from typing import NamedTuple, Sequence
+from typing import NamedTuple, Optional, Sequence
 
 import haiku as hk
 import jax.numpy as jnp
 
+from cpq_acme.learning import fqe
 from cpq_acme.learning import networks as core_networks
 from cpq_acme.agents.caps import config as caps_config
 
@@ -69,6 +72,8 @@ class CAPSNetworks:
     reward_value: obs [B, O] -> V_r(s) [B].
     cost_value: obs [B, O] -> V_c(s) [B].
     num_heads: K.
+    head_fqe: (obs [B, O], action [B, A]) -> [2, B], the reward and cost values of one
+      head acting alone (`fqe.make_network`); None unless `switch_critic='head_fqe'`.
   """
   policy: hk.Transformed
   reward_critic: hk.Transformed
@@ -76,6 +81,7 @@ class CAPSNetworks:
   reward_value: hk.Transformed
   cost_value: hk.Transformed
   num_heads: int
+  head_fqe: Optional[hk.Transformed] = None
 
   def head_actions(self, policy_params, obs) -> jnp.ndarray:
     """[K, B, A]: every head's action (its Gaussian's mean) at the states `obs` [B, O]."""
@@ -93,4 +99,5 @@ def make_networks(action_size: int, config: caps_config.CAPSConfig) -> CAPSNetwo
           config.num_cost_critics, config.hidden, name='cost_critic'),
       reward_value=value_network(config.hidden, 'reward_value'),
       cost_value=value_network(config.hidden, 'cost_value'),
-      num_heads=config.num_heads)
+      num_heads=config.num_heads,
+      head_fqe=fqe.make_network(config.hidden) if config.switch_critic == 'head_fqe' else None)
