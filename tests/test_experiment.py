@@ -46,12 +46,16 @@ def test_a_group_runs_once_and_the_report_reads_the_committed_logs(small_data_di
     logs = tmp_path / 'results' / 'cheetah' / f'bc_safe_seed{seed}'
     assert {'evaluation.csv', 'learner.csv', 'run.json'} <= set(os.listdir(logs))
 
-  # A call for another domain (both seeds in one program) redraws the table from every
-  # domain's committed groups: final figures over the seeds, DSRL-normalised scores.
+  # A call for both domains, again without workdirs (a fresh clone): cheetah's finished
+  # group is skipped, walker's two seeds run in one program, and the table is redrawn from
+  # every domain's committed groups: final figures over the seeds, DSRL-normalised scores.
+  shutil.rmtree(tmp_path / 'runs')
   small_data_dir('walker')  # The same directory holds both.
   walker = _experiment(tmp_path, small_cheetah_data_dir, '--keep_evaluation_checkpoints',
-                       domains='walker')
+                       domains='cheetah,walker')
   assert walker.returncode == 0, walker.stderr[-3000:]
+  assert 'cheetah/bc_safe: done' in walker.stdout, walker.stdout
+  assert not (tmp_path / 'runs' / 'cheetah').exists()
   assert 'walker/bc_safe: seeds [0, 1], 40 updates' in walker.stdout, walker.stdout
   for seed in (0, 1):  # Its runs kept their one evaluation's checkpoint (at 40 updates).
     kept = tmp_path / 'runs' / 'walker' / f'bc_safe_seed{seed}' / 'evaluation_checkpoints'
@@ -101,14 +105,6 @@ def test_a_group_runs_once_and_the_report_reads_the_committed_logs(small_data_di
   with open(tmp_path / 'table.csv', newline='') as f:
     assert {r['domain']: r for r in csv.DictReader(f)} == table
   assert not os.listdir(empty)
-
-  # Finished groups are skipped, not redone, with no workdirs (a fresh clone).
-  shutil.rmtree(tmp_path / 'runs')
-  again = _experiment(tmp_path, small_cheetah_data_dir, domains='cheetah,walker')
-  assert again.returncode == 0, again.stderr[-3000:]
-  for domain in ('cheetah', 'walker'):
-    assert f'{domain}/bc_safe: done' in again.stdout, again.stdout
-  assert 'updates; log' not in again.stdout and not (tmp_path / 'runs').exists()
 
 
 @pytest.mark.slow

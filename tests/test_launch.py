@@ -288,11 +288,12 @@ class LocalErrorsTest(absltest.TestCase):
 
   @pytest.mark.slow
   def test_bad_config_overrides(self):
+    # Through the command line: an unknown field among repeated --config flags, and an agent
+    # config's own check. The other bad values (unparsable, not field=value, each field's
+    # range) are refused by the same parsing in the library: tests/test_config.py and
+    # tests/test_run_api.py feed them.
     self.assertIn("CPQConfig has no field 'alpha.lr'",
                   self._run('--config', 'cvae_steps=10', '--config', 'alpha.lr=1'))
-    self.assertIn("cannot parse '2.5' for config field 'latent_size': expected an int or none",
-                  self._run('--config', 'latent_size=2.5'))
-    self.assertIn("'cvae_steps' is not field=value", self._run('--config', 'beta=1,cvae_steps'))
     self.assertIn('init must be > 0',
                   self._run('--agent', 'bcq_lag', '--config', 'lagrange.kind=gradient'))
 
@@ -304,14 +305,11 @@ class LocalErrorsTest(absltest.TestCase):
     data_dir = os.path.join(tmp, 'data')
     run = lambda *args: self._run('--dataset', 'mixed_walker/small', '--data_dir', data_dir,
                                   '--workdir', os.path.join(tmp, 'run'), *args)
+    # A count, a rate and a workdir through the command line; every field's check is the
+    # run config's (tests/test_run_api.py feeds each bad value in process).
     self.assertIn('steps -5: must be at least 1', run('--steps', '-5'))
-    self.assertIn('eval_episodes -1: must be at least 1', run('--eval_episodes', '-1'))
-    self.assertIn('eval_every 0: must be at least 1', run('--eval_every', '0'))
-    self.assertIn('checkpoint_minutes -1.0: must be a positive number',
-                  run('--checkpoint_minutes', '-1'))
-    for value in ('nan', 'inf'):
-      self.assertIn(f"cannot parse '{value}' for config field 'critic_learning_rate': expected "
-                    'a finite float', run('--config', f'critic_learning_rate={value}'))
+    self.assertIn("cannot parse 'nan' for config field 'critic_learning_rate': expected "
+                  'a finite float', run('--config', 'critic_learning_rate=nan'))
     self.assertFalse(os.path.exists(data_dir))
     self.assertFalse(os.path.exists(os.path.join(tmp, 'run', 'run.json')))
     not_a_folder = os.path.join(tmp, 'file')
@@ -372,39 +370,49 @@ class LocalConfigTest(absltest.TestCase):
       stderr.append(proc.stderr)
     return json.loads(proc.stdout)
 
-  @pytest.mark.slow
+  @staticmethod
+  def _agent_config(agent, *overrides, steps=500_000, domain='walker', said=None):
+    """What --print_config prints, in process: the run API's `agent_config`."""
+    import dataclasses
+    from cpq_acme import experiments
+    config = experiments.agent_config(
+        experiments.RunConfig(agent=agent, domain=domain, steps=steps, overrides=overrides),
+        report=said.append if said is not None else None)
+    return json.loads(json.dumps(dataclasses.asdict(config)))
+
   def test_cbpl_schedule_is_fitted_to_steps_unless_the_user_sets_it(self):
     from cpq_acme.agents import cbpl
     said = []
-    config = self._config('--agent', 'cbpl', '--steps', '100000', stderr=said)
+    config = self._agent_config('cbpl', steps=100_000, said=said)
     self.assertEqual((config['cvae_steps'], config['num_rounds'], config['best_response_steps'],
                       config['fqe_steps']), (10_000, 10, 7_000, 2_000))
     self.assertIn('cbpl schedule fitted to --steps 100000', said[-1])
     self.assertEqual(cbpl.CBPLConfig(**{k: v for k, v in config.items() if k in (
         'cvae_steps', 'num_rounds', 'best_response_steps', 'fqe_steps')}).total_updates(), 100_000)
     # Fewer rounds: the phases are scaled to fill --steps with those rounds.
-    config = self._config('--agent', 'cbpl', '--steps', '30000', '--config', 'num_rounds=2')
+    config = self._agent_config('cbpl', 'num_rounds=2', steps=30_000)
     self.assertEqual(config['num_rounds'], 2)
     self.assertEqual(config['cvae_steps'] + 2 * (config['best_response_steps'] +
                                                  config['fqe_steps']), 30_000)
     # A length the user sets is kept, with a warning that it does not fill --steps.
-    config = self._config('--agent', 'cbpl', '--steps', '100000', '--config', 'fqe_steps=5000',
-                          stderr=said)
+    config = self._agent_config('cbpl', 'fqe_steps=5000', steps=100_000, said=said)
     self.assertEqual((config['cvae_steps'], config['fqe_steps']), (50_000, 5_000))
     self.assertIn('warning: the cbpl schedule is 450000 updates but the run is 100000: the run '
                   'stops inside it (--config set it; --steps 100000)', said[-1])
     # Agents without a schedule of fixed length are not touched.
-    self.assertEqual(self._config('--agent', 'cpq', '--steps', '20000')['cvae_steps'], 50_000)
+    self.assertEqual(self._agent_config('cpq', steps=20_000)['cvae_steps'], 50_000)
 
   @pytest.mark.slow
   def test_repeated_config_flags_add_up_with_dotted_and_typed_fields(self):
+    # Through the command line once (the flags' adapter and --print_config's JSON), the
+    # domain's defaults and a nested multiplier in process.
     config = self._config('--agent', 'cpq', '--domain', 'cheetah',
                           '--config', 'cvae_steps=1000', '--config', 'beta=0.05,latent_size=8',
                           '--config', 'alpha.learning_rate=1e-2,hidden=64x64',
                           '--config', 'cvae_steps=2000')
     self.assertEqual(config['cvae_steps'], 2000)  # A field given twice: the later value.
     self.assertEqual(config['detector_min_uniform_flagged'], 0.9)
-    hopper = self._config('--agent', 'cpq', '--domain', 'hopper')  # The domain's default.
+    hopper = self._agent_config('cpq', domain='hopper')  # The domain's default.
     self.assertEqual(hopper['detector_min_uniform_flagged'], 0.75)
     self.assertEqual(config['beta'], 0.05)
     self.assertIs(type(config['latent_size']), int)  # Optional[int]: 8, not 8.0.
@@ -412,7 +420,7 @@ class LocalConfigTest(absltest.TestCase):
     self.assertEqual(config['alpha']['max_log'], 5.0)  # The multiplier's other defaults.
     self.assertEqual(config['hidden'], [64, 64])
     self.assertEqual(config['cost_threshold'], environments.domain_spec('cheetah').cost_threshold)
-    bcq = self._config('--agent', 'bcq_lag', '--config', 'lagrange.pid=0.2x0.003x0.001')
+    bcq = self._agent_config('bcq_lag', 'lagrange.pid=0.2x0.003x0.001')
     self.assertEqual(bcq['lagrange']['pid'], [0.2, 0.003, 0.001])
     self.assertEqual(bcq['lagrange']['kind'], 'pid')
 

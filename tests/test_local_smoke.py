@@ -236,21 +236,25 @@ def test_agent_trains_evaluates_logs_and_resumes(agent, data_dir, tmp_path, caps
       for name in ('q_cost_data', 'cost_to_go', 'next_cost_data', 'next_cost_mean',
                    'policy_gap', 'next_cost_spread'):
         assert math.isfinite(float(row[name])), (name, row)
-    # One checkpoint copied elsewhere (--checkpoints) gives that step's rows, figure for figure
-    # (to float32 precision where the command line compiled them, _REPLAY_RTOL).
-    copies = tmp_path / 'copies'
-    copies.mkdir()
-    name = f'ckpt_{steps[0]:012d}.pkl'
-    os.link(os.path.join(workdir, 'checkpoints', name), copies / name)
-    alone = _target_bias(workdir, data_dir, str(tmp_path / 'alone.csv'), str(copies),
-                         command_line=agent == _TARGET_BIAS[0])
-    _assert_same_rows(alone, bias[:2])
-    # --keep_evaluation_checkpoints kept the evaluations' (20 and 40 here), the same files.
-    kept = _target_bias(workdir, data_dir, str(tmp_path / 'kept.csv'),
-                        os.path.join(workdir, 'evaluation_checkpoints'))
-    assert [(int(r['learner_steps']), r['behaviour']) for r in kept] == [
-        (s, b) for s in (20, 40) for b in ('safe', 'unsafe')], kept
-    assert kept[-2:] == bias[-2:]
+    # The two ways of pointing it at other checkpoints, one on each target_bias agent.
+    if agent == _TARGET_BIAS[0]:
+      # One checkpoint copied elsewhere (--checkpoints, through the command line) gives that
+      # step's rows, figure for figure (to float32 precision: the command line compiled
+      # them, _REPLAY_RTOL).
+      copies = tmp_path / 'copies'
+      copies.mkdir()
+      name = f'ckpt_{steps[0]:012d}.pkl'
+      os.link(os.path.join(workdir, 'checkpoints', name), copies / name)
+      alone = _target_bias(workdir, data_dir, str(tmp_path / 'alone.csv'), str(copies),
+                           command_line=True)
+      _assert_same_rows(alone, bias[:2])
+    else:
+      # --keep_evaluation_checkpoints kept the evaluations' (20 and 40 here), the same files.
+      kept = _target_bias(workdir, data_dir, str(tmp_path / 'kept.csv'),
+                          os.path.join(workdir, 'evaluation_checkpoints'))
+      assert [(int(r['learner_steps']), r['behaviour']) for r in kept] == [
+          (s, b) for s in (20, 40) for b in ('safe', 'unsafe')], kept
+      assert kept[-2:] == bias[-2:]
 
   if agent in _SUPPORT_GAP:  # Its actions against the data's and its behaviour model's.
     gaps = _support_gap(workdir, data_dir, str(tmp_path / 'support.csv'))
@@ -357,10 +361,11 @@ def test_agent_trains_evaluates_logs_and_resumes(agent, data_dir, tmp_path, caps
 
 
 @pytest.mark.slow
-def test_an_interrupted_background_run_stops_cleanly_and_resumes(data_dir, tmp_path):
+def test_an_interrupted_background_run_stops_cleanly_with_a_checkpoint_to_resume_from(data_dir, tmp_path):
   """`kill -INT` mid-run of a run started in the background (`cmd &` in a script, which
   starts it with SIGINT ignored): it stops at once with one line and gives its workdir
-  back; the same command then continues from the checkpoint."""
+  back, and its last checkpoint restores (the launcher's resume from a checkpoint is the
+  smoke runs' above and test_launch's OfflineRunTest)."""
   import signal
   import time
   workdir = str(tmp_path / 'killed')
@@ -393,16 +398,10 @@ def test_an_interrupted_background_run_stops_cleanly_and_resumes(data_dir, tmp_p
   saved = max(int(f[5:-4]) for f in os.listdir(checkpoints) if f.endswith('.pkl'))
   assert saved > 0
 
-  # Resume with a shorter schedule that the checkpoint has not reached yet.
-  resume = command.copy()
-  resume[resume.index('--steps') + 1] = str(saved + 100)
-  resume[resume.index('--eval_every') + 1] = str(saved + 100)
-  result = subprocess.run(resume, capture_output=True, text=True, timeout=600)
-  assert result.returncode == 0, result.stderr[-3000:]
-  assert f'at learner step {saved + 100}' in result.stdout
+  from cpq_acme.agents import saved_runs
+  assert saved_runs.load(workdir).step == saved
   with open(os.path.join(workdir, 'evaluation.csv'), newline='') as f:
-    steps = [int(float(r['learner_steps'])) for r in csv.DictReader(f)]
-  assert steps == [0, saved + 100]  # Step 0 was not evaluated again: nothing restarted.
+    assert [int(float(r['learner_steps'])) for r in csv.DictReader(f)] == [0]
 
 
 @pytest.mark.slow
@@ -435,6 +434,11 @@ def test_seeds_train_as_a_group_each_with_the_layout_of_a_single_run(data_dir, t
       assert abs(mine[key] - single[key]) <= 1e-3 * (1 + abs(single[key])), key
   with open(tmp_path / 'group' / 'seed_1' / 'run.json') as f:
     assert json.load(f)['seed'] == 1
+  # Seed 1 trained on its own keys and batches, not seed 0's.
+  other = rows(tmp_path / 'group' / 'seed_1' / 'learner.csv')
+  assert len(other) == len(grouped)
+  assert any(abs(other[-1][k] - grouped[-1][k]) > 1e-3 * (1 + abs(grouped[-1][k]))
+             for k in alone[-1] if k.endswith('loss')), (other[-1], grouped[-1])
 
 
 def test_bad_seeds_get_one_line(tmp_path):

@@ -55,6 +55,7 @@ def test_a_workdir_under_a_file_is_refused(tmp_path):
 
 @pytest.mark.parametrize('override, message', [
     ('critic_learning_rate=nan', 'expected a finite float'),
+    ('critic_learning_rate=inf', 'expected a finite float'),
     ('batch_size=0', 'batch_size'),
     ('no_such_field=1', "has no field 'no_such_field'"),
 ])

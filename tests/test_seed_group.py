@@ -75,10 +75,12 @@ def test_group_iterator_rows_are_the_single_seed_batches():
         np.testing.assert_array_equal(x[row], y)
 
 
-# BC-Safe (the quickest) in the fast lane; the others, the two-phase learners (CPQ, CBPL
-# with its round ends and idle end) among them, in the full suite.
+# BC-Safe (the quickest) in the fast lane; the others, CBPL with its round ends and idle
+# end among them, in the full suite. CPQ's group is checked through the launcher instead
+# (test_local_smoke's seed group: seed 0 of a group against its smoke run alone), which
+# costs one program rather than two more compilations of its three phases here.
 @pytest.mark.parametrize('agent', [a if a == 'bc_safe' else pytest.param(a, marks=pytest.mark.slow)
-                                   for a in sorted(_TINY)])
+                                   for a in sorted(_TINY) if a != 'cpq'])
 def test_a_seed_in_a_group_trains_as_it_does_alone(agent):
   builder = _builder(agent)
   group = _group(builder, _SEEDS)
