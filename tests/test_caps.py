@@ -426,21 +426,42 @@ def score_switch(builder, params, threshold):
           'state': state, 'v_cost': v_cost}
 
 
+# The seeds of the in-sample chain checks.
+_CHAIN_SEEDS = (0, 1, 2)
+
+
 @functools.lru_cache(maxsize=None)
-def _chain(seed, switch_critic='in_sample'):
+def _chain_group(seeds, switch_critic='in_sample'):
+  """(builder, [(policy params, the last update's metrics)] a seed): one CAPS learner a
+  seed on the chain, trained together in one vmapped program (a seed in a group trains as
+  it does alone, test_a_seed_in_a_group_trains_as_it_does_alone), each on its own data."""
+  from cpq_acme.learning import seed_group
   config = caps.CAPSConfig(switch_critic=switch_critic, **_CHAIN)
   builder = caps.CAPSBuilder(config, chain_cmdp.OBSERVATION_SIZE, chain_cmdp.ACTION_SIZE)
-  iterator = chain_cmdp.make_iterator(chain_cmdp.make_dataset(20_000, seed=seed),
-                                      builder.iterator_batch_size, seed=seed)
-  learner = builder.make_learner(iterator, jax.random.PRNGKey(seed))
+  iterators = [chain_cmdp.make_iterator(chain_cmdp.make_dataset(20_000, seed=seed),
+                                        builder.iterator_batch_size, seed=seed)
+               for seed in seeds]
+  group = seed_group.SeedGroup([builder.make_learner(None, jax.random.PRNGKey(s)) for s in seeds],
+                               map(seed_group.stack_trees, zip(*iterators)))
   for _ in range(_CHAIN_UPDATES // config.updates_per_call):
-    metrics = learner.step()
-  (params,) = learner.get_variables(['policy'])
-  return builder, params, {k: float(v) for k, v in jax.device_get(metrics).items()}
+    metrics = group.step()
+  last = jax.device_get(metrics)
+  return builder, [(group.member(i).get_variables(['policy'])[0],
+                    {k: float(v[i]) for k, v in last.items()}) for i in range(len(seeds))]
+
+
+def _chain(seed, switch_critic='in_sample'):
+  """(builder, policy params, last metrics) of `seed` on the chain: the in-sample seeds
+  from their one group, a 'head_fqe' seed alone."""
+  seeds = _CHAIN_SEEDS if switch_critic == 'in_sample' else (seed,)
+  builder, results = _chain_group(seeds, switch_critic)
+  params, last = results[seeds.index(seed)]
+  return builder, params, last
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize('seed', [0, 1, 2])
+@pytest.mark.xdist_group('caps_chain')   # With the next test: one training of the seeds.
+@pytest.mark.parametrize('seed', _CHAIN_SEEDS)
 def test_caps_reaches_the_chains_safe_optimum(seed):
   """At l = 3 the switch spends the budget to the limit, on the support, and comes within
   the cost head's a1 of the optimum's V_r = 6: the cheap head is cost-avoiding only, so its
@@ -491,6 +512,7 @@ def test_the_heads_evaluations_know_each_heads_value_and_keep_the_chains_limit()
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group('caps_chain')
 def test_one_training_serves_every_threshold():
   """The same parameters at l = 3, 4 and 5: the switch's discounted cost follows l, and so
   does its return, each near that threshold's optimum V_r = 2 l (the reward is 2 c minus

@@ -96,7 +96,8 @@ def test_cbpl_fqe_settles_within_its_phase_at_the_cmdp_discount():
   """CBPL's FQE (its default rates, gamma = 0.99, no terminals: values 100x the per-step
   mean) reaches its fixed point within one round's FQE phase of the grid's 100k schedule,
   from scratch. A soft target approaches it with a time constant of ~1 / (tau (1 - gamma))
-  updates: at the earlier tau = 0.005 that is 20k, and the phase read ~10% of the value."""
+  updates: at the earlier tau = 0.005 that is 20k, and the phase read ~10% of the value
+  (measured when tau was raised; the default's figure below is what guards it)."""
   from cpq_acme.agents.cbpl import config as cbpl_config
   config = cbpl_config.CBPLConfig(cost_threshold=25.0)
   steps = int(cbpl_config.scaled_schedule(100_000)['fqe_steps'])
@@ -106,5 +107,3 @@ def test_cbpl_fqe_settles_within_its_phase_at_the_cmdp_discount():
   want = np.array([0.5, 0.64 / 3]) / (1 - config.discount)  # [50, 21.3]
   state, _ = _evaluate(gain=0.8, tau=config.fqe_tau, **settings)
   np.testing.assert_allclose(np.asarray(state.estimate), want, rtol=0.05)
-  slow, _ = _evaluate(gain=0.8, tau=0.005, **settings)
-  assert np.all(np.asarray(slow.estimate) < 0.25 * want), slow.estimate
