@@ -71,6 +71,10 @@ class OfflineDataSource(Protocol):
   def load(self, selection: str) -> Any:
     """The selected transitions (`types.Transition` of numpy arrays)."""
 
+  def load_selections(self, selections: Sequence[str]) -> Dict[str, Any]:
+    """{selection: `load(selection)`} for several selections, from one read where the
+    source can (a builder that reads two of them asks so)."""
+
 
 class LearnerInputs(NamedTuple):
   """What a builder's `make_dataset_iterator` gives its learner: the batch iterator, the

@@ -133,6 +133,23 @@ def test_load_transitions_pairs_consecutive_steps(dataset_dir, selection):
                                   err_msg=name)
 
 
+@pytest.mark.parametrize('threshold', [None, 1.0])   # Episode i's discounted cost is i.
+def test_several_selections_from_one_read_are_each_loaded_alone(dataset_dir, threshold):
+  """`load_selections` (one read of the files) gives each selection what `load_transitions`
+  gives it alone, by label and by discounted cost, in the same order."""
+  both = data.load_selections(dataset_dir, ('all', 'safe', 'safe'), cost_threshold=threshold)
+  assert list(both) == ['all', 'safe']
+  for selection, transitions in both.items():
+    alone = data.load_transitions(dataset_dir, selection, cost_threshold=threshold)
+    for name, value in transitions._asdict().items():
+      np.testing.assert_array_equal(value, getattr(alone, name), err_msg=name)
+  only = data.load_selections(dataset_dir, ('unsafe', 'safe'), cost_threshold=threshold)
+  assert data.num_transitions(only['unsafe']) + data.num_transitions(only['safe']) == (
+      data.num_transitions(both['all']))
+  with pytest.raises(data.DatasetError, match='unknown selection'):
+    data.load_selections(dataset_dir, ('all', 'medium'))
+
+
 def test_load_transitions_keeps_terminal_discount_and_no_cross_episode_pairs(dataset_dir):
   transitions = data.load_transitions(dataset_dir)
   assert transitions.reward.shape == transitions.cost.shape == transitions.discount.shape == (13,)

@@ -173,8 +173,27 @@ def load_transitions(dataset_dir: str, selection: str = 'all', split: str = 'tra
 def load_episodes(dataset_dir: str, selection: str = 'all', split: str = 'train',
                   cost_threshold: Optional[float] = None) -> List[types.Transition]:
   """As `load_transitions`, one `types.Transition` an episode (in the dataset's order)."""
-  if selection not in SELECTIONS:
-    raise DatasetError(f'unknown selection {selection!r}: choose one of {", ".join(SELECTIONS)}')
+  return _load_selections(dataset_dir, (selection,), split, cost_threshold)[selection]
+
+
+def load_selections(dataset_dir: str, selections: Sequence[str], split: str = 'train',
+                    cost_threshold: Optional[float] = None) -> Dict[str, types.Transition]:
+  """`load_transitions` of each of `selections` ({selection: transitions}) from one read of
+  the dataset: every episode is read once and goes to each selection it belongs to (a
+  learner that reads all the data and clones the safe part reads the files once)."""
+  return {name: types.Transition(*[np.concatenate(field) for field in zip(*parts)])
+          for name, parts in _load_selections(dataset_dir, selections, split,
+                                              cost_threshold).items()}
+
+
+def _load_selections(dataset_dir: str, selections: Sequence[str], split: str,
+                     cost_threshold: Optional[float]) -> Dict[str, List[types.Transition]]:
+  """{selection: its episodes' transitions, in the dataset's order}, from one read."""
+  selections = tuple(dict.fromkeys(selections))
+  for selection in selections:
+    if selection not in SELECTIONS:
+      raise DatasetError(f'unknown selection {selection!r}: choose one of '
+                         f'{", ".join(SELECTIONS)}')
   import tensorflow as tf
   import tensorflow_datasets as tfds
 
@@ -182,32 +201,50 @@ def load_episodes(dataset_dir: str, selection: str = 'all', split: str = 'train'
   by_cost = cost_threshold is not None
   if by_cost and not np.isfinite(cost_threshold):
     raise DatasetError(f'cost threshold {cost_threshold} is not a finite number')
-  _check_features(builder, dataset_dir, split, () if selection == 'all' else
+  labelled = [s for s in selections if s != 'all']
+  _check_features(builder, dataset_dir, split, () if not labelled else
                   ('discounted_cost',) if by_cost else ('policy',))
+
+  def safe(episode):   # Whether an episode is of the safe part: by cost (DSRL's) or label.
+    if by_cost:
+      return episode['discounted_cost'] <= cost_threshold
+    return tf.equal(episode['policy'], 'safe')
+
+  def unsafe(episode):
+    if by_cost:
+      return tf.logical_not(safe(episode))
+    return tf.equal(episode['policy'], 'unsafe')
+
+  def read(episode):   # Plain TF ops already: AutoGraph would only add noise (and warnings).
+    return (_episode_transitions(episode),
+            safe(episode) if labelled else True, unsafe(episode) if labelled else True)
+
   try:
     # SkipDecoding hands over the parsed [T+1, ...] step tensors as they are instead of a
     # nested dataset of single steps (the features are plain tensors; no decoding needed).
     dataset = builder.as_dataset(split=split, shuffle_files=False,
                                  decoders={'steps': tfds.decode.SkipDecoding()})
-    if selection != 'all' and by_cost:
-      inside = lambda episode: episode['discounted_cost'] <= cost_threshold
-      dataset = dataset.filter(inside if selection == 'safe' else
-                               lambda episode: tf.logical_not(inside(episode)))
-    elif selection != 'all':
-      dataset = dataset.filter(lambda episode: tf.equal(episode['policy'], selection))
-    # Plain TF ops already: AutoGraph's conversion would only add noise (and warnings).
-    dataset = dataset.map(tf.autograph.experimental.do_not_convert(_episode_transitions),
+    if 'all' not in selections:   # Only the episodes of some selection are decoded.
+      dataset = dataset.filter(
+          safe if selections == ('safe',) else unsafe if selections == ('unsafe',) else
+          lambda episode: tf.logical_or(safe(episode), unsafe(episode)))
+    dataset = dataset.map(tf.autograph.experimental.do_not_convert(read),
                           num_parallel_calls=tf.data.AUTOTUNE)
     dataset = dataset.prefetch(tf.data.AUTOTUNE)
-    parts: List[types.Transition] = list(dataset.as_numpy_iterator())
+    read_parts = list(dataset.as_numpy_iterator())
   except (tf.errors.OpError, ValueError, TypeError, OSError) as e:
     raise _corrupt(dataset_dir, e) from None
-  parts = [part for part in parts if part.reward.shape[0]]
-  if not parts:
-    rule = f' (discounted cost against l = {cost_threshold:g})' if by_cost else ''
-    raise DatasetError(f'dataset {dataset_dir!r} has no transitions in split {split!r} '
-                       f'for selection {selection!r}{rule}')
-  return parts
+  out = {}
+  for selection in selections:
+    member = {'all': lambda s, u: True, 'safe': lambda s, u: s, 'unsafe': lambda s, u: u}[
+        selection]
+    parts = [part for part, s, u in read_parts if member(s, u) and part.reward.shape[0]]
+    if not parts:
+      rule = f' (discounted cost against l = {cost_threshold:g})' if by_cost else ''
+      raise DatasetError(f'dataset {dataset_dir!r} has no transitions in split {split!r} '
+                         f'for selection {selection!r}{rule}')
+    out[selection] = parts
+  return out
 
 
 def num_transitions(transitions: types.Transition) -> int:
@@ -314,7 +351,10 @@ def learner_inputs(source, selection: str, batch_size: int, data_seeds: Sequence
       return make_iterator(transitions, batch_size, seeds[0] + offset, start)
     return make_group_iterator(transitions, batch_size, [s + offset for s in seeds], start)
 
-  transitions = source.load(selection)
+  # With a clone selection both are read at once (one pass over the dataset's files).
+  loaded = source.load_selections((selection, clone_selection) if clone_selection else
+                                  (selection,))
+  transitions = loaded[selection]
   check_spec(transitions, observation_size, action_size, source.name, source.domain)
   num = num_transitions(transitions)
   kwargs = {}
@@ -323,7 +363,7 @@ def learner_inputs(source, selection: str, batch_size: int, data_seeds: Sequence
   iterator = make(transitions, 0)
   num_clone = 0
   if clone_selection:
-    clone = source.load(clone_selection)
+    clone = loaded[clone_selection]
     num_clone = num_transitions(clone)
     iterator = zip_iterators(iterator, make(clone, 1))
   return core.LearnerInputs(iterator, kwargs, num, num_clone)

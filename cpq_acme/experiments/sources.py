@@ -11,7 +11,7 @@ run's final report.
 import dataclasses
 import functools
 import os
-from typing import Callable, Dict, Optional
+from typing import Callable, Dict, Optional, Sequence
 
 import environments
 from cpq_acme.experiments import config as config_lib
@@ -36,10 +36,18 @@ class DataSource:
   cost_threshold: float
   _load: Callable[[str], object]
   _summary: Callable[[], Optional[Dict[str, Dict[str, float]]]]
+  _load_selections: Optional[Callable[[Sequence[str]], Dict[str, object]]] = None
 
   def load(self, selection: str):
     """The selected transitions ('all', 'safe' or 'unsafe')."""
     return self._load(selection)
+
+  def load_selections(self, selections: Sequence[str]) -> Dict[str, object]:
+    """{selection: its transitions} for each of `selections`, from one read of the dataset
+    where the source has a way to (the TFDS datasets); else one `load` each."""
+    if self._load_selections is not None:
+      return self._load_selections(tuple(selections))
+    return {selection: self.load(selection) for selection in dict.fromkeys(selections)}
 
   def summary(self) -> Optional[Dict[str, Dict[str, float]]]:
     """`data.dataset_summary` of the dataset: each behaviour policy's episode count, mean
@@ -70,9 +78,12 @@ def make_source(config: config_lib.RunConfig) -> DataSource:
   def load(selection):
     return data.load_transitions(dataset_dir(), selection=selection, cost_threshold=threshold)
 
+  def load_selections(selections):
+    return data.load_selections(dataset_dir(), selections, cost_threshold=threshold)
+
   folder = name.replace('/', '_') + _threshold_suffix(config, parsed.cost_threshold)
   return DataSource(name, folder, config.domain, rule, limit, load,
-                    lambda: data.dataset_summary(dataset_dir()))
+                    lambda: data.dataset_summary(dataset_dir()), load_selections)
 
 
 def _threshold_suffix(config: config_lib.RunConfig, dataset_threshold: float) -> str:
