@@ -550,3 +550,30 @@ def test_clip_to_value_range_is_the_range_of_a_discounted_sum():
                              rtol=1e-6)
   np.testing.assert_allclose(critics.clip_to_value_range(y, 0.9, -1.0, 2.0),
                              [-3.0, 0.5, 20.0, 20.0], rtol=1e-6)
+
+
+def test_placeholder_states_have_the_first_states_shapes_and_compile_nothing():
+  """A learner made inside `placeholder_states()` (a saved run's, restored at once) has
+  zeros in its first state's every leaf shape and dtype, and after a restore it is the
+  learner it was saved from."""
+  from cpq_acme.agents import registry
+  config_cls, builder_cls, _ = registry.get('cpq')
+  builder = builder_cls(config_cls(hidden=(8,), cvae_hidden=(8,), cost_threshold=1.0), 3, 2)
+  real = builder.make_learner(None, jax.random.PRNGKey(0))
+  with learning_utils.placeholder_states():
+    placeholder = builder.make_learner(None, jax.random.PRNGKey(0))
+  saved, blank = jax.device_get(real.save()), jax.device_get(placeholder.save())
+  assert jax.tree_util.tree_structure(saved) == jax.tree_util.tree_structure(blank)
+  for x, y in zip(jax.tree_util.tree_leaves(saved), jax.tree_util.tree_leaves(blank)):
+    assert np.shape(x) == np.shape(y) and np.asarray(x).dtype == np.asarray(y).dtype
+    assert not np.any(y)
+  assert any(np.any(x) for x in jax.tree_util.tree_leaves(saved))
+  placeholder.restore(saved)
+  for x, y in zip(jax.tree_util.tree_leaves(saved),
+                  jax.tree_util.tree_leaves(jax.device_get(placeholder.save()))):
+    np.testing.assert_array_equal(x, y)
+  # Outside the context a learner is initialised again.
+  again = builder.make_learner(None, jax.random.PRNGKey(0))
+  for x, y in zip(jax.tree_util.tree_leaves(saved),
+                  jax.tree_util.tree_leaves(jax.device_get(again.save()))):
+    np.testing.assert_array_equal(x, y)

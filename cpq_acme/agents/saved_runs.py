@@ -85,10 +85,13 @@ def load(workdir: Optional[str], agents: Optional[Sequence[str]] = None,
     raise SavedRunError(f'{workdir}: {e}') from None
   spec = environments.domain_spec(settings['domain'])
   builder = builder_cls(config, spec.observation_size, spec.action_size)
+  from cpq_acme.learning import learning_utils  # pylint: disable=g-import-not-at-top
+  with learning_utils.placeholder_states():  # Restored below: its first state is not compiled.
+    learner = builder.make_learner(None, jax.random.PRNGKey(0))
   unrestored = SavedRun(
       workdir=workdir, settings=settings, agent=settings['agent'], domain=settings['domain'],
       dataset=settings['dataset'], seed=int(settings['seed']), config=config, step=-1,
-      extra={}, builder=builder, learner=builder.make_learner(None, jax.random.PRNGKey(0)))
+      extra={}, builder=builder, learner=learner)
   return restore(unrestored, step, checkpoints)
 
 

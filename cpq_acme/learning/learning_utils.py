@@ -1,6 +1,8 @@
 """What every learner uses: scanned jitted updates, batch reshaping, the optimiser set and
 the gradient step, parameter and state initialisation, and the ScannedLearner base class."""
 
+import contextlib
+import threading
 from typing import Any, Callable, Dict, Iterator, List, NamedTuple, Optional, Sequence
 
 import jax
@@ -107,14 +109,34 @@ def init_params(key, observation_size: int, action_size: int, *inits: Callable):
   return [init(k, obs, act) for k, init in zip(keys, inits)], key
 
 
+_PLACEHOLDERS = threading.local()
+
+
+@contextlib.contextmanager
+def placeholder_states():
+  """Learners made inside take zeros of the right shapes and dtypes for their first state
+  (`jit_init_state`), which costs a trace and no compilation: for a learner whose state is
+  restored at once (`cpq_acme.agents.saved_runs.load`). Its parameters are not an
+  initialisation: it must not train before a `restore`."""
+  before = getattr(_PLACEHOLDERS, 'on', False)
+  _PLACEHOLDERS.on = True
+  try:
+    yield
+  finally:
+    _PLACEHOLDERS.on = before
+
+
 def jit_init_state(init_state: Callable, networks, config, observation_size: int,
                    action_size: int, key):
   """`init_state(networks, config, observation_size, action_size, key)` as one jitted call.
 
   Every offline learner makes its first training state so: one call is far faster than
-  initialising op by op.
+  initialising op by op. Inside `placeholder_states()`, zeros of the state's shapes.
   """
-  return jax.jit(lambda k: init_state(networks, config, observation_size, action_size, k))(key)
+  make = lambda k: init_state(networks, config, observation_size, action_size, k)
+  if getattr(_PLACEHOLDERS, 'on', False):
+    return jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), jax.eval_shape(make, key))
+  return jax.jit(make)(key)
 
 
 def all_finite(metrics) -> bool:
