@@ -138,6 +138,35 @@ def small_frontier_dir(tmp_path_factory):
                           num_workers=1)
 
 
+@pytest.fixture(autouse=True)
+def quick_compiles_for_compile_bound_tests(request):
+  """The compilations of a test marked `quick_compile` run at XLA's optimisation level 0,
+  as the programs the tests start do: for tests whose time is compiling tiny learners
+  for a few updates (seed groups against seeds alone, analyses of the smoke runs,
+  in-process runs), not for the learning checks, whose numerics are XLA's default's.
+  XLA reads XLA_FLAGS once a process, so the level is set per compilation instead,
+  through the compile options JAX builds for each (`env_options_overrides`, the same
+  debug options XLA_FLAGS sets); JAX's persistent cache keys on them, so a program
+  compiled at level 0 is never loaded for a test at the default. Measured on
+  test_seed_group's BCQ-L group-versus-alone check: 26.3 -> 18.8 s of CPU."""
+  if request.node.get_closest_marker('quick_compile') is None:
+    yield
+    return
+  from jax._src import compiler  # pylint: disable=g-import-not-at-top
+  original = compiler.get_compile_options
+
+  def quick(*args, **kwargs):
+    overrides = dict(kwargs.get('env_options_overrides') or {})
+    overrides.setdefault('xla_backend_optimization_level', '0')
+    return original(*args, **{**kwargs, 'env_options_overrides': overrides})
+
+  compiler.get_compile_options = quick
+  try:
+    yield
+  finally:
+    compiler.get_compile_options = original
+
+
 def pytest_collection_modifyitems(config, items):
   """The largest indivisible work first: modules whose tests share a pytest-xdist group
   (one worker runs a group's tests one after another), then modules by their number of

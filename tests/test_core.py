@@ -577,3 +577,10 @@ def test_placeholder_states_have_the_first_states_shapes_and_compile_nothing():
   for x, y in zip(jax.tree_util.tree_leaves(saved),
                   jax.tree_util.tree_leaves(jax.device_get(again.save()))):
     np.testing.assert_array_equal(x, y)
+
+
+def test_an_unmarked_test_compiles_at_xlas_default():
+  """Without conftest's `quick_compile` marker a test's compilations keep XLA's defaults."""
+  from jax._src import compiler
+  options = compiler.get_compile_options(1, 1)
+  assert not any(k == 'xla_backend_optimization_level' for k, _ in options.env_option_overrides)

@@ -24,6 +24,9 @@ from rlds_builders import mixed
 
 import helpers
 
+# Compile-bound: errors, configs and analyses of tiny runs (tests/conftest.py).
+pytestmark = pytest.mark.quick_compile
+
 _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 

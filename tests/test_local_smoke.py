@@ -22,6 +22,8 @@ import pytest
 from cpq_acme.agents import registry
 
 _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+# The analyses called here compile at XLA's level 0, as the runs they read (tests/conftest.py).
+pytestmark = pytest.mark.quick_compile
 # Ten CVAE updates cannot make a detector that passes its checks: the smoke runs turn the
 # gate off (test_a_blind_detector_is_refused_in_one_line turns it on).
 _TINY = {
@@ -59,9 +61,9 @@ def _local(data_dir, workdir, agent, *args):
   return proc.stdout.strip().splitlines()[-1]
 
 
-# A replayed evaluation gives the logged figures to float32 precision: the run compiled
-# its policy with LLVM's optimisation off (conftest's quick compiles), the analyses in this
-# process compile it with XLA's default, and the sums of 1000 steps differ by ~1e-9.
+# A replayed evaluation gives the logged figures to float32 precision: the run and the
+# analyses here both compile at XLA's level 0 (conftest's quick compiles), but not the same
+# programs (a jitted policy step there, the analyses' own here).
 _REPLAY_RTOL = 1e-6
 
 # The analyses of a saved run are called in this process (their command lines,

@@ -10,6 +10,9 @@ import pytest
 from cpq_acme import errors
 from cpq_acme import experiments
 
+# Compile-bound: tiny runs in process (tests/conftest.py).
+pytestmark = pytest.mark.quick_compile
+
 
 def _config(tmp_path, **fields):
   base = dict(agent='bc_safe', domain='cheetah', dataset='mixed_cheetah/small',
@@ -194,3 +197,10 @@ def test_one_caps_training_is_evaluated_at_every_threshold(small_cheetah_data_di
   (again,) = experiments.run(config, report=lambda line: None)
   assert len(read(experiments.threshold_workdir(workdir, 10.0))) == len(logged)
   assert experiments.threshold_lines(again.summary)[0].startswith('at l = 10: return')
+
+
+def test_this_modules_compilations_run_at_level_zero():
+  """conftest's `quick_compile` marker reaches the compile options of a marked test."""
+  from jax._src import compiler
+  options = compiler.get_compile_options(1, 1)
+  assert ('xla_backend_optimization_level', '0') in list(options.env_option_overrides)

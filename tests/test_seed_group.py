@@ -19,6 +19,9 @@ from cpq_acme.agents import registry
 import helpers
 import tiny_cmdp
 
+# Compile-bound: tiny learners for a few updates, grouped and alone (tests/conftest.py).
+pytestmark = pytest.mark.quick_compile
+
 # Each agent's smallest configuration, with a schedule that crosses its phases in 40
 # updates (CPQ's CVAE phase ends at 10; CBPL plays two rounds of 10 + 5 and is done at 40).
 _TINY = {
