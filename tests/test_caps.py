@@ -177,6 +177,7 @@ def _tiny(num_heads=2, shared_torso=True, calls=4):
 
 
 @pytest.mark.slow
+@pytest.mark.quick_compile   # Compile-bound (tests/conftest.py).
 def test_the_learner_steps_and_its_metrics_are_finite():
   builder, learner, metrics = _tiny(3, False)   # Three heads, a torso each.
   names = set(learning.STEP_METRICS) | set(learning.head_metric_names(3))
@@ -219,6 +220,7 @@ def test_the_values_sit_on_either_side_of_the_data_after_training():
 
 
 @pytest.mark.slow
+@pytest.mark.quick_compile   # Compile-bound (tests/conftest.py).
 def test_save_restore_round_trip_continues_identically():
   """Two heads on a shared torso (the default); one learner replays batches 1-2 after its
   restore (a second learner would compile again)."""
@@ -246,6 +248,7 @@ def test_save_restore_round_trip_continues_identically():
 
 
 @pytest.mark.slow
+@pytest.mark.quick_compile   # Compile-bound (tests/conftest.py).
 def test_a_seed_in_a_group_trains_as_it_does_alone():
   """CAPS' call vmapped over two seeds (`seed_group.SeedGroup`, `launch/local.py --seeds`)
   gives the second seed what it gets alone (tests/test_seed_group.py's check)."""
@@ -271,6 +274,7 @@ def test_a_seed_in_a_group_trains_as_it_does_alone():
 
 
 @pytest.mark.slow
+@pytest.mark.quick_compile   # Compile-bound (tests/conftest.py).
 def test_the_heads_evaluations_change_nothing_else_and_resume():
   """`switch_critic='head_fqe'` adds every head's evaluation beside the rest: the in-sample
   learner's parameters and figures are those of the default run (the evaluations have a
@@ -333,6 +337,7 @@ def _policy_params(builder, seed=0):
 
 
 @pytest.mark.slow
+@pytest.mark.quick_compile   # Compile-bound (tests/conftest.py).
 def test_the_switch_policy_acts_with_the_chosen_head_and_counts_it():
   builder, learner, _ = _tiny(3, False)
   (params,) = learner.get_variables(['policy'])
@@ -359,6 +364,7 @@ def test_the_switch_policy_acts_with_the_chosen_head_and_counts_it():
 
 
 @pytest.mark.slow
+@pytest.mark.quick_compile   # Compile-bound (tests/conftest.py).
 def test_the_evaluator_keeps_the_switchs_discounted_cost_and_reports_its_heads():
   """The CAPS evaluation policy in the Evaluator, on real cheetah episodes of different
   lengths: the state's discounted cost is each episode's, and the head shares add up."""
@@ -543,6 +549,7 @@ def test_the_heads_weight_figures():
 
 
 @pytest.mark.slow
+@pytest.mark.quick_compile   # Compile-bound (tests/conftest.py).
 def test_the_analysis_hooks_are_one_head_alone_and_the_updates_weights():
   """caps' analysis hooks: head k's policy acts with head k's (clipped) action, the values
   are the switch's, and the weights are those the update forms from the advantages."""

@@ -99,6 +99,7 @@ def test_metrics_are_finite_and_phases_switch():
 
 
 @pytest.mark.slow
+@pytest.mark.quick_compile   # Compile-bound: three phases for a few updates.
 def test_save_restore_round_trip_continues_identically():
   builder = _builder(hidden=(16, 16), cvae_hidden=(16, 16), cvae_steps=20, updates_per_call=10,
                      critic_warmup_steps=10, num_sampled_actions=3)
