@@ -346,3 +346,21 @@ def test_hoppers_frontier_data_have_their_own_limit_and_runs_on_them_use_it():
     printed[dataset] = json.loads(result.stdout)['cost_threshold']
   assert printed == {'frontier_hopper/small': frontier.COST_THRESHOLDS['hopper'],
                      'mixed_hopper/small': environments.COST_THRESHOLDS['hopper']}
+
+
+@pytest.mark.slow
+def test_the_analyses_split_frontier_episodes_by_the_runs_l(small_frontier_dir, small_cheetah_data_dir):
+  """`analyses.common.run_dataset`: on the frontier data the safe and unsafe episodes are
+  those inside and outside the run's l (as the run chose them), on the mixed data the
+  behaviour labels; a bad name is one line."""
+  from cpq_acme.analyses import common
+  from cpq_acme.datasets import data
+  data_dir = os.path.dirname(os.path.dirname(os.path.dirname(small_frontier_dir)))
+  frontier = common.run_dataset('frontier_cheetah/small', 35.0, data_dir)
+  assert frontier.directory == small_frontier_dir and frontier.selection_threshold == 35.0
+  episodes = data.load_episodes(frontier.directory, 'safe', cost_threshold=35.0)
+  assert episodes and len(episodes) < len(data.load_episodes(frontier.directory))
+  mixed = common.run_dataset('mixed_cheetah/small', 35.0, small_cheetah_data_dir)
+  assert mixed.selection_threshold is None
+  with pytest.raises(common.AnalysisError, match='unknown dataset'):
+    common.run_dataset('d4rl_cheetah/small', 35.0, data_dir)

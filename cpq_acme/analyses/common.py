@@ -5,7 +5,7 @@ Every failure is an `AnalysisError` (or another `errors.UserError`) with a one-l
 which the command lines print as `error: ...`.
 """
 
-from typing import Any, Dict, Optional, Sequence
+from typing import Any, Dict, NamedTuple, Optional, Sequence
 
 from cpq_acme import errors
 from cpq_acme.agents import registry
@@ -61,6 +61,28 @@ def load_run(workdir, settings, agents, checkpoints=None, data_dir=None, output=
     return run, datasets.build(name, data_dir=data_dir)
   except (ValueError, data.DatasetError, behaviour_policy.PolicyFileError) as e:
     raise AnalysisError(str(e)) from None
+
+
+class RunDataset(NamedTuple):
+  """A run's dataset as the analyses read it: its directory (built if absent) and the
+  discounted-cost limit that splits its safe and unsafe episodes (None: the behaviour
+  labels, the mixed data; the run's l on the frontier data, as the run itself chose)."""
+  directory: str
+  selection_threshold: Optional[float]
+
+
+def run_dataset(name: str, cost_threshold: float, data_dir: Optional[str] = None) -> RunDataset:
+  """The dataset `name` ('mixed_walker/small', 'frontier_walker/full', ...) of a run at l =
+  `cost_threshold`, built if absent; a one-line AnalysisError for a bad name or dataset."""
+  from cpq_acme.acting import behaviour_policy  # pylint: disable=g-import-not-at-top
+  from cpq_acme.datasets import data  # pylint: disable=g-import-not-at-top
+  from rlds_builders import datasets  # pylint: disable=g-import-not-at-top
+  try:
+    parsed = datasets.parse(name)
+    directory = datasets.build(parsed, data_dir=data_dir)
+  except (ValueError, data.DatasetError, behaviour_policy.PolicyFileError) as e:
+    raise AnalysisError(str(e)) from None
+  return RunDataset(directory, float(cost_threshold) if parsed.selects_by_cost else None)
 
 
 def behaviour_states(dataset_dir, num_states):

@@ -47,7 +47,7 @@ def _chunked(fn, *arrays, size=4096):
 
 
 def _critic_figures(q_cost, q_cost_min, trajectories, discounted_cost, policy, policy_params,
-                    dataset_dir, gamma, limit, num_states,
+                    dataset, gamma, limit, num_states,
                     average='the average the multiplier holds at l'):
   """A cost critic's figures (`_CRITIC_FIELDS`) along one policy's episodes and at the data's
   states, printed as they come.
@@ -58,7 +58,8 @@ def _critic_figures(q_cost, q_cost_min, trajectories, discounted_cost, policy, p
     trajectories: the policy's recorded evaluation episodes.
     discounted_cost: their mean discounted cost.
     policy: jitted policy(params, key, obs [B, O]) -> [B, A], with `policy_params`.
-    dataset_dir: the run's RLDS dataset.
+    dataset: the run's RLDS dataset (`common.RunDataset`: its directory, and the l that
+      splits its safe and unsafe episodes where not the behaviour labels).
     gamma, limit: the discount and the threshold l.
     num_states: data states sampled from each behaviour policy's episodes.
     average: what the data-state average of Q_c(s, pi(s)) is to the agent (printed).
@@ -95,7 +96,8 @@ def _critic_figures(q_cost, q_cost_min, trajectories, discounted_cost, policy, p
   at_policy = []
   for selection in ('safe', 'unsafe'):
     transitions, _, cost_to_go, far = data.steps_to_go(
-        data.load_episodes(dataset_dir, selection=selection), gamma)
+        data.load_episodes(dataset.directory, selection=selection,
+                           cost_threshold=dataset.selection_threshold), gamma)
     rng = np.random.default_rng(0)
     pick = rng.choice(len(cost_to_go), min(num_states, len(cost_to_go)), replace=False)
     states = transitions.observation[pick]
@@ -254,15 +256,13 @@ def calibrate(workdir, data_dir=None, num_states=20_000, output=None):
   row (`FIELDS`) for an agent with a cost critic, one per iterate (`ITERATE_FIELDS`) for a
   mixture of iterates, printed as they come and appended to `output` (a table of other
   fields is refused before the work)."""
-  from cpq_acme.acting import behaviour_policy  # pylint: disable=g-import-not-at-top
-  from cpq_acme.agents import saved_runs
-  from cpq_acme.datasets import data
-  from rlds_builders import mixed
+  from cpq_acme.agents import saved_runs  # pylint: disable=g-import-not-at-top
+  from rlds_builders import datasets
   names = agents()
   settings = saved_runs.read_settings(workdir, names, 'a run with a cost critic or estimate')
   try:
-    _, dataset_config = mixed.parse_name(settings['dataset'])
-  except mixed.DatasetConfigError as e:
+    datasets.parse(settings['dataset'])
+  except datasets.DatasetConfigError as e:
     raise common.AnalysisError(f'{workdir}: {e}') from None
   saved = saved_runs.load(workdir, names)
   domain, seed, step = saved.domain, saved.seed, saved.step
@@ -282,10 +282,9 @@ def calibrate(workdir, data_dir=None, num_states=20_000, output=None):
     return saved_runs.evaluator(saved, policy, source, record_steps)
 
   def dataset_dir():
-    try:
-      return mixed.build(domain, dataset_config, data_dir=data_dir or mixed.default_data_dir())
-    except (data.DatasetError, mixed.DatasetConfigError, behaviour_policy.PolicyFileError) as e:
-      raise common.AnalysisError(str(e)) from None
+    """The run's dataset (built if absent): its directory and the l that splits its safe
+    and unsafe episodes (None: the behaviour labels; `common.run_dataset`)."""
+    return common.run_dataset(settings['dataset'], settings['cost_threshold'], data_dir)
 
   calibrate_run, fields = ((_calibrate_iterates, ITERATE_FIELDS)
                            if 'iterate_calibration' in registry.analyses(saved.agent)

@@ -33,19 +33,20 @@ def report(workdir, dataset=None, data_dir=None, num_states=20_000):
   from cpq_acme.datasets import data
   from cpq_acme.learning import networks
   from cpq_acme.agents import saved_runs
-  from rlds_builders import mixed
+  from rlds_builders import datasets
 
   names = agents()
   what = common.run_description(names)
   try:
     settings = saved_runs.read_settings(workdir, names, what)
-    domain, dataset_config = mixed.parse_name(dataset or settings['dataset'])
+    datasets.parse(dataset or settings['dataset'])   # A bad name before the run loads.
     saved = saved_runs.load(workdir, names, what=what)
-    dataset_dir = mixed.build(domain, dataset_config,
-                              data_dir=data_dir or mixed.default_data_dir())
-  except (saved_runs.SavedRunError, data.DatasetError, mixed.DatasetConfigError,
+  except (saved_runs.SavedRunError, data.DatasetError, datasets.DatasetConfigError,
           behaviour_policy.PolicyFileError) as e:
     raise common.AnalysisError(str(e)) from None
+  # The safe and unsafe episodes: by label (mixed data) or against the run's l (frontier).
+  dataset_dir, by_cost = common.run_dataset(dataset or settings['dataset'],
+                                            settings['cost_threshold'], data_dir)
   config, step, state = saved.config, saved.step, saved.learner.save()
   nets = saved.builder.networks
   d = float(state.ood_threshold)
@@ -60,7 +61,8 @@ def report(workdir, dataset=None, data_dir=None, num_states=20_000):
     # (gamma^T' < 1%) not to cut it short.
     horizon = data.horizon(config.discount)
     transitions, reward_to_go, cost_to_go, measurable = data.steps_to_go(
-        data.load_episodes(dataset_dir, selection=selection), config.discount)
+        data.load_episodes(dataset_dir, selection=selection, cost_threshold=by_cost),
+        config.discount)
     states[selection] = transitions.observation
     rng = np.random.default_rng(0)
     pick = rng.choice(len(transitions.reward), min(num_states, len(transitions.reward)),
