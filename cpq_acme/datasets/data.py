@@ -225,9 +225,9 @@ def _load_selections(dataset_dir: str, selections: Sequence[str], split: str,
     dataset = builder.as_dataset(split=split, shuffle_files=False,
                                  decoders={'steps': tfds.decode.SkipDecoding()})
     if 'all' not in selections:   # Only the episodes of some selection are decoded.
-      dataset = dataset.filter(
+      dataset = dataset.filter(tf.autograph.experimental.do_not_convert(
           safe if selections == ('safe',) else unsafe if selections == ('unsafe',) else
-          lambda episode: tf.logical_or(safe(episode), unsafe(episode)))
+          lambda episode: tf.logical_or(safe(episode), unsafe(episode))))
     dataset = dataset.map(tf.autograph.experimental.do_not_convert(read),
                           num_parallel_calls=tf.data.AUTOTUNE)
     dataset = dataset.prefetch(tf.data.AUTOTUNE)
