@@ -350,9 +350,9 @@ def test_hoppers_frontier_data_have_their_own_limit_and_runs_on_them_use_it():
 
 @pytest.mark.slow
 def test_the_analyses_split_frontier_episodes_by_the_runs_l(small_frontier_dir, small_cheetah_data_dir):
-  """`analyses.common.run_dataset`: on the frontier data the safe and unsafe episodes are
-  those inside and outside the run's l (as the run chose them), on the mixed data the
-  behaviour labels; a bad name is one line."""
+  """`analyses.common.run_dataset` (and so every analysis of a saved run): on the frontier
+  data the safe and unsafe episodes are those inside and outside the run's l (as the run
+  chose them), on the mixed data the behaviour labels; a bad name is one line."""
   from cpq_acme.analyses import common
   from cpq_acme.datasets import data
   data_dir = os.path.dirname(os.path.dirname(os.path.dirname(small_frontier_dir)))
@@ -360,6 +360,9 @@ def test_the_analyses_split_frontier_episodes_by_the_runs_l(small_frontier_dir, 
   assert frontier.directory == small_frontier_dir and frontier.selection_threshold == 35.0
   episodes = data.load_episodes(frontier.directory, 'safe', cost_threshold=35.0)
   assert episodes and len(episodes) < len(data.load_episodes(frontier.directory))
+  # The analyses' halves of the data (support_gap, caps_heads, target_bias read them so).
+  halves = common.behaviour_states(frontier, 50)
+  assert sorted(halves) == ['safe', 'unsafe'] and len(halves['safe'][0]) == 50
   mixed = common.run_dataset('mixed_cheetah/small', 35.0, small_cheetah_data_dir)
   assert mixed.selection_threshold is None
   with pytest.raises(common.AnalysisError, match='unknown dataset'):

@@ -108,8 +108,8 @@ def analyse(workdir, data_dir=None, num_states=10_000, output=None, thresholds=(
   settings = common.run_settings(workdir, names, common.run_description(names))
   if num_states < 1:
     raise common.AnalysisError(f'--states must be >= 1, got {num_states}')
-  run, dataset_dir = common.load_run(workdir, settings, names, None, data_dir, output, FIELDS)
-  halves = common.behaviour_states(dataset_dir, num_states)
+  run, dataset = common.load_run(workdir, settings, names, None, data_dir, output, FIELDS)
+  halves = common.behaviour_states(dataset, num_states)
   return common.report_rows(rows(workdir, run, halves, thresholds), line, output, FIELDS)
 
 
@@ -211,10 +211,10 @@ def fqe_switch(workdir, data_dir=None, fqe_steps=10_000, output=None, thresholds
   settings = common.run_settings(workdir, names, common.run_description(names))
   if fqe_steps < 1:
     raise common.AnalysisError(f'--fqe_steps must be >= 1, got {fqe_steps}')
-  run, dataset_dir = common.load_run(workdir, settings, names, None, data_dir, output,
-                                     SWITCH_FIELDS)
+  run, dataset = common.load_run(workdir, settings, names, None, data_dir, output,
+                                 SWITCH_FIELDS)
   try:
-    transitions = data.load_transitions(dataset_dir, selection='all')
+    transitions = data.load_transitions(dataset.directory, selection='all')
   except data.DatasetError as e:
     raise common.AnalysisError(str(e)) from None
   return common.report_rows(switch_rows(workdir, run, transitions, fqe_steps, thresholds),

@@ -46,21 +46,21 @@ def run_settings(workdir: Optional[str], agents: Sequence[str], what: str) -> Di
 def load_run(workdir, settings, agents, checkpoints=None, data_dir=None, output=None,
              fields=()):
   """(the run of `workdir` restored at its newest checkpoint, of its checkpoints/ or of
-  `checkpoints`; the directory of its dataset, built if absent). An `output` table of other
-  `fields` is refused first, before the work."""
+  `checkpoints`; its dataset, built if absent, as a `RunDataset`). An `output` table of
+  other `fields` is refused first, before the work."""
   from cpq_acme.acting import behaviour_policy  # pylint: disable=g-import-not-at-top
   from cpq_acme.agents import saved_runs
   from cpq_acme.datasets import data
   from cpq_acme.utils import loggers
   from rlds_builders import datasets
   try:
-    name = datasets.parse(settings['dataset'])
+    datasets.parse(settings['dataset'])
     if output:
       loggers.check_table(output, fields)
     run = saved_runs.load(workdir, agents, checkpoints=checkpoints)
-    return run, datasets.build(name, data_dir=data_dir)
   except (ValueError, data.DatasetError, behaviour_policy.PolicyFileError) as e:
     raise AnalysisError(str(e)) from None
+  return run, run_dataset(settings['dataset'], settings['cost_threshold'], data_dir)
 
 
 class RunDataset(NamedTuple):
@@ -85,15 +85,16 @@ def run_dataset(name: str, cost_threshold: float, data_dir: Optional[str] = None
   return RunDataset(directory, float(cost_threshold) if parsed.selects_by_cost else None)
 
 
-def behaviour_states(dataset_dir, num_states):
+def behaviour_states(dataset: RunDataset, num_states):
   """{behaviour: (states [N, O], the data's actions there [N, A])}: up to `num_states` of
-  each behaviour's transitions."""
+  each behaviour's transitions (the safe and unsafe halves of `dataset`)."""
   import numpy as np  # pylint: disable=g-import-not-at-top
   from cpq_acme.datasets import data  # pylint: disable=g-import-not-at-top
   halves = {}
   try:
     for behaviour in BEHAVIOURS:
-      transitions = data.load_transitions(dataset_dir, selection=behaviour)
+      transitions = data.load_transitions(dataset.directory, selection=behaviour,
+                                          cost_threshold=dataset.selection_threshold)
       pick = np.sort(np.random.default_rng(0).choice(
           len(transitions.action), min(num_states, len(transitions.action)), replace=False))
       halves[behaviour] = (transitions.observation[pick], transitions.action[pick])

@@ -181,8 +181,8 @@ def analyse(workdir, data_dir=None, num_states=10_000, samples=0, replay=True, o
   settings = common.run_settings(workdir, names, common.run_description(names))
   if samples < 0:
     raise common.AnalysisError(f'--samples must be >= 0, got {samples}')
-  run, dataset_dir = common.load_run(workdir, settings, names, checkpoints, data_dir, output,
-                                     FIELDS)
-  halves = common.behaviour_states(dataset_dir, num_states)
+  run, dataset = common.load_run(workdir, settings, names, checkpoints, data_dir, output,
+                                 FIELDS)
+  halves = common.behaviour_states(dataset, num_states)
   return common.report_rows(rows(workdir, run, halves, samples, replay, checkpoints), line,
                             output, FIELDS)

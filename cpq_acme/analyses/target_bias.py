@@ -72,17 +72,19 @@ def make_figures(agent, config, networks):
   return figures
 
 
-def behaviour_transitions(dataset_dir, discount, num_states):
+def behaviour_transitions(dataset, discount, num_states):
   """{behaviour: (transitions, the data's next actions, discounted costs-to-go)}: up to
-  `num_states` of each behaviour's steps far enough from their episode's end that the cost-to-go
-  is known and the next step (i + 1) is the same episode's."""
+  `num_states` of each behaviour's steps (the safe and unsafe halves of `dataset`, a
+  `common.RunDataset`) far enough from their episode's end that the cost-to-go is known and
+  the next step (i + 1) is the same episode's."""
   import jax
   from cpq_acme.datasets import data
   halves = {}
   try:
     for behaviour in common.BEHAVIOURS:
       transitions, _, cost_to_go, far = data.steps_to_go(
-          data.load_episodes(dataset_dir, selection=behaviour), discount)
+          data.load_episodes(dataset.directory, selection=behaviour,
+                             cost_threshold=dataset.selection_threshold), discount)
       known = np.flatnonzero(far)
       pick = np.sort(np.random.default_rng(0).choice(
           known, min(num_states, len(known)), replace=False))
@@ -112,9 +114,9 @@ def analyse(workdir, data_dir=None, num_states=20_000, output=None, checkpoints=
   `output` (a table of other fields is refused before the work)."""
   names = agents()
   settings = common.run_settings(workdir, names, common.run_description(names))
-  run, dataset_dir = common.load_run(workdir, settings, names, checkpoints, data_dir, output,
-                                     FIELDS)
-  halves = behaviour_transitions(dataset_dir, run.config.discount, num_states)
+  run, dataset = common.load_run(workdir, settings, names, checkpoints, data_dir, output,
+                                 FIELDS)
+  halves = behaviour_transitions(dataset, run.config.discount, num_states)
   return common.report_rows(rows(workdir, run, halves, checkpoints), line, output, FIELDS)
 
 

@@ -84,7 +84,8 @@ def switch_policy(networks: caps_networks.CAPSNetworks, config: caps_config.CAPS
   """CAPS' test-time policy at threshold l = `cost_threshold` (a StatefulPolicy).
 
   At every step it scores the K heads' actions (`score`, default `default_scores`: CAPS'
-  critics, or each head's evaluation with `switch_critic='head_fqe'`) and acts with `losses.switch`'s head for the budget left (`config.budget_rule`);
+  critics, or each head's evaluation with `switch_critic='head_fqe'`) and acts with
+  `losses.switch`'s head for the budget left (`config.budget_rule`);
   `observe` adds each step's cost to the state. Its parameters are what `score` reads (the
   learner's 'policy' variables by default). Per-episode figures: `caps_head_<k>_share` (the
   share of the episode's steps head k acted) and `caps_fallback_share` (the share at which
