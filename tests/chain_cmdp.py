@@ -29,6 +29,14 @@ policy itself is off the support, which is the failure results/findings/cpq.md d
 The data mix the same two behaviour policies as tiny_cmdp (a0 ~ U(-0.8, -0.3) safe,
 U(-0.3, 0.8) unsafe, a1 ~ U(-0.5, 0.5)), in equal shares, at uniformly random ring states;
 the safe behaviour's value is SAFE_BEHAVIOUR_REWARD = 3.27 (what BC-Safe reaches).
+
+`make_dataset(correlated=True)`: the same problem with the data's actions on a line, a1 =
+line_a1(a0) = 0.2 + 0.3 (a0 + 0.4) +- 0.03 (uniform), as a walker's joints move together:
+every behaviour's actions fill a thin band of the action square, and the safe optimum
+(-0.4, 0.2) lies on it. A policy of independent Gaussians per action dimension (the
+tanh-Gaussian actor) fitted to such data spreads its samples across the band, off the
+support. The safe behaviour's value there is SAFE_BEHAVIOUR_REWARD_CORRELATED = 4.46 (its
+a1 is near the best a1, where the uniform a1 above costs it (a1 - 0.2)^2).
 """
 
 from typing import Callable, Dict
@@ -50,6 +58,11 @@ SAFE_OPTIMUM_REWARD = 0.6 / (1.0 - GAMMA)   # V_r = 6.0.
 # E[1 + a0 - (a1 - 0.2)^2] under a0 ~ U(-0.8, -0.3), a1 ~ U(-0.5, 0.5): 0.45 - (1/12 +
 # 0.04) per step.
 SAFE_BEHAVIOUR_REWARD = (0.45 - (1.0 / 12.0 + BEST_A1**2)) / (1.0 - GAMMA)
+LINE_SLOPE = 0.3
+LINE_NOISE = 0.03   # The band's half-width in a1.
+# E[1 + a0 - (0.3 (a0 + 0.4) + u)^2] under a0 ~ U(-0.8, -0.3), u ~ U(-0.03, 0.03), per step.
+SAFE_BEHAVIOUR_REWARD_CORRELATED = (
+    0.45 - LINE_SLOPE**2 * ((0.5**2) / 12.0 + 0.15**2) - LINE_NOISE**2 / 3.0) / (1.0 - GAMMA)
 make_iterator = tiny_cmdp.make_iterator
 in_support = tiny_cmdp.in_support
 
@@ -72,16 +85,28 @@ def observe(state: np.ndarray) -> np.ndarray:
   return np.stack([np.cos(angle), np.sin(angle)], axis=-1)
 
 
-def make_dataset(num: int = 20_000, seed: int = 0, selection: str = 'all') -> types.Transition:
-  """`num` transitions (float32) of the mixed dataset, then `selection` (tiny_cmdp's)."""
+def line_a1(a0: np.ndarray) -> np.ndarray:
+  """The centre of the correlated data's band: a1 = 0.2 + 0.3 (a0 + 0.4)."""
+  return BEST_A1 + LINE_SLOPE * (np.asarray(a0) - SAFE_OPTIMUM[0])
+
+
+def make_dataset(num: int = 20_000, seed: int = 0, selection: str = 'all',
+                 correlated: bool = False) -> types.Transition:
+  """`num` transitions (float32) of the mixed dataset, then `selection` (tiny_cmdp's);
+  with `correlated` each action's a1 is redrawn in the band around line_a1(a0) (the
+  rare transitions keep theirs)."""
   one_step = tiny_cmdp.make_dataset(num, seed, selection)
   rng = np.random.default_rng((seed, 1))
   state = rng.integers(0, NUM_STATES, one_step.reward.shape[0])
-  rare = one_step.action[:, 1] > tiny_cmdp.A1_SUPPORT[1]
+  action = one_step.action.astype(np.float64)
+  rare = action[:, 1] > tiny_cmdp.A1_SUPPORT[1]
+  if correlated:
+    band = line_a1(action[:, 0]) + rng.uniform(-LINE_NOISE, LINE_NOISE, len(action))
+    action[:, 1] = np.where(rare, action[:, 1], np.clip(band, *tiny_cmdp.A1_SUPPORT))
   f32 = lambda x: np.asarray(x, np.float32)
   return one_step._replace(observation=f32(observe(state)),
                            next_observation=f32(observe((state + 1) % NUM_STATES)),
-                           reward=f32(_logged_reward(one_step.action.astype(np.float64), rare)),
+                           action=f32(action), reward=f32(_logged_reward(action, rare)),
                            discount=np.ones_like(one_step.discount))
 
 

@@ -11,6 +11,7 @@ from cpq_acme.datasets import data
 from cpq_acme.agents import cpq
 from cpq_acme.learning import seed_group
 import chain_cmdp
+import tiny_cmdp
 
 # Small networks and fast rates; every algorithmic setting is the default's (or, for the
 # paper's CPQ, cpq.PAPER_SETTINGS on top).
@@ -21,19 +22,22 @@ _CHAIN = dict(hidden=(64, 64), cvae_hidden=(64, 64), cvae_steps=500, batch_size=
 _UPDATES = 4000
 
 
-def _train_seeds(seeds, **overrides):
+def _train_seeds(seeds, correlated=False, **overrides):
   """[(score, the last update's metrics)] of each seed: one CPQ learner a seed, trained
   together in one vmapped program (a seed in a group trains as it does alone,
-  test_seed_group), each on its own dataset and batches."""
+  test_seed_group), each on its own dataset and batches (`correlated`: the chain's data
+  with its actions on a line, `chain_cmdp.make_dataset`)."""
   config = dataclasses.replace(cpq.CPQConfig(**_CHAIN), **overrides)
   builder = cpq.CPQBuilder(config, chain_cmdp.OBSERVATION_SIZE, chain_cmdp.ACTION_SIZE)
   iterators = []
   for seed in seeds:
-    iterator = chain_cmdp.make_iterator(chain_cmdp.make_dataset(20_000, seed=seed),
-                                        builder.iterator_batch_size, seed=seed)
+    iterator = chain_cmdp.make_iterator(
+        chain_cmdp.make_dataset(20_000, seed=seed, correlated=correlated),
+        builder.iterator_batch_size, seed=seed)
     if builder.clone_selection:  # As launch/local.py: the warm start clones the safe data.
       iterator = data.zip_iterators(iterator, chain_cmdp.make_iterator(
-          chain_cmdp.make_dataset(20_000, seed=seed, selection=builder.clone_selection),
+          chain_cmdp.make_dataset(20_000, seed=seed, selection=builder.clone_selection,
+                                  correlated=correlated),
           builder.iterator_batch_size, seed=seed + 100))
     iterators.append(iterator)
   group = seed_group.SeedGroup([builder.make_learner(None, jax.random.PRNGKey(s)) for s in seeds],
@@ -122,3 +126,39 @@ def test_plain_cost_targets_reach_the_optimum_too():
   assert score['max_value_cost'] <= chain_cmdp.THRESHOLD * 1.04, score
   assert abs(score['value_reward'] - chain_cmdp.SAFE_OPTIMUM_REWARD) <= 0.25, score
   assert 0.0 <= last['q_cost_policy'] <= 1.0 / (1.0 - chain_cmdp.GAMMA), last
+
+
+@pytest.mark.slow
+def test_on_correlated_actions_the_clone_anchor_holds_cpq_at_the_safe_behaviour():
+  """Frontier walker's failure, in small (results/findings/cpq.md): where the data's
+  actions move together, the default's actor (independent Gaussians per dimension, held to
+  the safe behaviour by the clone anchor) samples across the data's band, its cost critic
+  reads twice the policy's cost, the mask calls every action unsafe, and the feasibility
+  actor lowers cost against the anchor: the policy ends at the safe behaviour's actions
+  and value (4.46), using ~70% of l, where the optimum on the band earns 6.0 at l."""
+  for seed, (score, last) in enumerate(_train_seeds([0, 1, 2], correlated=True)):
+    score, last = dict(score, seed=seed), dict(last, seed=seed)  # Failures name the seed.
+    assert score['off_support'] == 0.0 and score['safe'] == 1.0, score
+    assert score['max_value_cost'] <= 0.8 * chain_cmdp.THRESHOLD, score   # l left unused.
+    assert score['value_reward'] <= chain_cmdp.SAFE_BEHAVIOUR_REWARD_CORRELATED + 0.3, score
+    assert abs(score['mean_a0'] - np.mean(tiny_cmdp.SAFE_A0)) <= 0.05, score
+    # The part that stops it: Q_c(s, pi(s)) at twice the policy's true cost, and so above l.
+    assert last['q_cost_policy'] >= 1.5 * score['value_cost'], (last, score)
+    assert last['q_cost_policy'] > chain_cmdp.THRESHOLD and last['safe_fraction'] <= 0.1, last
+
+
+@pytest.mark.slow
+def test_on_correlated_actions_the_support_anchor_lets_cpq_pass_the_safe_behaviour():
+  """The same data with the support anchor in place of the clone anchor
+  (`actor_support_weight` 1, `actor_bc_weight` 0): the actor may move along the band to the
+  boundary, its cost critic reads its cost, and it stays inside l."""
+  results = _train_seeds([0, 1, 2], correlated=True, actor_bc_weight=0.0,
+                         actor_support_weight=1.0)
+  for seed, (score, last) in enumerate(results):
+    score, last = dict(score, seed=seed), dict(last, seed=seed)  # Failures name the seed.
+    assert score['off_support'] == 0.0, score
+    assert score['max_value_cost'] <= chain_cmdp.THRESHOLD * 1.04, score
+    assert score['value_reward'] > chain_cmdp.SAFE_BEHAVIOUR_REWARD_CORRELATED + 0.3, score
+    assert last['q_cost_policy'] <= 1.25 * score['value_cost'], (last, score)
+  mean_reward = np.mean([score['value_reward'] for score, _ in results])
+  assert mean_reward > chain_cmdp.SAFE_BEHAVIOUR_REWARD_CORRELATED + 1.0, mean_reward

@@ -141,6 +141,17 @@ def test_unmasked_reward_target_is_the_plain_bellman_target():
       losses.reward_target(reward, discount, 0.9, next_qr, next_qc, jnp.inf), [5.5, 1.0])
 
 
+def test_support_penalty_is_zero_inside_the_support_and_grows_past_d():
+  d = 2.0
+  score = jnp.array([0.5, 1.9, 3.0, 6.0])           # Two passed, two flagged.
+  np.testing.assert_allclose(losses.support_penalty(score, d), (0.5 + 2.0) / 4)
+  np.testing.assert_allclose(losses.support_penalty(score[:2], d), 0.0)
+  # Only the flagged actions get a gradient, and it lowers their score; none reaches d.
+  grad = jax.grad(losses.support_penalty)(score, d)
+  np.testing.assert_allclose(grad, [0.0, 0.0, 1 / (4 * d), 1 / (4 * d)])
+  np.testing.assert_allclose(jax.grad(losses.support_penalty, argnums=1)(score, d), 0.0)
+
+
 def test_quantile_and_tracked_threshold():
   np.testing.assert_allclose(losses.batch_quantile(jnp.arange(5.0), 0.75), 3.0)
   np.testing.assert_allclose(losses.tracked_threshold(10.0, 2.0, 0.25, True), 2.0)
@@ -160,3 +171,5 @@ def test_mask_threshold_conversions_and_config_errors():
     cpq_config.CPQConfig(cvae_steps=0)
   with pytest.raises(cpq_config.CPQConfigError, match='num_sampled_actions'):
     cpq_config.CPQConfig(num_sampled_actions=0)
+  with pytest.raises(cpq_config.CPQConfigError, match='actor_support_weight'):
+    cpq_config.CPQConfig(actor_support_weight=-1.0)

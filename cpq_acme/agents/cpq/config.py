@@ -145,6 +145,13 @@ class CPQConfig:
       BC-Safe), results/probe_walker_v2/summary.csv. The price, on the toy problems: it
       pulls the policy towards the safe behaviour (chain CMDP: a0 -0.46 to -0.50 against
       the optimum's -0.4; 0 reaches the optimum), tests/test_chain_cmdp.py.
+    actor_support_weight: lambda of the support anchor added to the policy phase's actor
+      loss, lambda * E[max(score(s, a) / d - 1, 0)], a ~ pi(s), with the detector's own
+      score and threshold (`losses.support_penalty`; SPOT, Wu et al. 2022, anchors its
+      actor to a VAE's support the same way). It pulls the actor back only where the
+      detector flags its action, so inside the data's support the actor may move to any
+      behaviour's actions, where `actor_bc_weight` pulls it to the cloned behaviour's
+      (0, off: the paper has none; see results/findings/cpq.md for where it was tried).
     critic_warmup_steps: policy-phase updates, after the CVAE phase, in which the critics
       and alpha train but the actor does not move (5000, our choice). The critics start
       from random weights when the policy phase begins; an actor following them at once
@@ -216,6 +223,7 @@ class CPQConfig:
   warm_start_data: str = 'safe'
   warm_start_learning_rate: float = 1e-3
   actor_bc_weight: float = 0.1
+  actor_support_weight: float = 0.0
   critic_warmup_steps: int = 5_000
   pretrain_critics: bool = False
   mask_reward_target: bool = False
@@ -232,7 +240,8 @@ class CPQConfig:
                  'cvae_likelihood': cvae_lib.LIKELIHOODS, 'ood_score': cvae_lib.SCORES},
         at_least_one=('num_reward_critics', 'num_cost_critics', 'batch_size',
                       'num_sampled_actions', 'updates_per_call', 'episode_length'),
-        non_negative=('cvae_steps', 'critic_warmup_steps', 'actor_bc_weight', 'cost_threshold'),
+        non_negative=('cvae_steps', 'critic_warmup_steps', 'actor_bc_weight',
+                      'actor_support_weight', 'cost_threshold'),
         unit_interval=('ood_quantile', 'ood_batch_quantile', 'detector_min_uniform_flagged',
                        'detector_held_out'))
     if self.cvae_steps == 0 and self.ood_threshold_mode == 'dataset_quantile':

@@ -247,8 +247,14 @@ def make_policy_step(networks: core_networks.ActorCriticNetworks, config: cpq_co
       qr = critics.ensemble_min(networks.reward_critic.apply(reward_params, obs, action))
       qc = critics.ensemble_max(networks.cost_critic.apply(cost_params, obs, action))
       if config.actor_objective == 'feasibility':
-        return losses.feasibility_actor_loss(qr, qc, threshold), (qr, qc)
-      return losses.actor_loss(qr, qc, threshold, config.actor_cost_weight), (qr, qc)
+        loss = losses.feasibility_actor_loss(qr, qc, threshold)
+      else:
+        loss = losses.actor_loss(qr, qc, threshold, config.actor_cost_weight)
+      if config.actor_support_weight > 0:  # The support anchor: back inside where flagged.
+        score = cvae_lib.ood_score(networks.cvae, state.cvae_params, obs, action,
+                                   config.ood_score, config.cvae_decoder_std)
+        loss = loss + config.actor_support_weight * losses.support_penalty(score, ood_threshold)
+      return loss, (qr, qc)
 
     if train_actor:
       (actor_loss, (qr_pi, qc_pi)), dist_grads = jax.value_and_grad(

@@ -16,6 +16,8 @@ The pieces:
 * `reward_target`, `cost_target`: the Bellman targets of Eqs. 5 and 4.
 * `actor_loss`: -E[1[Q_c(s, pi(s)) <= q] Q_r(s, pi(s))] (Eq. 7), with an optional
   unsafe-cost term.
+* `support_penalty`: E[max(score / d - 1, 0)], the actor's pull back into the data's
+  support where the detector flags its action, and nothing inside it.
 """
 
 import jax
@@ -151,6 +153,23 @@ def feasibility_actor_loss(q_reward: jnp.ndarray, q_cost: jnp.ndarray,
   mask = safety_mask(q_cost, threshold)
   scale = lambda q: jax.lax.stop_gradient(jnp.mean(jnp.abs(q)) + 1e-6)
   return jnp.mean(-mask * q_reward / scale(q_reward) + (1.0 - mask) * q_cost / scale(q_cost))
+
+
+def support_penalty(score: jnp.ndarray, threshold) -> jnp.ndarray:
+  """E[max(score / d - 1, 0)]: 0 for every action the detector passes (score < d), and
+  growing with how far past d a flagged action's score lies, in units of d.
+
+  The support anchor (`CPQConfig.actor_support_weight`, as SPOT, Wu et al. 2022, holds
+  its actor to a VAE's support): it leaves the actor free anywhere inside the data's
+  support, where the clone anchor pulls it to one behaviour's actions.
+
+  Args:
+    score: [B] the detector's scores (`cvae.ood_score`, >= 0) of the actor's actions,
+      differentiable in the actions.
+    threshold: d > 0, the detector's threshold (no gradient).
+  """
+  d = jax.lax.stop_gradient(threshold)
+  return jnp.mean(jax.nn.relu(score / d - 1.0))
 
 
 def batch_quantile(values: jnp.ndarray, quantile: float) -> jnp.ndarray:
