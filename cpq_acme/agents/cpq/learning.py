@@ -16,7 +16,9 @@ One policy-phase update, in Algorithm 1's order:
   3. the cost critic: TD towards c + gamma d Q_c'(s', a') minus alpha * nu(s), one forward
      over the data action and the n samples, so the penalty's gradient reaches Q_c;
   4. the reward critics: TD towards r + gamma d 1[Q_c'(s', a') <= q] min_i Q_r'_i(s', a');
-  5. the actor on the updated critics: -E[1[Q_c(s, pi(s)) <= q] Q_r(s, pi(s))];
+  5. the actor on the updated critics: -E[1[Q_c(s, pi(s)) <= q] Q_r(s, pi(s))] (or the
+     feasibility objective), plus the anchors: the clone's negative log-likelihood
+     (`actor_bc_weight`) and the detector's pull back into the support (`actor_support_weight`);
   6. alpha (the OOD multiplier, `cpq_acme.learning.lagrange`) grows while the flagged actions' mean
      Q_c is below the target;
   7. Polyak updates of the target critics.
