@@ -130,7 +130,7 @@ def test_plain_cost_targets_reach_the_optimum_too():
 
 @pytest.mark.slow
 def test_on_correlated_actions_the_clone_anchor_holds_cpq_at_the_safe_behaviour():
-  """Frontier walker's failure, in small (results/findings/cpq.md): where the data's
+  """Frontier walker's failure, in small (results/findings/frontier.md): where the data's
   actions move together, the default's actor (independent Gaussians per dimension, held to
   the safe behaviour by the clone anchor) samples across the data's band, its cost critic
   reads twice the policy's cost, the mask calls every action unsafe, and the feasibility
@@ -162,3 +162,18 @@ def test_on_correlated_actions_the_support_anchor_lets_cpq_pass_the_safe_behavio
     assert last['q_cost_policy'] <= 1.25 * score['value_cost'], (last, score)
   mean_reward = np.mean([score['value_reward'] for score, _ in results])
   assert mean_reward > chain_cmdp.SAFE_BEHAVIOUR_REWARD_CORRELATED + 0.8, mean_reward   # 5.57.
+
+
+@pytest.mark.slow
+def test_on_correlated_actions_plain_cost_targets_read_the_cost_and_the_anchor_still_holds():
+  """Where the default's overestimate comes from: with the cost targets from the plain TD
+  critic (`plain_cost_targets`) Q_c(s, pi(s)) reads the policy's cost and the mask passes
+  most states, yet the clone anchor keeps the policy at the safe behaviour's actions."""
+  for seed, (score, last) in enumerate(_train_seeds([0, 1, 2], correlated=True,
+                                                    plain_cost_targets=True)):
+    score, last = dict(score, seed=seed), dict(last, seed=seed)  # Failures name the seed.
+    assert score['off_support'] == 0.0 and score['safe'] == 1.0, score
+    assert abs(last['q_cost_policy'] - score['value_cost']) <= 0.1 * score['value_cost'], (
+        last, score)
+    assert last['safe_fraction'] >= 0.5, last
+    assert abs(score['mean_a0'] - np.mean(tiny_cmdp.SAFE_A0)) <= 0.05, score

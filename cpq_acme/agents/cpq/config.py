@@ -151,7 +151,7 @@ class CPQConfig:
       actor to a VAE's support the same way). It pulls the actor back only where the
       detector flags its action, so inside the data's support the actor may move to any
       behaviour's actions, where `actor_bc_weight` pulls it to the cloned behaviour's
-      (0, off: the paper has none; see results/findings/cpq.md for where it was tried).
+      (0, off: the paper has none; results/findings/frontier.md has where it was tried).
     critic_warmup_steps: policy-phase updates, after the CVAE phase, in which the critics
       and alpha train but the actor does not move (5000, our choice). The critics start
       from random weights when the policy phase begins; an actor following them at once
