@@ -70,6 +70,18 @@ class RunDataset(NamedTuple):
   directory: str
   selection_threshold: Optional[float]
 
+  def episodes(self, selection: str):
+    """`data.load_episodes` of `selection` ('safe', 'unsafe', 'all'), split as the run split it."""
+    from cpq_acme.datasets import data  # pylint: disable=g-import-not-at-top
+    return data.load_episodes(self.directory, selection=selection,
+                              cost_threshold=self.selection_threshold)
+
+  def transitions(self, selection: str):
+    """`data.load_transitions` of `selection`, split as the run split it."""
+    from cpq_acme.datasets import data  # pylint: disable=g-import-not-at-top
+    return data.load_transitions(self.directory, selection=selection,
+                                 cost_threshold=self.selection_threshold)
+
 
 def run_dataset(name: str, cost_threshold: float, data_dir: Optional[str] = None) -> RunDataset:
   """The dataset `name` ('mixed_walker/small', 'frontier_walker/full', ...) of a run at l =
@@ -93,8 +105,7 @@ def behaviour_states(dataset: RunDataset, num_states):
   halves = {}
   try:
     for behaviour in BEHAVIOURS:
-      transitions = data.load_transitions(dataset.directory, selection=behaviour,
-                                          cost_threshold=dataset.selection_threshold)
+      transitions = dataset.transitions(behaviour)
       pick = np.sort(np.random.default_rng(0).choice(
           len(transitions.action), min(num_states, len(transitions.action)), replace=False))
       halves[behaviour] = (transitions.observation[pick], transitions.action[pick])

@@ -96,8 +96,7 @@ def _critic_figures(q_cost, q_cost_min, trajectories, discounted_cost, policy, p
   at_policy = []
   for selection in ('safe', 'unsafe'):
     transitions, _, cost_to_go, far = data.steps_to_go(
-        data.load_episodes(dataset.directory, selection=selection,
-                           cost_threshold=dataset.selection_threshold), gamma)
+        dataset.episodes(selection), gamma)
     rng = np.random.default_rng(0)
     pick = rng.choice(len(cost_to_go), min(num_states, len(cost_to_go)), replace=False)
     states = transitions.observation[pick]
@@ -121,7 +120,7 @@ def _critic_figures(q_cost, q_cost_min, trajectories, discounted_cost, policy, p
   return row
 
 
-def _calibrate_critic(run, make_evaluator, dataset_dir, num_states):
+def _calibrate_critic(run, make_evaluator, load_dataset, num_states):
   """CPQ, BCQ-L, BEAR-L: the logged evaluation replayed, then the critic's figures."""
   import jax
   import jax.numpy as jnp
@@ -141,11 +140,11 @@ def _calibrate_critic(run, make_evaluator, dataset_dir, num_states):
   row = dict(run.row(), discounted_cost=result['discounted_cost'])
   row.update(_critic_figures(q_cost, q_cost_min, evaluator.last_trajectories,
                              result['discounted_cost'], jax.jit(run.builder.make_evaluation_policy()),
-                             policy_params, dataset_dir(), run.gamma, run.limit, num_states))
+                             policy_params, load_dataset(), run.gamma, run.limit, num_states))
   return [row]
 
 
-def _calibrate_iterates(run, make_evaluator, dataset_dir, num_states):
+def _calibrate_iterates(run, make_evaluator, load_dataset, num_states):
   """CBPL: the mixture's evaluation replayed, every iterate alone beside its FQE values, and
   the last iterate's FQE network as its cost critic."""
   import jax
@@ -209,7 +208,7 @@ def _calibrate_iterates(run, make_evaluator, dataset_dir, num_states):
   q_cost = lambda o, a: _chunked(lambda x, y: q(jnp.asarray(x), jnp.asarray(y)), o, a)
   last = jax.tree_util.tree_map(lambda x: x[n - 1], mixture['members'])
   critic = _critic_figures(q_cost, None, evaluator.last_trajectories, alone_costs[-1],
-                           jax.jit(run.builder.make_iterate_policy()), last, dataset_dir(),
+                           jax.jit(run.builder.make_iterate_policy()), last, load_dataset(),
                            run.gamma, run.limit, num_states,
                            average=f'what C_{n} estimates, set against l')
   print(f"  (C_{n}, FQE's own estimate of it over the training batches' states: "
@@ -281,7 +280,7 @@ def calibrate(workdir, data_dir=None, num_states=20_000, output=None):
     """The run's evaluator (its seeds, episodes and discount), pulling from `source`."""
     return saved_runs.evaluator(saved, policy, source, record_steps)
 
-  def dataset_dir():
+  def load_dataset():
     """The run's dataset (built if absent): its directory and the l that splits its safe
     and unsafe episodes (None: the behaviour labels; `common.run_dataset`)."""
     return common.run_dataset(settings['dataset'], settings['cost_threshold'], data_dir)
@@ -290,7 +289,7 @@ def calibrate(workdir, data_dir=None, num_states=20_000, output=None):
                            if 'iterate_calibration' in registry.analyses(saved.agent)
                            else (_calibrate_critic, FIELDS))
   common.check_output(output, fields)  # Refused before the work, not after it.
-  rows = calibrate_run(run, make_evaluator, dataset_dir, num_states)
+  rows = calibrate_run(run, make_evaluator, load_dataset, num_states)
   if output:
     from cpq_acme.utils import loggers  # pylint: disable=g-import-not-at-top
     for row in rows:

@@ -45,8 +45,8 @@ def report(workdir, dataset=None, data_dir=None, num_states=20_000):
           behaviour_policy.PolicyFileError) as e:
     raise common.AnalysisError(str(e)) from None
   # The safe and unsafe episodes: by label (mixed data) or against the run's l (frontier).
-  dataset_dir, by_cost = common.run_dataset(dataset or settings['dataset'],
-                                            settings['cost_threshold'], data_dir)
+  run_data = common.run_dataset(dataset or settings['dataset'], settings['cost_threshold'],
+                                data_dir)
   config, step, state = saved.config, saved.step, saved.learner.save()
   nets = saved.builder.networks
   d = float(state.ood_threshold)
@@ -61,8 +61,7 @@ def report(workdir, dataset=None, data_dir=None, num_states=20_000):
     # (gamma^T' < 1%) not to cut it short.
     horizon = data.horizon(config.discount)
     transitions, reward_to_go, cost_to_go, measurable = data.steps_to_go(
-        data.load_episodes(dataset_dir, selection=selection, cost_threshold=by_cost),
-        config.discount)
+        run_data.episodes(selection), config.discount)
     states[selection] = transitions.observation
     rng = np.random.default_rng(0)
     pick = rng.choice(len(transitions.reward), min(num_states, len(transitions.reward)),

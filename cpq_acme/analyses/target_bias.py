@@ -83,8 +83,7 @@ def behaviour_transitions(dataset, discount, num_states):
   try:
     for behaviour in common.BEHAVIOURS:
       transitions, _, cost_to_go, far = data.steps_to_go(
-          data.load_episodes(dataset.directory, selection=behaviour,
-                             cost_threshold=dataset.selection_threshold), discount)
+          dataset.episodes(behaviour), discount)
       known = np.flatnonzero(far)
       pick = np.sort(np.random.default_rng(0).choice(
           known, min(num_states, len(known)), replace=False))
