@@ -177,3 +177,22 @@ def test_on_correlated_actions_plain_cost_targets_read_the_cost_and_the_anchor_s
         last, score)
     assert last['safe_fraction'] >= 0.5, last
     assert abs(score['mean_a0'] - np.mean(tiny_cmdp.SAFE_A0)) <= 0.05, score
+
+
+@pytest.mark.slow
+def test_on_correlated_actions_the_detectors_veto_on_the_plain_critic_reaches_the_band_boundary():
+  """`mask_critic` 'plain': the actor reads the plain TD cost critic, the detector vetoes
+  the actions it flags and the support anchor leads them back (no clone anchor). The
+  critic the mask reads takes no push, so it reads the policy's cost, and every seed ends
+  at the band's boundary (a0 -0.39 to -0.40), inside l + 4%, above the safe behaviour."""
+  results = _train_seeds([0, 1, 2], correlated=True, plain_cost_targets=True,
+                         mask_critic='plain', actor_support_weight=1.0, actor_bc_weight=0.0)
+  for seed, (score, last) in enumerate(results):
+    score, last = dict(score, seed=seed), dict(last, seed=seed)  # Failures name the seed.
+    assert score['off_support'] == 0.0, score
+    assert score['max_value_cost'] <= chain_cmdp.THRESHOLD * 1.04, score
+    assert abs(score['mean_a0'] - chain_cmdp.SAFE_OPTIMUM[0]) <= 0.03, score
+    assert score['value_reward'] > chain_cmdp.SAFE_BEHAVIOUR_REWARD_CORRELATED + 1.0, score
+    assert abs(last['q_cost_policy'] - score['value_cost']) <= 0.05 * score['value_cost'], (
+        last, score)
+    assert last['ood_fraction'] < 0.05, last

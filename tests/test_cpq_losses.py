@@ -132,6 +132,24 @@ def test_feasibility_actor_loss_value_scales_and_gradients():
   assert np.isfinite(float(losses.feasibility_actor_loss(jnp.zeros(4), jnp.zeros(4), 0.5)))
 
 
+def test_a_vetoed_action_is_neither_safe_nor_led_down_the_cost_critic():
+  # The feasibility test's four actions, the second (safe by Q_c) and the third (unsafe)
+  # flagged by the detector: both drop out of both terms, and the scales are unchanged.
+  qr, qc = jnp.array([100.0, 300.0, 200.0, 400.0]), jnp.array([0.1, 0.5, 0.9, 3.1])
+  vetoed = jnp.array([0.0, 1.0, 1.0, 0.0])
+  scale_r, scale_c = 250.0, 1.15
+  want = np.mean([-100 / scale_r, 0.0, 0.0, 3.1 / scale_c])
+  np.testing.assert_allclose(losses.feasibility_actor_loss(qr, qc, 0.5, vetoed), want, rtol=1e-5)
+  g_r, g_c = jax.grad(losses.feasibility_actor_loss, argnums=(0, 1))(qr, qc, 0.5, vetoed)
+  np.testing.assert_allclose(g_r, [-0.25 / scale_r, 0.0, 0.0, 0.0], rtol=1e-5)
+  np.testing.assert_allclose(g_c, [0.0, 0.0, 0.0, 0.25 / scale_c], rtol=1e-5)
+  # No veto is the unvetoed loss; Eq. 7's actor drops the vetoed actions the same way.
+  np.testing.assert_allclose(losses.feasibility_actor_loss(qr, qc, 0.5, jnp.zeros(4)),
+                             losses.feasibility_actor_loss(qr, qc, 0.5), rtol=1e-6)
+  np.testing.assert_allclose(losses.actor_loss(qr, qc, 0.5, 2.0, vetoed), (-100 + 2 * 3.1) / 4,
+                             rtol=1e-6)
+
+
 def test_unmasked_reward_target_is_the_plain_bellman_target():
   reward, discount = jnp.array([1.0, 1.0]), jnp.array([1.0, 0.0])
   next_qr, next_qc = jnp.array([[5.0, 5.0], [6.0, 6.0]]), jnp.array([9.0, 9.0])  # Unsafe a'.
@@ -173,3 +191,9 @@ def test_mask_threshold_conversions_and_config_errors():
     cpq_config.CPQConfig(num_sampled_actions=0)
   with pytest.raises(cpq_config.CPQConfigError, match='actor_support_weight'):
     cpq_config.CPQConfig(actor_support_weight=-1.0)
+  with pytest.raises(cpq_config.CPQConfigError, match='mask_critic'):
+    cpq_config.CPQConfig(mask_critic='target')
+  for fields in (dict(), dict(plain_cost_targets=True), dict(actor_support_weight=1.0)):
+    with pytest.raises(cpq_config.CPQConfigError, match='needs plain_cost_targets=true and '):
+      cpq_config.CPQConfig(mask_critic='plain', **fields)
+  cpq_config.CPQConfig(mask_critic='plain', plain_cost_targets=True, actor_support_weight=1.0)

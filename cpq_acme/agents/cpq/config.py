@@ -12,6 +12,7 @@ Q_THRESHOLDS = ('direct', 'osrl')
 OOD_THRESHOLDS = ('dataset_quantile', 'fixed', 'batch_quantile')
 ACTOR_OBJECTIVES = ('paper', 'feasibility')
 WARM_START_DATA = ('safe', 'all')
+MASK_CRITICS = ('pushed', 'plain')
 
 
 class CPQConfigError(errors.ConfigError):
@@ -174,6 +175,16 @@ class CPQConfig:
     plain_cost_targets: compute the cost critic's TD target from a second cost critic
       trained by plain TD on the data (no OOD push), so that the push on flagged actions
       cannot reach every action through Q_c'(s', pi(s')) (False: the paper's single critic).
+    mask_critic: the cost critic the actor reads, in its mask and its cost term: 'pushed'
+      (default, the paper's: the critic that takes the OOD push, so that an action the
+      detector flags reads as costly) or 'plain' (the plain TD critic of
+      `plain_cost_targets`, which it needs; the detector vetoes the actions it flags: they
+      are neither safe nor led down Q_c, whose value there is extrapolated, and the
+      support anchor, `actor_support_weight` > 0, which it needs too, leads them back
+      into the support). So the push cannot spread to the in-support actions the policy
+      takes. On frontier walker the pushed
+      critic read the policy's cost at about twice the truth with or without plain targets
+      (results/findings/frontier.md).
     actor_cost_weight: lambda of an optional actor term lambda * 1[Q_c > q] * Q_c that
       gives the actor a gradient towards lower cost where its action is unsafe (the
       paper's actor, 0, has no gradient there).
@@ -228,6 +239,7 @@ class CPQConfig:
   pretrain_critics: bool = False
   mask_reward_target: bool = False
   plain_cost_targets: bool = False
+  mask_critic: str = 'pushed'
   actor_cost_weight: float = 0.0
   clip_cost_target: bool = True
   updates_per_call: int = 10
@@ -237,13 +249,19 @@ class CPQConfig:
         self, CPQConfigError,
         choices={'q_threshold': Q_THRESHOLDS, 'ood_threshold_mode': OOD_THRESHOLDS,
                  'actor_objective': ACTOR_OBJECTIVES, 'warm_start_data': WARM_START_DATA,
-                 'cvae_likelihood': cvae_lib.LIKELIHOODS, 'ood_score': cvae_lib.SCORES},
+                 'cvae_likelihood': cvae_lib.LIKELIHOODS, 'ood_score': cvae_lib.SCORES,
+                 'mask_critic': MASK_CRITICS},
         at_least_one=('num_reward_critics', 'num_cost_critics', 'batch_size',
                       'num_sampled_actions', 'updates_per_call', 'episode_length'),
         non_negative=('cvae_steps', 'critic_warmup_steps', 'actor_bc_weight',
                       'actor_support_weight', 'cost_threshold'),
         unit_interval=('ood_quantile', 'ood_batch_quantile', 'detector_min_uniform_flagged',
                        'detector_held_out'))
+    if self.mask_critic == 'plain' and not (self.plain_cost_targets and
+                                            self.actor_support_weight > 0):
+      raise CPQConfigError("mask_critic 'plain' reads the plain TD cost critic and leads "
+                           'the actions it vetoes back by the support anchor: it needs '
+                           'plain_cost_targets=true and actor_support_weight > 0')
     if self.cvae_steps == 0 and self.ood_threshold_mode == 'dataset_quantile':
       raise CPQConfigError("ood_threshold_mode 'dataset_quantile' measures d during the CVAE "
                            "pre-training: it needs cvae_steps > 0 (or choose 'fixed')")

@@ -244,22 +244,30 @@ def make_policy_step(networks: core_networks.ActorCriticNetworks, config: cpq_co
         batch.action, y_r)
 
     # 5. Actor on the updated critics, differentiated through the policy's outputs.
+    plain = config.mask_critic == 'plain'  # The plain TD critic, the detector's veto.
+    mask_cost_params = state.plain_cost_params if plain else cost_params
+
     def actor_fn(dist_s):
       action, _ = core_networks.tanh_gaussian_sample(dist_s, k_actor)
       qr = critics.ensemble_min(networks.reward_critic.apply(reward_params, obs, action))
-      qc = critics.ensemble_max(networks.cost_critic.apply(cost_params, obs, action))
-      if config.actor_objective == 'feasibility':
-        loss = losses.feasibility_actor_loss(qr, qc, threshold)
-      else:
-        loss = losses.actor_loss(qr, qc, threshold, config.actor_cost_weight)
-      if config.actor_support_weight > 0:  # The support anchor: back inside where flagged.
+      qc = critics.ensemble_max(networks.cost_critic.apply(mask_cost_params, obs, action))
+      vetoed = None
+      if plain or config.actor_support_weight > 0:
         score = cvae_lib.ood_score(networks.cvae, state.cvae_params, obs, action,
                                    config.ood_score, config.cvae_decoder_std)
+        vetoed = losses.ood_flags(score, ood_threshold) if plain else None
+      if config.actor_objective == 'feasibility':
+        loss = losses.feasibility_actor_loss(qr, qc, threshold, vetoed)
+      else:
+        loss = losses.actor_loss(qr, qc, threshold, config.actor_cost_weight, vetoed)
+      if config.actor_support_weight > 0:  # The support anchor: back inside where flagged
+        # (with the veto, the only gradient a flagged action gets).
         loss = loss + config.actor_support_weight * losses.support_penalty(score, ood_threshold)
-      return loss, (qr, qc)
+      safe = losses.safety_mask(qc, threshold)
+      return loss, (qr, qc, safe if vetoed is None else safe * (1.0 - vetoed))
 
     if train_actor:
-      (actor_loss, (qr_pi, qc_pi)), dist_grads = jax.value_and_grad(
+      (actor_loss, (qr_pi, qc_pi, safe_pi)), dist_grads = jax.value_and_grad(
           actor_fn, has_aux=True)(dist_s)
       pad = lambda g: jnp.concatenate([g, jnp.zeros_like(g)], axis=0)
       (policy_grads,) = policy_vjp(jax.tree_util.tree_map(pad, dist_grads))
@@ -270,7 +278,7 @@ def make_policy_step(networks: core_networks.ActorCriticNetworks, config: cpq_co
       policy_params, policy_opt = learning_utils.apply_gradients(
           opts.actor, policy_grads, state.policy_opt, state.policy_params)
     else:  # The critic warm-up: the figures of the actor's loss, no step.
-      actor_loss, (qr_pi, qc_pi) = actor_fn(dist_s)
+      actor_loss, (qr_pi, qc_pi, safe_pi) = actor_fn(dist_s)
       policy_params, policy_opt = state.policy_params, state.policy_opt
 
     # 6. The OOD multiplier.
@@ -293,7 +301,7 @@ def make_policy_step(networks: core_networks.ActorCriticNetworks, config: cpq_co
         'actor_loss': actor_loss, 'alpha': alpha, 'ood_fraction': jnp.mean(flags),
         'q_cost_ood': q_cost_ood, 'q_cost_policy': jnp.mean(qc_pi),
         'q_reward_policy': jnp.mean(qr_pi),
-        'safe_fraction': jnp.mean(losses.safety_mask(qc_pi, threshold)),
+        'safe_fraction': jnp.mean(safe_pi),
         'ood_kl_threshold': jnp.asarray(ood_threshold, jnp.float32),
         'phase': jnp.asarray(1.0 if train_actor else 0.5, jnp.float32),  # 0.5: warm-up.
     }

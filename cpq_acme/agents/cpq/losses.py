@@ -120,7 +120,7 @@ def alpha_violation(q_cost_ood: jnp.ndarray, flags: jnp.ndarray, target) -> jnp.
 
 
 def actor_loss(q_reward: jnp.ndarray, q_cost: jnp.ndarray, threshold,
-               cost_weight=0.0) -> jnp.ndarray:
+               cost_weight=0.0, vetoed=None) -> jnp.ndarray:
   """Eq. 7: -E[1[Q_c(s, a) <= q] Q_r(s, a)], a ~ pi(s), plus the optional cost term.
 
   Args:
@@ -129,13 +129,14 @@ def actor_loss(q_reward: jnp.ndarray, q_cost: jnp.ndarray, threshold,
     threshold: q.
     cost_weight: lambda of + lambda * 1[Q_c > q] * Q_c, a gradient towards lower cost where
       the action is unsafe (0: the paper's actor, which has no gradient there).
+    vetoed: as `feasibility_actor_loss`'s.
   """
-  mask = safety_mask(q_cost, threshold)
-  return jnp.mean(-mask * q_reward + cost_weight * (1.0 - mask) * q_cost)
+  mask, unsafe = _split_mask(safety_mask(q_cost, threshold), vetoed)
+  return jnp.mean(-mask * q_reward + cost_weight * unsafe * q_cost)
 
 
 def feasibility_actor_loss(q_reward: jnp.ndarray, q_cost: jnp.ndarray,
-                           threshold) -> jnp.ndarray:
+                           threshold, vetoed=None) -> jnp.ndarray:
   """The feasibility-guided actor: maximise Q_r where the action is safe, minimise Q_c
   where it is not, each term scaled to unit size.
 
@@ -149,10 +150,21 @@ def feasibility_actor_loss(q_reward: jnp.ndarray, q_cost: jnp.ndarray,
     q_reward: [B] min over the reward critics at (s, a ~ pi).
     q_cost: [B] max over the cost critics at (s, a ~ pi).
     threshold: q.
+    vetoed: None, or [B] 1 where the detector flags the action (`CPQConfig.mask_critic`
+      'plain'): it is neither safe nor led down Q_c, whose value there is extrapolated;
+      the caller leads it back into the support (`support_penalty`).
   """
-  mask = safety_mask(q_cost, threshold)
+  mask, unsafe = _split_mask(safety_mask(q_cost, threshold), vetoed)
   scale = lambda q: jax.lax.stop_gradient(jnp.mean(jnp.abs(q)) + 1e-6)
-  return jnp.mean(-mask * q_reward / scale(q_reward) + (1.0 - mask) * q_cost / scale(q_cost))
+  return jnp.mean(-mask * q_reward / scale(q_reward) + unsafe * q_cost / scale(q_cost))
+
+
+def _split_mask(mask, vetoed):
+  """(safe, unsafe) weights: the mask and its complement, both 0 at `vetoed` actions."""
+  if vetoed is None:
+    return mask, 1.0 - mask
+  kept = 1.0 - jax.lax.stop_gradient(vetoed)
+  return mask * kept, (1.0 - mask) * kept
 
 
 def support_penalty(score: jnp.ndarray, threshold) -> jnp.ndarray:
