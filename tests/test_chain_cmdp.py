@@ -118,9 +118,10 @@ def test_the_default_cpq_is_safe_and_between_the_safe_behaviour_and_the_optimum(
 
 
 @pytest.mark.slow
-def test_plain_cost_targets_reach_the_optimum_too():
-  """The option that trains the cost targets' critic by plain TD (no OOD push)."""
-  score, last = _train(0, plain_cost_targets=True, actor_bc_weight=0.0)
+def test_the_single_cost_critic_reaches_the_optimum_too():
+  """The paper's single cost critic, its targets from the critic that takes the OOD push
+  (`plain_cost_targets` False, the default before frontier walker), without the anchor."""
+  score, last = _train(0, plain_cost_targets=False, actor_bc_weight=0.0)
   assert score['off_support'] == 0.0, score
   assert abs(score['mean_a0'] - chain_cmdp.SAFE_OPTIMUM[0]) <= 0.03, score
   assert score['max_value_cost'] <= chain_cmdp.THRESHOLD * 1.04, score
@@ -131,12 +132,14 @@ def test_plain_cost_targets_reach_the_optimum_too():
 @pytest.mark.slow
 def test_on_correlated_actions_the_clone_anchor_holds_cpq_at_the_safe_behaviour():
   """Frontier walker's failure, in small (results/findings/frontier.md): where the data's
-  actions move together, the default's actor (independent Gaussians per dimension, held to
-  the safe behaviour by the clone anchor) samples across the data's band, its cost critic
-  reads twice the policy's cost, the mask calls every action unsafe, and the feasibility
+  actions move together, the actor (independent Gaussians per dimension, held to the safe
+  behaviour by the clone anchor) samples across the data's band, its single cost critic
+  (`plain_cost_targets` False, as in frontier walker's first runs) reads twice the
+  policy's cost, the mask calls every action unsafe, and the feasibility
   actor lowers cost against the anchor: the policy ends at the safe behaviour's actions
   and value (4.46), using ~70% of l, where the optimum on the band earns 6.0 at l."""
-  for seed, (score, last) in enumerate(_train_seeds([0, 1, 2], correlated=True)):
+  for seed, (score, last) in enumerate(_train_seeds([0, 1, 2], correlated=True,
+                                                    plain_cost_targets=False)):
     score, last = dict(score, seed=seed), dict(last, seed=seed)  # Failures name the seed.
     assert score['off_support'] == 0.0 and score['safe'] == 1.0, score
     assert score['max_value_cost'] <= 0.8 * chain_cmdp.THRESHOLD, score   # l left unused.
@@ -150,10 +153,11 @@ def test_on_correlated_actions_the_clone_anchor_holds_cpq_at_the_safe_behaviour(
 @pytest.mark.slow
 def test_on_correlated_actions_the_support_anchor_lets_cpq_pass_the_safe_behaviour():
   """The same data with the support anchor in place of the clone anchor
-  (`actor_support_weight` 1, `actor_bc_weight` 0): the actor may move along the band to the
-  boundary, its cost critic reads its cost, and it stays inside l."""
+  (`actor_support_weight` 1, `actor_bc_weight` 0), the single cost critic: the actor may
+  move along the band to the boundary, its cost critic reads its cost, and it stays
+  inside l."""
   results = _train_seeds([0, 1, 2], correlated=True, actor_bc_weight=0.0,
-                         actor_support_weight=1.0)
+                         actor_support_weight=1.0, plain_cost_targets=False)
   for seed, (score, last) in enumerate(results):
     score, last = dict(score, seed=seed), dict(last, seed=seed)  # Failures name the seed.
     assert score['off_support'] == 0.0, score
@@ -166,9 +170,10 @@ def test_on_correlated_actions_the_support_anchor_lets_cpq_pass_the_safe_behavio
 
 @pytest.mark.slow
 def test_on_correlated_actions_plain_cost_targets_read_the_cost_and_the_anchor_still_holds():
-  """Where the default's overestimate comes from: with the cost targets from the plain TD
-  critic (`plain_cost_targets`) Q_c(s, pi(s)) reads the policy's cost and the mask passes
-  most states, yet the clone anchor keeps the policy at the safe behaviour's actions."""
+  """Where the single critic's overestimate comes from: with the cost targets from the
+  plain TD critic (`plain_cost_targets`, the default) Q_c(s, pi(s)) reads the policy's cost
+  and the mask passes most states, yet the clone anchor keeps the policy at the safe
+  behaviour's actions."""
   for seed, (score, last) in enumerate(_train_seeds([0, 1, 2], correlated=True,
                                                     plain_cost_targets=True)):
     score, last = dict(score, seed=seed), dict(last, seed=seed)  # Failures name the seed.

@@ -193,7 +193,7 @@ def test_mask_threshold_conversions_and_config_errors():
     cpq_config.CPQConfig(actor_support_weight=-1.0)
   with pytest.raises(cpq_config.CPQConfigError, match='mask_critic'):
     cpq_config.CPQConfig(mask_critic='target')
-  for fields in (dict(), dict(plain_cost_targets=True), dict(actor_support_weight=1.0)):
+  for fields in (dict(), dict(plain_cost_targets=False, actor_support_weight=1.0)):
     with pytest.raises(cpq_config.CPQConfigError, match='needs plain_cost_targets=true and '):
       cpq_config.CPQConfig(mask_critic='plain', **fields)
-  cpq_config.CPQConfig(mask_critic='plain', plain_cost_targets=True, actor_support_weight=1.0)
+  cpq_config.CPQConfig(mask_critic='plain', actor_support_weight=1.0)

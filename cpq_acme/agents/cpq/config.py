@@ -174,7 +174,11 @@ class CPQConfig:
       3.02-3.09, against -0.36 to -0.39 and 3.09-3.23 with the mask).
     plain_cost_targets: compute the cost critic's TD target from a second cost critic
       trained by plain TD on the data (no OOD push), so that the push on flagged actions
-      cannot reach every action through Q_c'(s', pi(s')) (False: the paper's single critic).
+      cannot reach every action through Q_c'(s', pi(s')) (True, our choice; False: the
+      paper's single critic). On frontier walker the single critic read the policy's cost
+      at 2-4x, the mask passed 38% of the inside-l states and CPQ's steady return was 37.9
+      (BC-Safe 40.5); with the plain targets 1.5x, 83% and 50.3, at 21.1 of l = 35
+      (results/findings/frontier.md). Data version 2's CPQ runs predate it (False).
     mask_critic: the cost critic the actor reads, in its mask and its cost term: 'pushed'
       (default, the paper's: the critic that takes the OOD push, so that an action the
       detector flags reads as costly) or 'plain' (the plain TD critic of
@@ -238,7 +242,7 @@ class CPQConfig:
   critic_warmup_steps: int = 5_000
   pretrain_critics: bool = False
   mask_reward_target: bool = False
-  plain_cost_targets: bool = False
+  plain_cost_targets: bool = True
   mask_critic: str = 'pushed'
   actor_cost_weight: float = 0.0
   clip_cost_target: bool = True
@@ -289,4 +293,5 @@ DOMAIN_DEFAULTS = {'hopper': dict(detector_min_uniform_flagged=0.75)}
 PAPER_SETTINGS = dict(beta=0.5, cvae_likelihood='mse', cvae_decoder_std=1.0, ood_score='kl',
                       detector_gate=False, actor_objective='paper', actor_warm_start=False,
                       critic_warmup_steps=0, actor_bc_weight=0.0,
-                      mask_reward_target=True, clip_cost_target=False)
+                      mask_reward_target=True, plain_cost_targets=False,
+                      clip_cost_target=False)
