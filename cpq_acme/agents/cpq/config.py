@@ -186,9 +186,9 @@ class CPQConfig:
       are neither safe nor led down Q_c, whose value there is extrapolated, and the
       support anchor, `actor_support_weight` > 0, which it needs too, leads them back
       into the support). So the push cannot spread to the in-support actions the policy
-      takes. On frontier walker the pushed
-      critic read the policy's cost at about twice the truth with or without plain targets
-      (results/findings/frontier.md).
+      takes. On the chain CMDP with correlated actions it reached the band's boundary in
+      every seed; on frontier walker it earned less than the pushed critic (steady return
+      38.5 against 50.3, results/findings/frontier.md).
     actor_cost_weight: lambda of an optional actor term lambda * 1[Q_c > q] * Q_c that
       gives the actor a gradient towards lower cost where its action is unsafe (the
       paper's actor, 0, has no gradient there).
