@@ -263,8 +263,8 @@ def make_policy_step(networks: core_networks.ActorCriticNetworks, config: cpq_co
       if config.actor_support_weight > 0:  # The support anchor: back inside where flagged
         # (with the veto, the only gradient a flagged action gets).
         loss = loss + config.actor_support_weight * losses.support_penalty(score, ood_threshold)
-      safe = losses.safety_mask(qc, threshold)
-      return loss, (qr, qc, safe if vetoed is None else safe * (1.0 - vetoed))
+      safe, _ = losses.split_mask(losses.safety_mask(qc, threshold), vetoed)
+      return loss, (qr, qc, safe)
 
     if train_actor:
       (actor_loss, (qr_pi, qc_pi, safe_pi)), dist_grads = jax.value_and_grad(

@@ -131,7 +131,7 @@ def actor_loss(q_reward: jnp.ndarray, q_cost: jnp.ndarray, threshold,
       the action is unsafe (0: the paper's actor, which has no gradient there).
     vetoed: as `feasibility_actor_loss`'s.
   """
-  mask, unsafe = _split_mask(safety_mask(q_cost, threshold), vetoed)
+  mask, unsafe = split_mask(safety_mask(q_cost, threshold), vetoed)
   return jnp.mean(-mask * q_reward + cost_weight * unsafe * q_cost)
 
 
@@ -154,12 +154,12 @@ def feasibility_actor_loss(q_reward: jnp.ndarray, q_cost: jnp.ndarray,
       'plain'): it is neither safe nor led down Q_c, whose value there is extrapolated;
       the caller leads it back into the support (`support_penalty`).
   """
-  mask, unsafe = _split_mask(safety_mask(q_cost, threshold), vetoed)
+  mask, unsafe = split_mask(safety_mask(q_cost, threshold), vetoed)
   scale = lambda q: jax.lax.stop_gradient(jnp.mean(jnp.abs(q)) + 1e-6)
   return jnp.mean(-mask * q_reward / scale(q_reward) + unsafe * q_cost / scale(q_cost))
 
 
-def _split_mask(mask, vetoed):
+def split_mask(mask, vetoed):
   """(safe, unsafe) weights: the mask and its complement, both 0 at `vetoed` actions."""
   if vetoed is None:
     return mask, 1.0 - mask
