@@ -5,6 +5,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from cpq_acme.learning import lagrange
@@ -100,6 +101,51 @@ def test_alpha_violation_sign_and_the_multiplier_direction():
   up = lagrange.update(state, losses.alpha_violation(q_ood, flags, 3.0), config)
   down = lagrange.update(state, losses.alpha_violation(q_ood, flags, 2.0), config)
   assert float(lagrange.value(up, config)) > start > float(lagrange.value(down, config))
+
+
+def _push_against_td(cap, target=67.5, td_value=50.0, steps=12_000):
+  """Eight flagged actions' cost values, held at `td_value` by a TD-like pull (what the
+  data's targets give an OOD action through the critic's generalisation) and pushed to
+  `target` by CPQ's penalty under CPQ's default multiplier: (log alpha, mean Q) per step."""
+  config = cpq_config.CPQConfig().alpha
+  optimizer = optax.adam(3e-3)
+  flags = jnp.ones((8, 1))
+
+  def step(carry, _):
+    q, opt_state, alpha_state = carry
+    alpha = lagrange.value(alpha_state, config)
+
+    def loss(q):
+      return (losses.cost_critic_loss(q[None, :1], jnp.full((1,), td_value),
+                                      q[None, :, None], flags, alpha, cap)
+              + jnp.mean((q - td_value) ** 2))
+
+    updates, opt_state = optimizer.update(jax.grad(loss)(q), opt_state)
+    q = optax.apply_updates(q, updates)
+    alpha_state = lagrange.update(
+        alpha_state, losses.alpha_violation(q[:, None], flags, target), config)
+    return (q, opt_state, alpha_state), (alpha_state.log_lambda, jnp.mean(q))
+
+  q0 = jnp.full((8,), td_value)
+  _, (log_alpha, mean_q) = jax.lax.scan(
+      jax.jit(step), (q0, optimizer.init(q0), lagrange.init(config)), None, steps)
+  return np.asarray(log_alpha), np.asarray(mean_q)
+
+
+def test_alpha_settles_only_when_the_push_cap_lies_above_its_target():
+  # With the cap at the target the flagged mean approaches it only from below, so alpha's
+  # violation stays positive and Adam runs log alpha to its clamp (as on frontier walker).
+  config = cpq_config.CPQConfig()
+  max_log = config.alpha.max_log
+  log_alpha, mean_q = _push_against_td(cap=67.5)
+  assert np.all(log_alpha[6000:] == max_log)
+  assert np.all(mean_q[6000:] < 67.5)
+  # The cap q = 35 above the target (`ood_cap_margin` 1): the mean reaches the target and
+  # alpha settles inside its range, at the value that balances the pull (2 * 17.5 = 35).
+  log_alpha, mean_q = _push_against_td(cap=67.5 + 35.0)
+  assert np.max(log_alpha[6000:]) < max_log - 0.5
+  np.testing.assert_allclose(np.exp(np.median(log_alpha[6000:])), 35.0, rtol=0.25)
+  np.testing.assert_allclose(np.mean(mean_q[6000:]), 67.5, atol=1.0)
 
 
 def test_actor_loss_value_and_gradients():

@@ -111,6 +111,15 @@ class CPQConfig:
       uncapped, even a small alpha drives them up without bound: on tests/tiny_cmdp.py,
       mean Q_c(OOD) went 18 -> 125 in 2k updates while alpha fell 0.29 -> 0.05, for a
       target of 0.75. Such values then leak into the TD targets through Q_c'(s', a').
+    ood_cap_margin: how far above its target the cap lies, in multiples of q (0: the cap
+      at the target; 1 is being measured on frontier walker). With the cap at the target,
+      the flagged actions' mean Q_c can reach the target only from below (the push stops
+      at the cap and the TD loss pulls back), so alpha's violation never turns negative
+      and Adam's unit-size steps on log alpha run alpha to its clamp: on frontier walker with plain
+      cost targets alpha sat at e^5 from 57k in every seed, the flagged mean at 61-69
+      against the target 67.5, and the push leaked into the in-support actions (the batch's
+      Q_c(s, pi(s)) 27.6 -> 42-47). With room above the target the mean passes it and alpha
+      settles (tests/test_cpq_losses.py, a tabular problem of that shape).
     alpha: the Lagrange multiplier of the OOD penalty (the paper's alpha, initialised in
       Algorithm 1): gradient kind, alpha = exp(log alpha) in [e^-5, e^5] (OSRL's clamp),
       init 1, Adam 1e-3 (our choice: alpha halves in a few hundred updates once the OOD
@@ -231,6 +240,7 @@ class CPQConfig:
   ood_batch_quantile: float = 0.75
   ood_cost_target: float = 3.0
   cap_ood_penalty: bool = True
+  ood_cap_margin: float = 0.0
   alpha: lagrange_lib.LagrangeConfig = lagrange_lib.LagrangeConfig(
       kind='gradient', init=1.0, learning_rate=1e-3, min_log=-5.0, max_log=5.0)
   actor_objective: str = 'feasibility'
@@ -258,7 +268,7 @@ class CPQConfig:
         at_least_one=('num_reward_critics', 'num_cost_critics', 'batch_size',
                       'num_sampled_actions', 'updates_per_call', 'episode_length'),
         non_negative=('cvae_steps', 'critic_warmup_steps', 'actor_bc_weight',
-                      'actor_support_weight', 'cost_threshold'),
+                      'actor_support_weight', 'cost_threshold', 'ood_cap_margin'),
         unit_interval=('ood_quantile', 'ood_batch_quantile', 'detector_min_uniform_flagged',
                        'detector_held_out'))
     if self.mask_critic == 'plain' and not (self.plain_cost_targets and

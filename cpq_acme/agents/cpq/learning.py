@@ -193,6 +193,7 @@ def make_policy_step(networks: core_networks.ActorCriticNetworks, config: cpq_co
   ood_target = config.ood_cost_target * threshold
   if config.clip_cost_target:  # Reachable: below the range the TD targets are clipped to.
     ood_target = min(ood_target, 0.5 * (threshold + 1.0 / (1.0 - config.discount)))
+  ood_cap = ood_target + config.ood_cap_margin * threshold if config.cap_ood_penalty else None
   n = config.num_sampled_actions
 
   def update_step(state: TrainingState, batch):
@@ -230,8 +231,7 @@ def make_policy_step(networks: core_networks.ActorCriticNetworks, config: cpq_co
 
     def cost_loss_fn(params):
       q = networks.cost_critic.apply(params, obs, cost_actions)                 # [K, n+1, B]
-      loss = losses.cost_critic_loss(q[:, 0], y_c, q[:, 1:], flags, alpha,
-                                     ood_target if config.cap_ood_penalty else None)
+      loss = losses.cost_critic_loss(q[:, 0], y_c, q[:, 1:], flags, alpha, ood_cap)
       return loss, q[:, 1:]
 
     cost_params, cost_opt, (cost_loss, q_ood) = learning_utils.gradient_step(
