@@ -111,15 +111,18 @@ class CPQConfig:
       uncapped, even a small alpha drives them up without bound: on tests/tiny_cmdp.py,
       mean Q_c(OOD) went 18 -> 125 in 2k updates while alpha fell 0.29 -> 0.05, for a
       target of 0.75. Such values then leak into the TD targets through Q_c'(s', a').
-    ood_cap_margin: how far above its target the cap lies, in multiples of q (0: the cap
-      at the target; 1 is being measured on frontier walker). With the cap at the target,
+    ood_cap_margin: how far above its target the cap lies, in multiples of q (0, the cap
+      at the target: the default, since 1 did not earn more). With the cap at the target,
       the flagged actions' mean Q_c can reach the target only from below (the push stops
       at the cap and the TD loss pulls back), so alpha's violation never turns negative
       and Adam's unit-size steps on log alpha run alpha to its clamp: on frontier walker with plain
       cost targets alpha sat at e^5 from 57k in every seed, the flagged mean at 61-69
       against the target 67.5, and the push leaked into the in-support actions (the batch's
       Q_c(s, pi(s)) 27.6 -> 42-47). With room above the target the mean passes it and alpha
-      settles (tests/test_cpq_losses.py, a tabular problem of that shape).
+      settles (tests/test_cpq_losses.py, a tabular problem of that shape): at 1 on frontier
+      walker alpha settled at 60-74 and the flagged mean at the target, but Q_c(s, pi(s))
+      climbed as far (42-48 at 100k) and the steady return was 46.2 +- 0.4 against 50.3
+      +- 3.1 at 0: the push leaks at the multiplier's own level, not at the clamp.
     alpha: the Lagrange multiplier of the OOD penalty (the paper's alpha, initialised in
       Algorithm 1): gradient kind, alpha = exp(log alpha) in [e^-5, e^5] (OSRL's clamp),
       init 1, Adam 1e-3 (our choice: alpha halves in a few hundred updates once the OOD
