@@ -128,7 +128,7 @@ def _push_against_td(cap, target=67.5, td_value=50.0, steps=12_000):
 
   q0 = jnp.full((8,), td_value)
   _, (log_alpha, mean_q) = jax.lax.scan(
-      jax.jit(step), (q0, optimizer.init(q0), lagrange.init(config)), None, steps)
+      step, (q0, optimizer.init(q0), lagrange.init(config)), None, steps)
   return np.asarray(log_alpha), np.asarray(mean_q)
 
 

@@ -115,8 +115,8 @@ class CPQConfig:
       at the target: the default, since 1 did not earn more). With the cap at the target,
       the flagged actions' mean Q_c can reach the target only from below (the push stops
       at the cap and the TD loss pulls back), so alpha's violation never turns negative
-      and Adam's unit-size steps on log alpha run alpha to its clamp: on frontier walker with plain
-      cost targets alpha sat at e^5 from 57k in every seed, the flagged mean at 61-69
+      and Adam's unit-size steps on log alpha run alpha to its clamp: on frontier walker
+      with plain cost targets alpha sat at e^5 from 57k in every seed, the flagged mean at 61-69
       against the target 67.5, and the push leaked into the in-support actions (the batch's
       Q_c(s, pi(s)) 27.6 -> 42-47). With room above the target the mean passes it and alpha
       settles (tests/test_cpq_losses.py, a tabular problem of that shape): at 1 on frontier
