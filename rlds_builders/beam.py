@@ -3,7 +3,8 @@
 `MixedBuilder` takes it when a build is given Beam options (`tfds build ...
 --beam_pipeline_options=...`, or `mixed.build(..., beam_options=...)`); otherwise the
 episodes come from `rollouts.generate_episodes` in local worker processes. Both roll out
-the same `rollouts.plan_tasks` groups with a `rollouts.Roller`, so the data are identical.
+the same `rollouts.plan_tasks` groups with a `rollouts.Roller` in a `rollouts.rollout_pool`
+process, so the data are identical.
 
 It also holds one workaround: without flax installed, haiku puts a non-module in
 `sys.modules`, which Beam's DirectRunner cannot size (`_module_for_haiku_flax_shim`).
@@ -53,11 +54,16 @@ def rollout_transform(domain: str, tasks, policy_paths: Dict[str, str], num_envs
   class RollOut(beam.DoFn):
 
     def setup(self):
-      self._roller = rollouts.Roller(*roller_args)
+      # The rollouts run in a process of their own, with the pinned matmul kernels
+      # (rollouts.ROLLOUT_BLAS_CORE), whatever CPU the Beam worker has.
+      self._pool = rollouts.rollout_pool(1, roller_args)
       _module_for_haiku_flax_shim()  # This worker imported haiku just now.
 
+    def teardown(self):
+      self._pool.shutdown()
+
     def process(self, task):
-      for episode in self._roller(task):
+      for episode in self._pool.submit(rollouts.run_in_worker, task).result():
         steps = len(episode['steps']['reward']) - 1
         if steps != environments.EPISODE_LENGTH:
           raise rollouts.DatasetConfigError(

@@ -237,12 +237,13 @@ class MixedBuilder(tfds.core.GeneratorBasedBuilder, skip_registration=True):
     policy_dir: directory of the `<domain>_<kind>.npz` policy files (default
       $CPQ_ACME_POLICY_DIR, else rlds_builders/behaviour_policies).
     num_envs: environments rolled out in lock-step per process (speed only).
-    num_workers: rollout processes (speed only); 1 rolls out in this process; the
+    num_workers: rollout processes (speed only; rollouts always run in spawned worker
+      processes, with the pinned matmul kernels of `rollouts.ROLLOUT_BLAS_CORE`); the
       default is one a CPU core (1 for the small config). Ignored by a Beam build
-      (`download_config.beam_runner` or `beam_options` set), where Beam's workers
-      roll out the groups of episodes. Workers are spawned, so a
-      script that builds with more than one must guard its entry point with
-      `if __name__ == '__main__':` (launch/ scripts and `tfds build` do).
+      (`download_config.beam_runner` or `beam_options` set), where each of Beam's workers
+      rolls out its groups of episodes in one such process. A script that builds must
+      guard its entry point with `if __name__ == '__main__':` (launch/ scripts and `tfds
+      build` do).
   """
 
   DOMAIN: str = None

@@ -9,13 +9,15 @@ numpy, dm_env and the behaviour policies only (no TensorFlow): the TFDS builder
   policy call a step, each episode reseeded from its id (`episode_seed`) and drawing its
   own action noise from `np.random.default_rng((config_seed, episode_id))`;
 * `Roller` holds one domain's environments and two policies and runs groups; the worker
-  pool (`run_tasks`) gives each of `num_workers` spawned processes its own `Roller`;
+  pool (`rollout_pool`, used by `run_tasks` and the Beam path) gives each of its spawned
+  processes its own `Roller`, started with the pinned matmul kernels (`ROLLOUT_BLAS_CORE`);
 * `generate_episodes` yields every episode of a config, topping a policy up with more
   episodes should one end early.
 
 The data depend only on the config (its seed) and the policy files, never on the number
 of environments or workers (each episode draws its own noise, and the policy computes
-every row on its own, see `BehaviourPolicy.sample_with_noise`).
+every row on its own, see `BehaviourPolicy.sample_with_noise`), nor on the x86-64 CPU
+that builds them (`ROLLOUT_BLAS_CORE`).
 """
 
 import collections
@@ -23,8 +25,11 @@ from concurrent import futures
 import contextlib
 import ctypes
 import multiprocessing
+import os
+import platform
 from typing import Any, Dict, Iterator, List, NamedTuple, Optional, Protocol, Sequence, Tuple
 
+from absl import logging
 import numpy as np
 
 import environments
@@ -35,6 +40,16 @@ KINDS = behaviour_policy.KINDS  # ('safe', 'unsafe')
 # The environment seed of episode k is `config.seed * EPISODE_SEED_STRIDE + k`.
 EPISODE_SEED_STRIDE = 1_000_000
 DEFAULT_NUM_ENVS = 25
+# The OpenBLAS kernels the behaviour policies' matmuls run with in every rollout process.
+# numpy's OpenBLAS picks its kernels by the CPU when it loads, and they sum in different
+# orders: on an AVX-512 CPU (its 'Cooperlake' kernels) a policy's actions differed from an
+# AVX2 CPU's ('Haswell', 'Zen': equal to each other) in their last bits, measured on the
+# walker policies, and the simulator turned that into other episodes: a seed gave other
+# data on another machine. The rollout workers are started with OPENBLAS_CORETYPE set to
+# this core, which every x86-64 CPU with AVX2 and FMA runs, so a seed gives the same data on
+# all of them (the data built before this pin on AVX2 machines included). On other CPUs the
+# variable is left alone, and their data may differ in the last bits.
+ROLLOUT_BLAS_CORE = 'Haswell'
 
 
 class DatasetConfigError(errors.ConfigError):
@@ -185,8 +200,8 @@ def rollout(envs: Envs, policy: behaviour_policy.BehaviourPolicy, kind: str,
   return episodes
 
 
-def _openblas_thread_functions():
-  """(get, set) of the number of threads of numpy's OpenBLAS, or None if not found."""
+def _openblas_function(name: str):
+  """numpy's OpenBLAS function `name` (under any of its symbol suffixes), or None."""
   try:
     with open('/proc/self/maps') as f:
       paths = sorted({line.split()[-1] for line in f if 'openblas' in line.lower()})
@@ -198,12 +213,28 @@ def _openblas_thread_functions():
     except OSError:
       continue
     for suffix in ('64_', '_64_', ''):
-      get = getattr(lib, f'openblas_get_num_threads{suffix}', None)
-      set_ = getattr(lib, f'openblas_set_num_threads{suffix}', None)
-      if get is not None and set_ is not None:
-        set_.argtypes = [ctypes.c_int]
-        return get, set_
+      function = getattr(lib, f'{name}{suffix}', None)
+      if function is not None:
+        return function
   return None
+
+
+def _openblas_thread_functions():
+  """(get, set) of the number of threads of numpy's OpenBLAS, or None if not found."""
+  get, set_ = (_openblas_function(f'openblas_{verb}_num_threads') for verb in ('get', 'set'))
+  if get is None or set_ is None:
+    return None
+  set_.argtypes = [ctypes.c_int]
+  return get, set_
+
+
+def blas_core_name() -> Optional[str]:
+  """The kernels numpy's OpenBLAS runs in this process (e.g. 'Haswell'), or None."""
+  get = _openblas_function('openblas_get_corename')
+  if get is None:
+    return None
+  get.restype = ctypes.c_char_p
+  return get().decode()
 
 
 @contextlib.contextmanager
@@ -250,31 +281,74 @@ def _init_worker(*args) -> None:
   _WORKER_ROLLER = Roller(*args)
 
 
-def _run_in_worker(task: EpisodeTask) -> List[Dict[str, Any]]:
+def _cpu_runs_blas_core() -> bool:
+  """Whether this CPU runs `ROLLOUT_BLAS_CORE`'s kernels: x86-64 with AVX2 and FMA."""
+  if platform.machine() not in ('x86_64', 'AMD64'):
+    return False
+  try:
+    with open('/proc/cpuinfo') as f:
+      flags = next((line.split(':', 1)[1].split() for line in f if line.startswith('flags')), [])
+  except OSError:
+    return False
+  return 'avx2' in flags and 'fma' in flags
+
+
+@contextlib.contextmanager
+def _rollout_process_environment():
+  """Within the block, processes started by this one get OPENBLAS_CORETYPE =
+  `ROLLOUT_BLAS_CORE` (where the CPU runs it); this process's own OpenBLAS, loaded
+  already, is unchanged, and so is the variable after the block."""
+  if not _cpu_runs_blas_core():
+    yield
+    return
+  before = os.environ.get('OPENBLAS_CORETYPE')
+  os.environ['OPENBLAS_CORETYPE'] = ROLLOUT_BLAS_CORE
+  try:
+    yield
+  finally:
+    if before is None:
+      del os.environ['OPENBLAS_CORETYPE']
+    else:
+      os.environ['OPENBLAS_CORETYPE'] = before
+
+
+def rollout_pool(num_workers: int, roller_args: Tuple) -> futures.ProcessPoolExecutor:
+  """`num_workers` spawned processes, each with its own `Roller(*roller_args)` and the
+  pinned matmul kernels; submit `run_in_worker` with a task. Every rollout runs in one, the
+  Beam path's included, so no build depends on the kernels of the process that asks."""
+  context = multiprocessing.get_context('spawn')  # Never fork a process that holds TF threads.
+  pool = futures.ProcessPoolExecutor(num_workers, mp_context=context, initializer=_init_worker,
+                                     initargs=roller_args)
+  with _rollout_process_environment():
+    # Spawning pools start all their processes at the first submission: start them here,
+    # inside the pinned environment.
+    core = pool.submit(blas_core_name).result()
+  if _cpu_runs_blas_core() and core not in (None, ROLLOUT_BLAS_CORE):
+    logging.warning('rollout workers run OpenBLAS %s kernels, not %s: this build\'s data may '
+                    'differ in their last bits from other machines\'', core, ROLLOUT_BLAS_CORE)
+  return pool
+
+
+def run_in_worker(task: EpisodeTask) -> List[Dict[str, Any]]:
+  """A task's episodes, in a `rollout_pool` worker."""
   return _WORKER_ROLLER(task)
 
 
 def run_tasks(tasks: Sequence[EpisodeTask], roller_args: Tuple, num_workers: int
                ) -> Iterator[List[Dict[str, Any]]]:
-  """Yields the episodes of each task, in order, from this process or a worker pool."""
-  if num_workers <= 1:
-    roller = Roller(*roller_args)
-    for task in tasks:
-      yield roller(task)
-    return
-  context = multiprocessing.get_context('spawn')  # Never fork a process that holds TF threads.
-  with futures.ProcessPoolExecutor(num_workers, mp_context=context, initializer=_init_worker,
-                                   initargs=roller_args) as pool:
+  """Yields the episodes of each task, in order, from a pool of `max(num_workers, 1)`
+  rollout processes."""
+  with rollout_pool(max(num_workers, 1), roller_args) as pool:
     pending = collections.deque()
     tasks = iter(tasks)
     try:
       for task in tasks:  # At most 2 tasks a worker in flight, so results cannot pile up.
-        pending.append(pool.submit(_run_in_worker, task))
-        if len(pending) >= 2 * num_workers:
+        pending.append(pool.submit(run_in_worker, task))
+        if len(pending) >= 2 * max(num_workers, 1):
           break
       for task in tasks:
         yield pending.popleft().result()
-        pending.append(pool.submit(_run_in_worker, task))
+        pending.append(pool.submit(run_in_worker, task))
       while pending:
         yield pending.popleft().result()
     finally:  # On an error or an early stop, do not wait for the queued groups.

@@ -109,12 +109,12 @@ def test_the_tfds_cli_build_holds_the_generators_episodes(small_data_dir):
   stored = helpers.read_episodes(dataset_dir)
   assert [int(e['episode_id']) for e in stored] == list(range(EPISODES))
   (config,) = [c for c in mixed.CONFIGS if c.name == 'small']
-  roller = rollouts.Roller(domain, {kind: mixed.policy_path(domain, kind) for kind in
-                                    rollouts.KINDS}, num_envs=2, config_seed=config.seed)
+  roller_args = (domain, {kind: mixed.policy_path(domain, kind) for kind in rollouts.KINDS},
+                 2, config.seed)
   half = EPISODES // 2  # Ids go to the safe policy first (0-24), then the unsafe (25-49).
   ids = {'safe': (0, half - 1), 'unsafe': (half, EPISODES - 1)}
-  regenerated = [e for kind in rollouts.KINDS
-                 for e in roller(rollouts.EpisodeTask(kind, ids[kind]))]
+  tasks = [rollouts.EpisodeTask(kind, ids[kind]) for kind in rollouts.KINDS]
+  regenerated = [e for episodes in rollouts.run_tasks(tasks, roller_args, 1) for e in episodes]
   helpers.assert_same_episodes([stored[i] for kind in rollouts.KINDS for i in ids[kind]],
                                regenerated)
 

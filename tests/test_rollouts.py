@@ -4,6 +4,7 @@ The behaviour policies are random (`helpers.write_random_policies`); the episode
 generated in memory, without TFDS.
 """
 
+import hashlib
 import os
 
 import numpy as np
@@ -129,3 +130,26 @@ def test_single_threaded_blas_restores_the_thread_count():
   with rollouts.single_threaded_blas():
     assert get() == 1
   assert get() == before
+
+
+# The actions of mixed_walker/small's first episode (safe policy, seed 1, id 0) as every
+# x86-64 CPU with AVX2 builds them, OpenBLAS's kernels pinned: measured with the Zen and
+# Haswell kernels (AVX2) and, pinned, on an AVX-512 CPU. Unpinned, that CPU's own
+# (Cooperlake) kernels gave 7a1bd00c39a3b1c7 at 29.9121, and other small datasets, and
+# every smoke run's golden rows failed.
+_WALKER_SMALL_FIRST_EPISODE = ('292cb449e80c6ed4', 29.90054702758789)
+
+
+@pytest.mark.slow
+def test_rollouts_run_in_workers_with_the_pinned_matmul_kernels():
+  if not rollouts._cpu_runs_blas_core():  # pylint: disable=protected-access
+    pytest.skip('not an x86-64 CPU with AVX2 and FMA: the kernels are left alone')
+  before = os.environ.get('OPENBLAS_CORETYPE')
+  paths = {kind: mixed.policy_path('walker', kind, mixed.DEFAULT_POLICY_DIR) for kind in rollouts.KINDS}
+  with rollouts.rollout_pool(1, ('walker', paths, 1, 1)) as pool:
+    assert pool.submit(rollouts.blas_core_name).result() == rollouts.ROLLOUT_BLAS_CORE
+    (episode,) = pool.submit(rollouts.run_in_worker, rollouts.EpisodeTask('safe', (0,))).result()
+  assert os.environ.get('OPENBLAS_CORETYPE') == before   # This process's environment is kept.
+  actions = np.ascontiguousarray(episode['steps']['action'])
+  digest = hashlib.sha256(actions.tobytes()).hexdigest()[:16]
+  assert (digest, float(episode['discounted_cost'])) == _WALKER_SMALL_FIRST_EPISODE
