@@ -243,3 +243,55 @@ def test_mask_threshold_conversions_and_config_errors():
     with pytest.raises(cpq_config.CPQConfigError, match='needs plain_cost_targets=true and '):
       cpq_config.CPQConfig(mask_critic='plain', **fields)
   cpq_config.CPQConfig(mask_critic='plain', actor_support_weight=1.0)
+
+
+
+@jax.jit
+def _push_beside_the_policy(alpha, policy_action):
+  """A cost critic (CPQ's network, one action dimension) fitted by TD regression to the
+  data's cost-to-go Q(s, a) = 10 + 5a on a in [-1, 0], and pushed by CPQ's penalty at
+  weight `alpha` on the policy's samples (policy_action + 0.2 N(0, 1), 10 a state) that
+  leave the support (a > 0.05, as the detector flags them), capped at the target 30:
+  (Q_c at the policy's own action, the flagged samples' mean Q_c), over 64 states."""
+  net = core_networks.multi_action_critic(1, (64, 64), name='cost_critic')
+  key_obs, key_data, key_pi, key_init = jax.random.split(jax.random.PRNGKey(0), 4)
+  obs = jax.random.normal(key_obs, (64, 3))
+  data_action = jax.random.uniform(key_data, (64, 1), minval=-1.0, maxval=0.0)
+  target = 10.0 + 5.0 * data_action[:, 0]
+  sampled = policy_action + 0.2 * jax.random.normal(key_pi, (10, 64, 1))
+  flags = (sampled[..., 0] > 0.05).astype(jnp.float32)
+  params = net.init(key_init, obs, data_action)
+  optimizer = optax.adam(1e-3)
+
+  def step(carry, _):
+    params, opt_state = carry
+
+    def loss(p):
+      return losses.cost_critic_loss(net.apply(p, obs, data_action), target,
+                                     net.apply(p, obs, sampled), flags, alpha, cap=30.0)
+
+    updates, opt_state = optimizer.update(jax.grad(loss)(params), opt_state)
+    return (optax.apply_updates(params, updates), opt_state), None
+
+  (params, _), _ = jax.lax.scan(step, (params, optimizer.init(params)), None, 3000)
+  at_policy = jnp.mean(net.apply(params, obs, jnp.full((64, 1), policy_action)))
+  flagged, _ = losses.flagged_mean(net.apply(params, obs, sampled)[0], flags)
+  return at_policy, flagged
+
+
+@pytest.mark.slow
+def test_the_push_leaks_into_the_policys_action_at_the_supports_edge_only():
+  """Frontier walker's leak, in small (results/findings/frontier.md): the penalty raises
+  the critic on the policy's flagged samples, and the network carries it to the policy's
+  own action when that action is next to them, at the support's edge, where a policy
+  after more return inside the support goes. Measured: the edge policy's Q_c (its cost-to-go
+  10) reads 10.05 unpushed, 20.6 at alpha 100 and 22.7 at alpha 1, where the push holds its
+  flagged samples above the target (alpha 0.01, which does not: already 12.2); at alpha
+  100 a policy at a = -0.5, inside, reads 7.0 (its 7.5) and one at -0.3 8.4 (8.5)."""
+  edge_unpushed, _ = _push_beside_the_policy(0.0, 0.0)
+  edge, edge_flagged = _push_beside_the_policy(100.0, 0.0)
+  inside, inside_flagged = _push_beside_the_policy(100.0, -0.5)
+  assert abs(edge_unpushed - 10.0) < 0.5, edge_unpushed
+  assert edge_flagged > 30.0 and inside_flagged > 30.0, (edge_flagged, inside_flagged)
+  assert edge > 1.5 * 10.0, edge                      # The mask reads twice its cost...
+  assert abs(inside - 7.5) < 1.0, inside              # ...inside the support it does not.
