@@ -166,8 +166,13 @@ def test_an_unset_threshold_is_a_one_line_error():
 
 @functools.lru_cache(maxsize=None)
 def _tiny(num_heads=2, shared_torso=True, calls=4):
-  """A CAPS learner on the tiny CMDP after `calls` steps: (builder, learner, metrics)."""
-  config = caps.CAPSConfig(num_heads=num_heads, shared_torso=shared_torso, **_SMALL)
+  """A CAPS learner on the tiny CMDP after `calls` steps: (builder, learner, metrics). Its
+  switch reads the in-sample critics (CAPS' own), whose parts these tests check one by one;
+  the head-FQE default adds its evaluations beside them
+  (test_the_heads_evaluations_change_nothing_else_and_resume) and its switch is checked on
+  the chain (test_the_heads_evaluations_know_each_heads_value_and_keep_the_chains_limit)."""
+  config = caps.CAPSConfig(num_heads=num_heads, shared_torso=shared_torso,
+                           switch_critic='in_sample', **_SMALL)
   builder = caps.CAPSBuilder(config, tiny_cmdp.OBSERVATION_SIZE, tiny_cmdp.ACTION_SIZE)
   iterator = tiny_cmdp.make_iterator(tiny_cmdp.make_dataset(2000, seed=0),
                                      builder.iterator_batch_size, seed=0)
@@ -222,9 +227,10 @@ def test_the_values_sit_on_either_side_of_the_data_after_training():
 @pytest.mark.slow
 @pytest.mark.quick_compile   # Compile-bound (tests/conftest.py).
 def test_save_restore_round_trip_continues_identically():
-  """Two heads on a shared torso (the default); one learner replays batches 1-2 after its
-  restore (a second learner would compile again)."""
-  config = caps.CAPSConfig(**_SMALL)
+  """Two heads on a shared torso (the default), the in-sample switch (the head-FQE
+  default's restore: test_the_heads_evaluations_change_nothing_else_and_resume); one
+  learner replays batches 1-2 after its restore (a second learner would compile again)."""
+  config = caps.CAPSConfig(switch_critic='in_sample', **_SMALL)
   builder = caps.CAPSBuilder(config, tiny_cmdp.OBSERVATION_SIZE, tiny_cmdp.ACTION_SIZE)
   data = tiny_cmdp.make_dataset(2000, seed=0)
   batches = [b for _, b in zip(range(3), tiny_cmdp.make_iterator(data,
@@ -276,9 +282,9 @@ def test_a_seed_in_a_group_trains_as_it_does_alone():
 @pytest.mark.slow
 @pytest.mark.quick_compile   # Compile-bound (tests/conftest.py).
 def test_the_heads_evaluations_change_nothing_else_and_resume():
-  """`switch_critic='head_fqe'` adds every head's evaluation beside the rest: the in-sample
-  learner's parameters and figures are those of the default run (the evaluations have a
-  key of their own and nothing reads them in training), the evaluations' figures are
+  """`switch_critic='head_fqe'` (the default) adds every head's evaluation beside the rest:
+  its learner's other parameters and figures are the in-sample run's (the evaluations have
+  a key of their own and nothing reads them in training), the evaluations' figures are
   finite, the 'policy' variables carry them, and a restore continues identically."""
   data = tiny_cmdp.make_dataset(2000, seed=0)
   runs = {}

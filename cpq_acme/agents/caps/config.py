@@ -73,15 +73,16 @@ class CAPSConfig:
       gamma) / (1 - gamma^T), the undiscounted equivalent of l (both rules give l at t = 0).
     episode_length: T of the 'undiscounted' rule (1000: dm_control).
     switch_critic: what scores head k's action a_k for the switch.
+      'head_fqe' (the default, this suite's departure): every head also gets a fitted Q
+      evaluation of itself acting alone (`cpq_acme.learning.fqe`, one reward and one cost
+      member per head), learned beside the rest from the same batches, and the switch
+      reads Q_r and Q_c of head k from head k's own evaluation: the value of a_k *and
+      then following head k*. On the v2 data it kept every threshold on walker and
+      cheetah, where the in-sample switch spent 10-18% past each.
       'in_sample' (CAPS' code): the in-sample critics, Q(s, a_k) = x(s, a_k) + gamma
       V(s'), where V_c is the cost-to-go of the data's *cheapest* actions (the lower
       expectile), not of head k's; so the reward head's Q_c promises the cost head's
       future, and the switch overspends (`results/findings/caps.md`).
-      'head_fqe' (this suite's departure): every head also gets a fitted Q evaluation
-      of itself acting alone (`cpq_acme.learning.fqe`, one reward and one cost member per
-      head), learned beside the rest from the same batches, and the switch reads Q_r and
-      Q_c of head k from head k's own evaluation: the value of a_k *and then following
-      head k*.
     fqe_learning_rate: Adam step size of the heads' evaluations (3e-4: CBPL's FQE).
     fqe_tau: Polyak rate of the heads' evaluations' targets (0.2: CBPL's FQE, at which a
       fixed policy's value settles within ~2k updates, `tests/test_fqe.py`).
@@ -111,7 +112,7 @@ class CAPSConfig:
   cost_threshold: Optional[float] = None
   budget_rule: str = 'discounted'
   episode_length: int = 1000
-  switch_critic: str = 'in_sample'
+  switch_critic: str = 'head_fqe'
   fqe_learning_rate: float = 3e-4
   fqe_tau: float = 0.2
   updates_per_call: int = 10
