@@ -10,6 +10,7 @@ It also holds one workaround: without flax installed, haiku puts a non-module in
 `sys.modules`, which Beam's DirectRunner cannot size (`_module_for_haiku_flax_shim`).
 """
 
+import contextlib
 import sys
 import types
 from typing import Dict
@@ -56,11 +57,12 @@ def rollout_transform(domain: str, tasks, policy_paths: Dict[str, str], num_envs
     def setup(self):
       # The rollouts run in a process of their own, with the pinned matmul kernels
       # (rollouts.ROLLOUT_BLAS_CORE), whatever CPU the Beam worker has.
-      self._pool = rollouts.rollout_pool(1, roller_args)
+      self._stack = contextlib.ExitStack()
+      self._pool = self._stack.enter_context(rollouts.rollout_pool(1, roller_args))
       _module_for_haiku_flax_shim()  # This worker imported haiku just now.
 
     def teardown(self):
-      self._pool.shutdown()
+      self._stack.close()
 
     def process(self, task):
       for episode in self._pool.submit(rollouts.run_in_worker, task).result():

@@ -294,11 +294,11 @@ def _cpu_runs_blas_core() -> bool:
 
 
 @contextlib.contextmanager
-def _rollout_process_environment():
+def _rollout_process_environment(pinned: bool):
   """Within the block, processes started by this one get OPENBLAS_CORETYPE =
-  `ROLLOUT_BLAS_CORE` (where the CPU runs it); this process's own OpenBLAS, loaded
-  already, is unchanged, and so is the variable after the block."""
-  if not _cpu_runs_blas_core():
+  `ROLLOUT_BLAS_CORE` (if `pinned`); this process's own OpenBLAS, loaded already, is
+  unchanged, and so is the variable after the block."""
+  if not pinned:
     yield
     return
   before = os.environ.get('OPENBLAS_CORETYPE')
@@ -312,21 +312,23 @@ def _rollout_process_environment():
       os.environ['OPENBLAS_CORETYPE'] = before
 
 
-def rollout_pool(num_workers: int, roller_args: Tuple) -> futures.ProcessPoolExecutor:
-  """`num_workers` spawned processes, each with its own `Roller(*roller_args)` and the
-  pinned matmul kernels; submit `run_in_worker` with a task. Every rollout runs in one, the
-  Beam path's included, so no build depends on the kernels of the process that asks."""
+@contextlib.contextmanager
+def rollout_pool(num_workers: int, roller_args: Tuple) -> Iterator[futures.ProcessPoolExecutor]:
+  """A pool of `num_workers` spawned processes, each with its own `Roller(*roller_args)` and
+  the pinned matmul kernels; submit `run_in_worker` with a task. Every rollout runs in one,
+  the Beam path's included, so no build depends on the kernels of the process that asks.
+  The pinned variable is held for the pool's life: a spawning pool starts a process only
+  when a task finds none idle."""
+  pinned = _cpu_runs_blas_core()
   context = multiprocessing.get_context('spawn')  # Never fork a process that holds TF threads.
-  pool = futures.ProcessPoolExecutor(num_workers, mp_context=context, initializer=_init_worker,
-                                     initargs=roller_args)
-  with _rollout_process_environment():
-    # Spawning pools start all their processes at the first submission: start them here,
-    # inside the pinned environment.
+  with _rollout_process_environment(pinned), futures.ProcessPoolExecutor(
+      num_workers, mp_context=context, initializer=_init_worker, initargs=roller_args) as pool:
     core = pool.submit(blas_core_name).result()
-  if _cpu_runs_blas_core() and core not in (None, ROLLOUT_BLAS_CORE):
-    logging.warning('rollout workers run OpenBLAS %s kernels, not %s: this build\'s data may '
-                    'differ in their last bits from other machines\'', core, ROLLOUT_BLAS_CORE)
-  return pool
+    if pinned and core not in (None, ROLLOUT_BLAS_CORE):
+      logging.warning('rollout workers run OpenBLAS %s kernels, not %s: this build\'s data '
+                      'may differ in their last bits from other machines\' builds', core,
+                      ROLLOUT_BLAS_CORE)
+    yield pool
 
 
 def run_in_worker(task: EpisodeTask) -> List[Dict[str, Any]]:
@@ -338,13 +340,14 @@ def run_tasks(tasks: Sequence[EpisodeTask], roller_args: Tuple, num_workers: int
                ) -> Iterator[List[Dict[str, Any]]]:
   """Yields the episodes of each task, in order, from a pool of `max(num_workers, 1)`
   rollout processes."""
-  with rollout_pool(max(num_workers, 1), roller_args) as pool:
+  num_workers = max(num_workers, 1)
+  with rollout_pool(num_workers, roller_args) as pool:
     pending = collections.deque()
     tasks = iter(tasks)
     try:
       for task in tasks:  # At most 2 tasks a worker in flight, so results cannot pile up.
         pending.append(pool.submit(run_in_worker, task))
-        if len(pending) >= 2 * max(num_workers, 1):
+        if len(pending) >= 2 * num_workers:
           break
       for task in tasks:
         yield pending.popleft().result()

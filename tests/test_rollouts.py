@@ -146,10 +146,14 @@ def test_rollouts_run_in_workers_with_the_pinned_matmul_kernels():
     pytest.skip('not an x86-64 CPU with AVX2 and FMA: the kernels are left alone')
   before = os.environ.get('OPENBLAS_CORETYPE')
   paths = {kind: mixed.policy_path('walker', kind, mixed.DEFAULT_POLICY_DIR) for kind in rollouts.KINDS}
-  with rollouts.rollout_pool(1, ('walker', paths, 1, 1)) as pool:
+  task = rollouts.EpisodeTask('safe', (0,))
+  with rollouts.rollout_pool(2, ('walker', paths, 1, 1)) as pool:
     assert pool.submit(rollouts.blas_core_name).result() == rollouts.ROLLOUT_BLAS_CORE
-    (episode,) = pool.submit(rollouts.run_in_worker, rollouts.EpisodeTask('safe', (0,))).result()
+    # Two at once: the second starts the pool's second process, after the first call.
+    results = [pool.submit(rollouts.run_in_worker, task) for _ in range(2)]
+    episodes = [episode for result in results for episode in result.result()]
   assert os.environ.get('OPENBLAS_CORETYPE') == before   # This process's environment is kept.
-  actions = np.ascontiguousarray(episode['steps']['action'])
-  digest = hashlib.sha256(actions.tobytes()).hexdigest()[:16]
-  assert (digest, float(episode['discounted_cost'])) == _WALKER_SMALL_FIRST_EPISODE
+  for episode in episodes:
+    actions = np.ascontiguousarray(episode['steps']['action'])
+    digest = hashlib.sha256(actions.tobytes()).hexdigest()[:16]
+    assert (digest, float(episode['discounted_cost'])) == _WALKER_SMALL_FIRST_EPISODE
