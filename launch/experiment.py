@@ -78,7 +78,7 @@ _FAMILY = flags.DEFINE_enum(
     'family', 'mixed', FAMILIES, "The datasets: mixed_<domain> (the paper's two behaviours) or "
     'frontier_<domain> (DSRL-style); frontier runs default to runs/frontier_experiment and '
     'results/frontier/.')
-_DATASET_CONFIG = flags.DEFINE_string('dataset_config', 'full', 'full or small.')
+_DATASET_CONFIG = flags.DEFINE_string('dataset_config', 'full', 'full, small or tiny.')
 _THRESHOLDS = flags.DEFINE_enum(
     'thresholds', 'l', THRESHOLD_SETS, "l: each run at its dataset's l; protocol: also at the "
     "dataset's other two protocol thresholds (rlds_builders.datasets.PROTOCOL_THRESHOLDS), "

@@ -18,6 +18,7 @@ workers.
 
 Build one with the TFDS CLI from the repository root:
 
+    tfds build rlds_builders/mixed_walker --config tiny    # 4 episodes: checks a set-up
     tfds build rlds_builders/mixed_walker --config small   # about 50 episodes
     tfds build rlds_builders/mixed_walker --config full    # 2 x 10^6 transitions
 
@@ -108,6 +109,10 @@ CONFIGS = (
         name='small', transitions_per_policy=25_000, seed=1,
         description='5 x 10^4 transitions: 25 safe and 25 unsafe 1000-step episodes, '
                     'for tests and quick runs; seed 1.'),
+    MixedConfig(
+        name='tiny', transitions_per_policy=2_000, seed=2,
+        description='4 x 10^3 transitions: 2 safe and 2 unsafe 1000-step episodes, to '
+                    'check a set-up or a build in seconds (the tests build it); seed 2.'),
 )
 CONFIG_NAMES = tuple(c.name for c in CONFIGS)
 
@@ -239,7 +244,7 @@ class MixedBuilder(tfds.core.GeneratorBasedBuilder, skip_registration=True):
     num_envs: environments rolled out in lock-step per process (speed only).
     num_workers: rollout processes (speed only; rollouts always run in spawned worker
       processes, with the pinned matmul kernels of `rollouts.ROLLOUT_BLAS_CORE`); the
-      default is one a CPU core (1 for the small config). Ignored by a Beam build
+      default is one a CPU core (1 for the small and tiny configs). Ignored by a Beam build
       (`download_config.beam_runner` or `beam_options` set), where each of Beam's workers
       rolls out its groups of episodes in one such process. A script that builds must
       guard its entry point with `if __name__ == '__main__':` (launch/ scripts and `tfds

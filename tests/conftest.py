@@ -1,11 +1,11 @@
 """Shared test setup: headless MuJoCo, quiet TensorFlow, JAX on the CPU with one compilation
-cache for the run, the small datasets.
+cache for the run, the built datasets.
 
-Each small dataset is built at most once per pytest run, into one session TFDS
-directory, from the committed behaviour policies (walker's by the `tfds build` CLI), and
-only when a test asks for it: a test that reads a small dataset takes
-`small_cheetah_data_dir` (or `small_data_dir` for another domain) instead of building its
-own; only tests about building build.
+Each dataset is built at most once per pytest run, into one session TFDS directory, from
+the committed behaviour policies (walker's tiny data by the `tfds build` CLI), and only
+when a test asks for it: a test that reads a built dataset takes `small_cheetah_data_dir`
+(or `mixed_data_dir` for another domain or config) instead of building its own; only
+tests about building build.
 Fakes and helpers shared by several test files are in `helpers.py`. Tests marked `slow`
 (pyproject.toml) are left out by `make test-fast`.
 """
@@ -79,42 +79,45 @@ def quick_compiles_for_launched_programs(jax_compilation_cache):
 
 
 @pytest.fixture(scope='session')
-def small_data_dir(tmp_path_factory):
-  """`small_data_dir(domain)`: a TFDS data_dir holding mixed_<domain>/small, built on first use.
+def mixed_data_dir(tmp_path_factory):
+  """`mixed_data_dir(domain, config)`: a TFDS data_dir holding mixed_<domain>/<config>,
+  built on first use (config 'small' or 'tiny').
 
-  Every domain's dataset lies in the same directory (`<dir>/mixed_<domain>/small/<version>`);
+  Every dataset lies in the same directory (`<dir>/mixed_<domain>/<config>/<version>`);
   the tests only read it. Under pytest-xdist (`make test` runs two workers) the directory
   is shared by the workers of the run and each build holds a file lock, so a dataset is
   built once per run, not once per worker: the first worker to ask builds it, the others
-  wait and find it prepared. Walker's (helpers.CLI_BUILT_DOMAIN) is built with the `tfds
+  wait and find it prepared. Walker's tiny data (helpers.CLI_BUILT) is built with the `tfds
   build` CLI, the README's command, the others with the Python API; the Python API then
-  finds each prepared. test_rlds_loading checks the CLI's episodes.
+  finds it prepared. test_rlds_loading checks the CLI's episodes. Cheetah's small data are
+  the agents' end-to-end runs' (tests/golden/); the other tests read the tiny data
+  (4 episodes, against small's 50: walker's small build took ~60 s of the suite's CPU).
   """
   import filelock
   import helpers
   from rlds_builders import mixed
-  directory = _run_dir(tmp_path_factory) / 'tfds_small'
+  directory = _run_dir(tmp_path_factory) / 'tfds_mixed'
   directory.mkdir(exist_ok=True)
   built = set()
 
-  def get(domain: str) -> str:
-    if domain not in built:
-      with filelock.FileLock(str(directory / f'{domain}.lock')):
-        if domain == helpers.CLI_BUILT_DOMAIN and not os.path.isdir(
-            mixed.dataset_dir(domain, 'small', str(directory))):
-          result = helpers.tfds_build(str(directory), domain)
+  def get(domain: str, config: str) -> str:
+    if (domain, config) not in built:
+      with filelock.FileLock(str(directory / f'{domain}_{config}.lock')):
+        if (domain, config) == helpers.CLI_BUILT and not os.path.isdir(
+            mixed.dataset_dir(domain, config, str(directory))):
+          result = helpers.tfds_build(str(directory), domain, config)
           assert result.returncode == 0, result.stderr[-3000:]
-        mixed.build(domain, 'small', data_dir=str(directory), num_workers=1)
-      built.add(domain)
+        mixed.build(domain, config, data_dir=str(directory), num_workers=1)
+      built.add((domain, config))
     return str(directory)
 
   return get
 
 
 @pytest.fixture(scope='session')
-def small_cheetah_data_dir(small_data_dir):
+def small_cheetah_data_dir(mixed_data_dir):
   """A TFDS data_dir holding mixed_cheetah/small, built once from the committed policies."""
-  return small_data_dir('cheetah')
+  return mixed_data_dir('cheetah', 'small')
 
 
 @pytest.fixture(scope='session')

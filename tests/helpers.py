@@ -16,8 +16,8 @@ from cpq_acme import core
 from environments import wrapper
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-# The domain whose small dataset the suite builds with the `tfds build` CLI (conftest.py).
-CLI_BUILT_DOMAIN = 'walker'
+# The mixed dataset (domain, config) the suite builds with the `tfds build` CLI (conftest.py).
+CLI_BUILT = ('walker', 'tiny')
 # The XLA flag of the programs the suite launches (conftest.py): compiling dominates their
 # few dozen updates. Benchmarks run without it (`default_xla_environment`).
 QUICK_COMPILE_FLAG = '--xla_backend_optimization_level=0'

@@ -15,26 +15,26 @@ def _experiment(tmp_path, data_dir, *args, domains='cheetah'):
   return subprocess.run(
       [sys.executable, os.path.join(_ROOT, 'launch', 'experiment.py'), '--agents', 'bc_safe',
        '--domains', domains, '--seeds', '0,1', '--steps', '40', '--eval_every', '40',
-       '--eval_episodes', '1', '--dataset_config', 'small', '--data_dir', data_dir,
+       '--eval_episodes', '1', '--dataset_config', 'tiny', '--data_dir', data_dir,
        '--runs', str(tmp_path / 'runs'), '--results', str(tmp_path / 'results'),
        '--table_prefix', str(tmp_path / 'table'), *args],
       capture_output=True, text=True, timeout=900)
 
 
 @pytest.mark.slow
-def test_a_group_runs_once_and_the_report_reads_the_committed_logs(small_data_dir, tmp_path):
-  small_cheetah_data_dir = small_data_dir('cheetah')
+def test_a_group_runs_once_and_the_report_reads_the_committed_logs(mixed_data_dir, tmp_path):
+  data_dir = mixed_data_dir('cheetah', 'tiny')
   # Each program limited to one seed: seed 0 runs and the call stops (--max_groups); the
   # next call runs seed 1 only, since the ledger counts seeds, not whole groups.
   split = ('--max_hours_per_run', '0')
-  first = _experiment(tmp_path, small_cheetah_data_dir, *split, '--max_groups', '1')
+  first = _experiment(tmp_path, data_dir, *split, '--max_groups', '1')
   assert first.returncode == 0, first.stderr[-3000:]
-  plan = _experiment(tmp_path, small_cheetah_data_dir, *split, '--plan')
+  plan = _experiment(tmp_path, data_dir, *split, '--plan')
   assert '0 groups done, 1 runs to go' in plan.stdout and 'cheetah/bc_safe seeds 1:' in plan.stdout
   # A fresh clone has the results but no workdirs: seed 0 is not redone.
   import shutil
   shutil.rmtree(tmp_path / 'runs')
-  rest = _experiment(tmp_path, small_cheetah_data_dir, *split)
+  rest = _experiment(tmp_path, data_dir, *split)
   assert rest.returncode == 0, rest.stderr[-3000:]
   assert 'seeds [1], 40 updates' in rest.stdout and 'seeds [0]' not in rest.stdout
   assert not (tmp_path / 'runs' / 'cheetah' / 'bc_safe_seed0').exists()
@@ -50,8 +50,8 @@ def test_a_group_runs_once_and_the_report_reads_the_committed_logs(small_data_di
   # group is skipped, walker's two seeds run in one program, and the table is redrawn from
   # every domain's committed groups: final figures over the seeds, DSRL-normalised scores.
   shutil.rmtree(tmp_path / 'runs')
-  small_data_dir('walker')  # The same directory holds both.
-  walker = _experiment(tmp_path, small_cheetah_data_dir, '--keep_evaluation_checkpoints',
+  mixed_data_dir('walker', 'tiny')  # The same directory holds both.
+  walker = _experiment(tmp_path, data_dir, '--keep_evaluation_checkpoints',
                        domains='cheetah,walker')
   assert walker.returncode == 0, walker.stderr[-3000:]
   assert 'cheetah/bc_safe: done' in walker.stdout, walker.stdout
@@ -84,12 +84,12 @@ def test_a_group_runs_once_and_the_report_reads_the_committed_logs(small_data_di
   # datasets, draws the same table from committed files.
   with open(tmp_path / 'results' / 'references.csv', newline='') as f:
     references = {r['dataset']: r for r in csv.DictReader(f)}
-  assert sorted(references) == ['mixed_cheetah/small', 'mixed_walker/small']
+  assert sorted(references) == ['mixed_cheetah/tiny', 'mixed_walker/tiny']
   for r in references.values():
     assert (float(r['return_min']) <= float(r['behaviour_return_low']) <
             float(r['behaviour_return_high']) <= float(r['return_max']))
   for domain, row in table.items():  # The floor is BC-Safe's final return + 0.1 of the span,
-    r = references[f'mixed_{domain}/small']  # so BC-Safe's own final evaluation is below it.
+    r = references[f'mixed_{domain}/tiny']  # so BC-Safe's own final evaluation is below it.
     span = float(r['behaviour_return_high']) - float(r['behaviour_return_low'])
     assert float(row['normalised_reward']) == pytest.approx(
         (float(row['episode_return']) - float(r['return_min'])) /
@@ -109,18 +109,19 @@ def test_a_group_runs_once_and_the_report_reads_the_committed_logs(small_data_di
 
 @pytest.mark.slow
 def test_the_threshold_protocol_replays_one_caps_training_and_judges_bc_at_each_l(
-    small_cheetah_data_dir, tmp_path):
+    mixed_data_dir, tmp_path):
   """--thresholds protocol on the mixed data: CAPS trains once at l and each evaluation
   also runs at the other two thresholds; BC-Safe, whose run depends on no l here, runs once and is judged
   at each; the threshold table and figure have both at all three."""
   tiny = 'hidden=32x32,batch_size=32,updates_per_call=5'
   args = ('--agents', 'caps,bc_safe', '--thresholds', 'protocol', '--seeds', '0',
           '--config', f'caps:{tiny}', '--config', f'bc_safe:{tiny}')
-  plan = _experiment(tmp_path, small_cheetah_data_dir, *args, '--plan')
+  data_dir = mixed_data_dir('cheetah', 'tiny')
+  plan = _experiment(tmp_path, data_dir, *args, '--plan')
   assert plan.returncode == 0, plan.stderr[-3000:]
   assert 'cheetah/caps seeds 0: ' in plan.stdout and '(also evaluated at l = 29, 54)' in plan.stdout
   assert 'bc_safe_l' not in plan.stdout  # One run of BC-Safe, at l.
-  proc = _experiment(tmp_path, small_cheetah_data_dir, *args)
+  proc = _experiment(tmp_path, data_dir, *args)
   assert proc.returncode == 0, proc.stderr[-3000:]
   results = tmp_path / 'results' / 'cheetah'
   assert {'caps_seed0', 'caps_seed0_l29', 'caps_seed0_l54', 'bc_safe_seed0'} <= set(

@@ -22,7 +22,7 @@ import numpy as np
 
 _ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 _DOMAINS = flags.DEFINE_list('domains', ['walker', 'cheetah', 'hopper'], 'Domains to measure.')
-_DATASET_CONFIG = flags.DEFINE_string('dataset_config', 'full', 'Dataset config: full or small.')
+_DATASET_CONFIG = flags.DEFINE_string('dataset_config', 'full', 'Dataset config: full, small or tiny.')
 _DATA_DIR = flags.DEFINE_string('data_dir', None, 'TFDS data dir (default ~/tensorflow_datasets).')
 _STATES = flags.DEFINE_integer('states', 4000, "States drawn from each policy's episodes.")
 _OUTPUT = flags.DEFINE_string('output', None, 'Also write the figures to this CSV.')

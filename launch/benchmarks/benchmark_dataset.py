@@ -21,7 +21,7 @@ from absl import app
 from absl import flags
 
 _DOMAIN = flags.DEFINE_string('domain', 'walker', 'hopper, cheetah or walker.')
-_CONFIG = flags.DEFINE_string('config', 'full', 'Dataset config: full or small.')
+_CONFIG = flags.DEFINE_string('config', 'full', 'Dataset config: full, small or tiny.')
 _DATA_DIR = flags.DEFINE_string('data_dir', None,
                                 'TFDS data directory (default ~/tensorflow_datasets).')
 _POLICY_DIR = flags.DEFINE_string(
