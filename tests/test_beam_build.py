@@ -19,8 +19,8 @@ from rlds_builders import rollouts
 
 import helpers
 
-TINY = mixed.MixedConfig(name='tiny', transitions_per_policy=2 * environments.EPISODE_LENGTH,
-                         seed=7, description='4 episodes, for tests.')
+# The builders' own tiny config: 2 + 2 whole episodes.
+(TINY,) = [c for c in mixed.CONFIGS if c.name == 'tiny']
 _SHIM = 'haiku.experimental.flax'
 
 
