@@ -91,7 +91,8 @@ def mixed_data_dir(tmp_path_factory):
   build` CLI, the README's command, the others with the Python API; the Python API then
   finds it prepared. test_rlds_loading checks the CLI's episodes. Cheetah's small data are
   the agents' end-to-end runs' (tests/golden/); the other tests read the tiny data
-  (4 episodes, against small's 50: walker's small build took ~60 s of the suite's CPU).
+  (4 episodes against small's 50; walker's small build through the CLI was 115 s of
+  setup in a profile of the suite beside a training run, results/findings/test_time.md).
   """
   import filelock
   import helpers
