@@ -124,6 +124,21 @@ _GOLDEN = os.path.join(_ROOT, 'tests', 'golden')
 _CLOCK_COLUMNS = ('learner_walltime', 'steps_per_second')
 
 
+def _rows_match(rows, golden_path, name):
+  """Raises an AssertionError naming the first difference between rows and a golden file."""
+  with open(golden_path, newline='') as f:
+    golden = list(csv.DictReader(f))
+  assert [list(r) for r in rows] == [list(r) for r in golden], (name, 'columns changed')
+  assert len(rows) == len(golden), (name, len(rows), len(golden))
+  for row, want in zip(rows, golden):
+    for key, value in want.items():
+      if value == '' or row[key] == '':  # A metric a phase does not log: empty in both.
+        assert row[key] == value, (name, key, row, want)
+        continue
+      assert float(row[key]) == pytest.approx(float(value), rel=1e-5, abs=1e-6,
+                                              nan_ok=True), (name, key, row, want)
+
+
 def _check_golden(workdir, agent):
   for name in ('learner.csv', 'evaluation.csv'):
     with open(os.path.join(workdir, name), newline='') as f:
@@ -137,17 +152,22 @@ def _check_golden(workdir, agent):
         writer.writeheader()
         writer.writerows(rows)
       continue
-    with open(path, newline='') as f:
-      golden = list(csv.DictReader(f))
-    assert [list(r) for r in rows] == [list(r) for r in golden], (name, 'columns changed')
-    assert len(rows) == len(golden), (name, len(rows), len(golden))
-    for row, want in zip(rows, golden):
-      for key, value in want.items():
-        if value == '' or row[key] == '':  # A metric a phase does not log: empty in both.
-          assert row[key] == value, (name, key, row, want)
-          continue
-        assert float(row[key]) == pytest.approx(float(value), rel=1e-5, abs=1e-6,
-                                                nan_ok=True), (name, key, row, want)
+    # The rows of another machine kind, where its float32 arithmetic turns the same policy into
+    # other episodes (tests/golden/machines/README.md): the run must match one recorded set.
+    alternatives = sorted(glob.glob(os.path.join(_GOLDEN, 'machines', '*', f'{agent}_{name}')))
+    try:
+      _rows_match(rows, path, name)
+    except AssertionError:
+      if not any(_matches(rows, other, name) for other in alternatives):
+        raise
+
+
+def _matches(rows, golden_path, name) -> bool:
+  try:
+    _rows_match(rows, golden_path, name)
+    return True
+  except AssertionError:
+    return False
 
 
 # The agents each analysis of a saved run applies to (the registry's): policy_flags (CPQ's
