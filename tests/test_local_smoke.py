@@ -152,22 +152,19 @@ def _check_golden(workdir, agent):
         writer.writeheader()
         writer.writerows(rows)
       continue
-    # The rows of another machine kind, where its float32 arithmetic turns the same policy into
-    # other episodes (tests/golden/machines/README.md): the run must match one recorded set.
-    alternatives = sorted(glob.glob(os.path.join(_GOLDEN, 'machines', '*', f'{agent}_{name}')))
-    try:
-      _rows_match(rows, path, name)
-    except AssertionError:
-      if not any(_matches(rows, other, name) for other in alternatives):
-        raise
-
-
-def _matches(rows, golden_path, name) -> bool:
-  try:
-    _rows_match(rows, golden_path, name)
-    return True
-  except AssertionError:
-    return False
+    # The main rows or another machine kind's, where the same policy makes other episodes
+    # (tests/golden/machines/README.md): the run must match one recorded set.
+    candidates = [path] + sorted(
+        glob.glob(os.path.join(_GOLDEN, 'machines', '*', f'{agent}_{name}')))
+    errors = []
+    for candidate in candidates:
+      try:
+        _rows_match(rows, candidate, name)
+        break
+      except AssertionError as error:
+        errors.append(error)
+    else:
+      raise errors[0]  # The main set's first difference.
 
 
 # The agents each analysis of a saved run applies to (the registry's): policy_flags (CPQ's
