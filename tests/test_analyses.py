@@ -87,3 +87,62 @@ def test_no_analysis_names_an_agent_or_imports_one():
         code = line.split('#')[0]
         assert not branch.search(code), f'{path}:{number}: {line.strip()}'
         assert not agent_import.search(code), f'{path}:{number}: {line.strip()}'
+
+
+def test_the_discounted_cost_weighs_the_start_of_the_episode():
+  from cpq_acme.analyses import cost_timing
+  weights = cost_timing.discount_weights(0.99, 1000)
+  assert weights.sum() == pytest.approx(1.0)
+  assert weights[0] + weights[1] == pytest.approx(1 - 0.99 ** 100, abs=1e-4)   # 63%.
+  assert weights[-1] == pytest.approx(0.99 ** 400, abs=1e-3)                    # 1.8%.
+  # An episode shorter than a window gives that window only the steps it has.
+  assert cost_timing.discount_weights(0.99, 150).sum() == pytest.approx(1.0)
+  assert cost_timing.discount_weights(0.99, 150)[-1] == 0.0
+
+
+def test_window_rates_average_each_window_over_the_episodes_that_reach_it():
+  import numpy as np
+  from cpq_acme.analyses import cost_timing
+  windows = ((0, 2), (2, 6))
+  long = np.array([1.0, 1.0, 3.0, 3.0, 5.0, 5.0])
+  short = np.array([0.0, 2.0, 7.0])   # Reaches the first window only.
+  rates = cost_timing.window_rates([long, short], windows)
+  assert rates[0] == pytest.approx((1.0 + 1.0) / 2)
+  assert rates[1] == pytest.approx(4.0)
+  assert np.isnan(cost_timing.window_rates([short], windows)[1])
+
+
+def test_a_cheap_start_is_inside_a_discounted_limit_a_steady_rate_of_less_cost_is_over():
+  """The row of a policy that spends little while it starts and much later has the lower
+  discounted cost though the higher episode cost: what the rows are there to show."""
+  import numpy as np
+  from cpq_acme.analyses import cost_timing
+  steady = np.full(1000, 0.4)
+  late = np.concatenate([np.full(200, 0.25), np.full(800, 0.5)])
+  a = cost_timing.row('run', 'steady', [steady], [np.zeros(1000)], 0.99)
+  b = cost_timing.row('run', 'late', [late], [np.ones(1000)], 0.99)
+  assert b['episode_cost'] > a['episode_cost']
+  assert b['discounted_cost'] < a['discounted_cost']
+  assert b['cost_0_50'] == pytest.approx(0.25) and b['cost_400_1000'] == pytest.approx(0.5)
+  assert b['reward_400_1000'] == 1.0 and list(b) == cost_timing.fields()
+  with pytest.raises(ValueError, match='as many'):
+    cost_timing.row('run', 'x', [steady], [], 0.99)
+
+
+def test_data_rows_group_the_episodes_into_the_bins_that_hold_one():
+  import numpy as np
+  from cpq_acme import types
+  from cpq_acme.analyses import cost_timing
+
+  def episode(cost):
+    n = 1000
+    return types.Transition(observation=np.zeros((n, 1)), action=np.zeros((n, 1)),
+                            reward=np.ones(n), discount=np.ones(n),
+                            next_observation=np.zeros((n, 1)), cost=np.full(n, cost))
+  episodes = [episode(0.1), episode(0.2), episode(0.9)]
+  rows = cost_timing.data_rows(episodes, np.array([0.3, 0.35, 0.95]), [0.2, 0.5, 0.8, 1.0],
+                               'data', 0.99)
+  assert [(r['group'], r['episodes']) for r in rows] == [('[0.2, 0.5)', 2), ('[0.8, 1)', 1)]
+  assert rows[0]['cost_0_50'] == pytest.approx(0.15) and rows[1]['cost_0_50'] == pytest.approx(0.9)
+  with pytest.raises(ValueError, match='values for'):
+    cost_timing.data_rows(episodes, np.array([0.3]), [0.0, 1.0], 'data', 0.99)

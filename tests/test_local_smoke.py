@@ -205,6 +205,16 @@ def test_agent_trains_evaluates_logs_and_resumes(agent, data_dir, tmp_path, caps
     settings = json.load(f)
   assert settings['agent'] == agent and settings['dataset'] == 'mixed_cheetah/small'
 
+  # When in the episode it spends its cost (any agent): the evaluation it logged, replayed.
+  from cpq_acme.agents import saved_runs
+  from cpq_acme.analyses import cost_timing
+  timing = cost_timing.run_row(saved_runs.load(workdir))
+  assert timing['episodes'] == 2 and timing['group'] == f'step {_STEPS}', timing
+  for name in ('discounted_cost', 'episode_cost', 'episode_return'):
+    assert timing[name] == pytest.approx(float(rows[-1][name]), rel=_REPLAY_RTOL, abs=1e-6), name
+  for window in cost_timing.WINDOWS:
+    assert 0.0 <= timing[f'cost_{cost_timing.window_name(window)}'] <= 1.0, timing
+
   if agent in _POLICY_FLAGS:  # Its policy's OOD shares at each behaviour's states (a diagnosis).
     from cpq_acme.analyses import policy_flags
     capsys.readouterr()
