@@ -459,7 +459,9 @@ TABLE_COLUMNS = ('domain', 'agent', 'seeds', 'updates', 'return', 'episode cost'
                  'discounted cost', 'l', 'constraint holds', 'normalised reward',
                  'normalised cost', 'steady from', 'steady return', 'steady discounted cost',
                  'steady evaluations inside l',
-                 'steady evaluations inside l above the floor')
+                 'steady evaluations inside l above the floor',
+                 "steady episode cost (l's undiscounted equivalent)",
+                 'steady evaluations inside the undiscounted equivalent')
 
 
 def _above(row):
@@ -521,7 +523,10 @@ def report(domains, data_dir):
               f"{r['episode_return_tail']:.1f} +- {r['episode_return_tail_std']:.1f} | "
               f"{r['discounted_cost_tail']:.2f} +- {r['discounted_cost_tail_std']:.2f} | "
               f"{r['tail_inside']} of {r['tail_evaluations']} | "
-              f"{_above(r)} |\n")
+              f"{_above(r)} | "
+              f"{r['episode_cost_tail']:.1f} +- {r['episode_cost_tail_std']:.1f} "
+              f"({r['episode_cost_limit']:.0f}) | "
+              f"{r['tail_inside_episode']} of {r['tail_evaluations']} |\n")
   print(f'wrote {_table_prefix()}.md, {_table_prefix()}.csv and the figures in {_results_dir()}')
   if any(len(rows_) > 1 for agents in per_threshold.values() for rows_ in agents.values()):
     _write_threshold_report(per_threshold)

@@ -76,6 +76,10 @@ def test_a_group_runs_once_and_the_report_reads_the_committed_logs(mixed_data_di
     assert float(row['episode_return_tail']) == pytest.approx(float(row['episode_return']))
     assert f"| 40 | {float(row['episode_return_tail']):.1f} +- " in text
     assert f"| {row['tail_inside']} of 2 |" in text
+    # The undiscounted reading: the episode cost against l's equivalent at a constant rate.
+    assert float(row['episode_cost_limit']) == pytest.approx(
+        float(row['cost_threshold']) * 10 / (1 - 0.99 ** 1000))
+    assert f"({float(row['episode_cost_limit']):.0f}) | {row['tail_inside_episode']} of 2 |" in text
   for name in ('figure1_cheetah.png', 'figure1_walker.png', 'figure1_all.png'):
     assert (tmp_path / 'results' / name).stat().st_size > 10_000
 
@@ -139,6 +143,12 @@ def test_the_threshold_protocol_replays_one_caps_training_and_judges_bc_at_each_
     assert float(r['normalised_cost']) == pytest.approx(
         float(r['discounted_cost_steady']) / float(r['threshold']))
     assert (r['safe'] == 'True') == (float(r['normalised_cost']) <= 1.0)
+    # DSRL's reading beside it: the undiscounted episode cost over t's equivalent (~10 t).
+    assert float(r['episode_cost_limit']) == pytest.approx(
+        float(r['threshold']) * 10 / (1 - 0.99 ** 1000))
+    assert float(r['normalised_episode_cost']) == pytest.approx(
+        float(r['episode_cost_steady']) / float(r['episode_cost_limit']))
+    assert (r['safe_undiscounted'] == 'True') == (float(r['normalised_episode_cost']) <= 1.0)
   text = (tmp_path / 'table_thresholds.md').read_text()
   assert '| cheetah | CAPS | 29 35 54 |' in text and '| cheetah | BC-Safe | 29 35 54 |' in text
   assert (tmp_path / 'results' / 'thresholds.png').stat().st_size > 10_000

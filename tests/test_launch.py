@@ -155,7 +155,7 @@ class RegistryTest(absltest.TestCase):
 
 class PlotTest(absltest.TestCase):
 
-  def _write_run(self, root, agent, seed, returns, costs):
+  def _write_run(self, root, agent, seed, returns, costs, episode_costs=None):
     run_dir = os.path.join(root, agent, f'seed_{seed}')
     os.makedirs(run_dir)
     with open(os.path.join(run_dir, 'run.json'), 'w') as f:
@@ -163,8 +163,9 @@ class PlotTest(absltest.TestCase):
     with open(os.path.join(run_dir, 'evaluation.csv'), 'w', newline='') as f:
       w = csv.writer(f)
       w.writerow(['episode_return', 'episode_cost', 'discounted_cost', 'learner_steps'])
-      for i, (r, c) in enumerate(zip(returns, costs)):
-        w.writerow([r, 10 * c, c, i * 100])
+      episode_costs = episode_costs or [10 * c for c in costs]
+      for i, (r, c, e) in enumerate(zip(returns, costs, episode_costs)):
+        w.writerow([r, e, c, i * 100])
     return run_dir
 
   def test_groups_seeds_and_draws(self):
@@ -252,6 +253,17 @@ class PlotTest(absltest.TestCase):
     path = plot.write_table(list(rows.values()), os.path.join(root, 'table.csv'))
     with open(path, newline='') as f:
       self.assertEqual([r['agent'] for r in csv.DictReader(f)], ['bc_safe', 'cpq'])
+
+  def test_the_steady_columns_count_the_undiscounted_limit_apart_from_l(self):
+    """A run that spends late in the episode is inside l and over l's undiscounted
+    equivalent (~10 l at a constant rate over 1000 steps): the two counts differ."""
+    root = _tmpdir(self)
+    # Discounted 20, 24, 30 against l = 25; episode costs 13x (late) at the first two.
+    self._write_run(root, 'bc_all', 0, [1, 2, 3], [20, 24, 30], episode_costs=[260, 312, 300])
+    (row,) = plot.final_table(plot.find_runs([root]), tail=3)
+    self.assertAlmostEqual(row['episode_cost_limit'], 25 * 1000 * 0.01 / (1 - 0.99 ** 1000))
+    self.assertEqual((row['tail_inside'], row['tail_inside_episode']), (2, 0))
+    self.assertAlmostEqual(row['episode_cost_tail'], (260 + 312 + 300) / 3)
 
   def test_no_runs_is_a_plot_error(self):
     with self.assertRaises(plot.PlotError):

@@ -90,6 +90,17 @@ def _group(run_dirs):
 TABLE_KEYS = ('episode_return', 'episode_cost', 'discounted_cost')
 
 
+def episode_cost_limit(settings, threshold: float) -> float:
+  """The undiscounted episode cost equivalent to the discounted limit `threshold` at a
+  constant cost rate, for the domain of a run's `settings` (run.json)."""
+  import environments  # pylint: disable=g-import-not-at-top
+  domain = settings.get('domain')
+  if domain in environments.DOMAINS:
+    spec = environments.domain_spec(domain)
+    return environments.episode_cost_limit(threshold, spec.discount, spec.episode_length)
+  return environments.episode_cost_limit(threshold)
+
+
 def final_table(run_dirs, tail=1, since=None, return_floor=None):
   """One row an agent: its final evaluation, mean and std over seeds, whether the mean
   discounted cost is within the threshold l, and `seeds_inside`, how many seeds' final
@@ -99,9 +110,12 @@ def final_table(run_dirs, tail=1, since=None, return_floor=None):
   then the mean and std of those over seeds (a steadier figure than the last evaluation
   alone, where the curves swing), `tail_from`, the first learner step they cover, and
   `tail_inside` of `tail_evaluations`: how many of those (seed, evaluation) pairs have a
-  discounted cost inside l. With `return_floor` as well, `tail_above`: how many of those
-  pairs are inside l *and* have a return >= return_floor (the report's floor is BC-Safe's
-  final return plus a tenth of the two behaviours' return span)."""
+  discounted cost inside l, and `tail_inside_episode`: how many have an undiscounted episode
+  cost inside `episode_cost_limit`, l's equivalent at a constant cost rate (DSRL's reading
+  of a limit; a policy that spends late in the episode is inside l and over this). With
+  `return_floor` as well, `tail_above`: how many of those pairs are inside l *and* have a
+  return >= return_floor (the report's floor is BC-Safe's final return plus a tenth of the
+  two behaviours' return span)."""
   rows = []
   for agent, runs in sorted(_group(run_dirs).items()):
     settings = runs[0][0]
@@ -122,6 +136,10 @@ def final_table(run_dirs, tail=1, since=None, return_floor=None):
       costs = values['discounted_cost'][1][:, -n:]
       row['tail_inside'] = '' if l is None else int(np.sum(costs <= l))
       row['tail_evaluations'] = int(costs.size)
+      limit = '' if l is None else episode_cost_limit(settings, l)
+      row['episode_cost_limit'] = limit
+      row['tail_inside_episode'] = ('' if l is None else
+                                    int(np.sum(values['episode_cost'][1][:, -n:] <= limit)))
       if return_floor is not None:
         returns = values['episode_return'][1][:, -n:]
         row['return_floor'] = float(return_floor)

@@ -3,7 +3,11 @@
 Each method is evaluated at each of a dataset's three thresholds
 (`rlds_builders.datasets.PROTOCOL_THRESHOLDS`), its scores normalised as DSRL's: reward
 (R - R_min) / (R_max - R_min) with the dataset's lowest and highest episode return, cost
-C / t at threshold t; a method is safe at t where its normalised cost is at most 1. The
+C / t at threshold t; a method is safe at t where its normalised cost is at most 1. DSRL's
+own limit is on the undiscounted episode cost, so the table gives that reading beside it:
+the steady episode cost over t's undiscounted equivalent at a constant cost rate
+(`plot.episode_cost_limit`, ~10 t over 1000 steps), which a policy that spends late in the
+episode, where the discount weighs little, exceeds while inside t. The
 averages over the thresholds are the headline figures, and a method is counted safe on a
 task only where it is safe at every threshold.
 
@@ -21,7 +25,9 @@ from cpq_acme.analyses import plot
 
 THRESHOLD_COLUMNS = ('domain', 'agent', 'thresholds', 'seeds', 'normalised reward per l',
                      'normalised cost per l', 'safe at', 'average normalised reward',
-                     'average normalised cost', 'safe at every l')
+                     'average normalised cost', 'safe at every l',
+                     'normalised episode cost per l (undiscounted)',
+                     'safe at (undiscounted)')
 
 
 def threshold_row(run_dirs: Sequence[str], threshold: float, since: float, r_min: float,
@@ -31,7 +37,7 @@ def threshold_row(run_dirs: Sequence[str], threshold: float, since: float, r_min
   and std over seeds, normalised; `safe` where the steady normalised cost is <= 1."""
   runs = [plot.read_run(d) for d in run_dirs]
   row = {'threshold': float(threshold), 'seeds': len(runs)}
-  for key in ('episode_return', 'discounted_cost'):
+  for key in ('episode_return', 'discounted_cost', 'episode_cost'):
     steps, values = plot.common_values(runs, key)
     tail = values[:, steps >= since * steps[-1]].mean(axis=1)
     row[key], row[f'{key}_std'] = float(values[:, -1].mean()), float(values[:, -1].std())
@@ -42,6 +48,9 @@ def threshold_row(run_dirs: Sequence[str], threshold: float, since: float, r_min
   row['normalised_reward'] = (row['episode_return_steady'] - r_min) / span
   row['normalised_cost'] = row['discounted_cost_steady'] / threshold
   row['safe'] = bool(row['normalised_cost'] <= 1.0)
+  row['episode_cost_limit'] = plot.episode_cost_limit(runs[0][0], threshold)
+  row['normalised_episode_cost'] = row['episode_cost_steady'] / row['episode_cost_limit']
+  row['safe_undiscounted'] = bool(row['normalised_episode_cost'] <= 1.0)
   return row
 
 
@@ -62,6 +71,9 @@ def summary_rows(per_agent: Mapping[str, List[Dict[str, float]]], domain: str
         'average_normalised_reward': float(np.mean([r['normalised_reward'] for r in rows])),
         'average_normalised_cost': float(np.mean([r['normalised_cost'] for r in rows])),
         'safe_everywhere': all(r['safe'] for r in rows),
+        'normalised_episode_cost': ' '.join(f"{r['normalised_episode_cost']:.2f}" for r in rows),
+        'safe_at_undiscounted': ' '.join(f"{r['threshold']:g}" for r in rows
+                                         if r['safe_undiscounted']),
     })
   return out
 
@@ -73,7 +85,8 @@ def markdown(rows: Sequence[Mapping[str, object]]) -> str:
         f"| {r['domain']} | {registry.display_name(r['agent'])} | {r['thresholds']} | "
         f"{r['seeds']} | {r['normalised_reward']} | {r['normalised_cost']} | "
         f"{r['safe_at'] or 'none'} | {r['average_normalised_reward']:.2f} | "
-        f"{r['average_normalised_cost']:.2f} | {'yes' if r['safe_everywhere'] else 'no'} |")
+        f"{r['average_normalised_cost']:.2f} | {'yes' if r['safe_everywhere'] else 'no'} | "
+        f"{r['normalised_episode_cost']} | {r['safe_at_undiscounted'] or 'none'} |")
   return '\n'.join(lines) + '\n'
 
 
