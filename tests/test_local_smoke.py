@@ -214,6 +214,14 @@ def test_agent_trains_evaluates_logs_and_resumes(agent, data_dir, tmp_path, caps
     assert timing[name] == pytest.approx(float(rows[-1][name]), rel=_REPLAY_RTOL, abs=1e-6), name
   for window in cost_timing.WINDOWS:
     assert 0.0 <= timing[f'cost_{cost_timing.window_name(window)}'] <= 1.0, timing
+  from cpq_acme.utils import config_utils
+  with pytest.raises(config_utils.ConfigOverrideError, match='no field'):
+    cost_timing.run_row(saved_runs.load(workdir), evaluation_overrides={'no_such_field': '1'})
+  if agent == 'caps':  # The same parameters switching by the undiscounted budget rule.
+    other = cost_timing.run_row(saved_runs.load(workdir),
+                                evaluation_overrides={'budget_rule': 'undiscounted'})
+    assert other['group'] == f'step {_STEPS} budget_rule=undiscounted' and other['episodes'] == 2
+    assert math.isfinite(other['discounted_cost']) and math.isfinite(other['episode_return'])
 
   if agent in _POLICY_FLAGS:  # Its policy's OOD shares at each behaviour's states (a diagnosis).
     from cpq_acme.analyses import policy_flags

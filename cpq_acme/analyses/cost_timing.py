@@ -10,7 +10,7 @@ that such a policy shows: its early windows cost what a cheap behaviour's do, it
 ones what a fast behaviour's do.
 """
 
-from typing import Dict, List, Sequence, Tuple
+from typing import Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -76,16 +76,27 @@ def group_episodes(values: np.ndarray, edges: Sequence[float]) -> List[Tuple[str
   return groups
 
 
-def run_row(saved, windows: Sequence[Tuple[int, int]] = WINDOWS) -> Dict[str, object]:
+def run_row(saved, windows: Sequence[Tuple[int, int]] = WINDOWS,
+            evaluation_overrides: Optional[Mapping[str, str]] = None) -> Dict[str, object]:
   """The row of a saved run (`saved_runs.load`) at its restored checkpoint: the evaluation
-  it logged there, replayed episode for episode by its own evaluator."""
+  it logged there, replayed episode for episode by its own evaluator. With
+  `evaluation_overrides` ({field: text}, `config_utils.override`), the evaluation policy is
+  built from the run's config with them: for fields only the policy reads (CAPS'
+  `budget_rule`), the same trained parameters acting by another rule."""
   import environments  # pylint: disable=g-import-not-at-top
   from cpq_acme.agents import saved_runs  # pylint: disable=g-import-not-at-top
-  evaluator = saved_runs.evaluator(saved, saved.builder.make_evaluation_policy(), saved.learner,
+  from cpq_acme.utils import config_utils  # pylint: disable=g-import-not-at-top
+  builder, group = saved.builder, f'step {saved.step}'
+  if evaluation_overrides:
+    spec = environments.domain_spec(saved.domain)
+    config = config_utils.override(saved.config, evaluation_overrides)
+    builder = type(saved.builder)(config, spec.observation_size, spec.action_size)
+    group += f' {config_utils.format_overrides(evaluation_overrides)}'
+  evaluator = saved_runs.evaluator(saved, builder.make_evaluation_policy(), saved.learner,
                                    record_steps=True)
   evaluator.run(saved_runs.evaluation_index(saved))
   episodes = evaluator.last_trajectories
-  return row(f'{saved.agent} seed {saved.seed}', f'step {saved.step}',
+  return row(f'{saved.agent} seed {saved.seed}', group,
              [e.cost for e in episodes], [e.reward for e in episodes],
              environments.domain_spec(saved.domain).discount, windows)
 

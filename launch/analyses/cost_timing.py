@@ -31,6 +31,10 @@ _GROUP_BY = flags.DEFINE_enum('group_by', 'behaviour_budget',
                               "The episode field the dataset's rows are grouped by.")
 _EDGES = flags.DEFINE_list('edges', None, 'Bin edges of --group_by (default: budgets 0.2-1.0 '
                            'by 0.1, costs 0-70 by 5 and 200, returns 0-1000 by 100).')
+_EVAL_CONFIG = flags.DEFINE_multi_string(
+    'eval_config', [], "field=value,... applied to each run's config for its evaluation "
+    "policy only (fields the learner does not read, e.g. CAPS' budget_rule=undiscounted): "
+    'the same parameters acting by another rule.')
 _OUTPUT = flags.DEFINE_string('output', None, 'Also write the rows to this CSV table.')
 
 _DEFAULT_EDGES = {
@@ -69,6 +73,11 @@ def analyse():
   if len(edges) < 2 or any(b <= a for a, b in zip(edges, edges[1:])):
     raise common.AnalysisError('--edges must be at least two increasing numbers')
   windows = cost_timing.WINDOWS
+  from cpq_acme.utils import config_utils
+  try:
+    overrides = config_utils.parse_overrides(_EVAL_CONFIG.value)
+  except config_utils.ConfigOverrideError as e:
+    raise common.AnalysisError(str(e)) from None
   try:
     settings = [saved_runs.read_settings(w) for w in _WORKDIRS.value]
     dataset = _DATASET.value or (settings[0]['dataset'] if settings else None)
@@ -86,7 +95,10 @@ def analyse():
       saved = saved_runs.load(workdir)
     except (saved_runs.SavedRunError, data.DatasetError) as e:
       raise common.AnalysisError(str(e)) from None
-    rows.append(cost_timing.run_row(saved, windows))
+    try:
+      rows.append(cost_timing.run_row(saved, windows, overrides))
+    except config_utils.ConfigOverrideError as e:
+      raise common.AnalysisError(f'{workdir}: {e}') from None
     _print(rows[-1], windows)
   if dataset and dataset != 'none':
     # The selection threshold does not matter to 'all' the episodes.
