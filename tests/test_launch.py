@@ -490,6 +490,22 @@ class CriticCalibrationTest(absltest.TestCase):
     self.assertIn('is a DSRL file, not an RLDS dataset', self._run(workdir))
 
 
+class CostTimingTest(absltest.TestCase):
+
+  @pytest.mark.slow
+  def test_bad_flags_are_one_line(self):
+    run = lambda *args: _one_line_error(self, 'analyses/cost_timing.py', list(args),
+                                        noprogress=False)
+    self.assertIn('give --workdirs, or --dataset', run())
+    workdir = _tmpdir(self)
+    self.assertIn('holds no run.json of a run', run('--workdirs', workdir))
+    self.assertIn('--checkpoints gives 2 directories for 1 --workdirs',
+                  run('--workdirs', workdir, '--checkpoints', 'a,b', '--dataset', 'none'))
+    self.assertIn('--edges must be at least two increasing numbers',
+                  run('--dataset', 'mixed_walker/tiny', '--edges', '3,2'))
+    self.assertIn('is not field=value', run('--workdirs', workdir, '--eval_config', 'x'))
+
+
 class CheckpointReadersTest(absltest.TestCase):
   """launch/analyses/target_bias.py and support_gap.py read BEAR-L and BCQ-L checkpoints; a
   run they cannot read is one line (the command lines once, the library's calls beneath

@@ -292,6 +292,14 @@ def test_agent_trains_evaluates_logs_and_resumes(agent, data_dir, tmp_path, caps
       assert [(int(r['learner_steps']), r['behaviour']) for r in kept] == [
           (s, b) for s in (20, 40) for b in ('safe', 'unsafe')], kept
       assert kept[-2:] == bias[-2:]
+      # cost_timing over those copies: each replays the evaluation logged at its step.
+      kept_dir = os.path.join(workdir, 'evaluation_checkpoints')
+      saved = saved_runs.load(workdir, checkpoints=kept_dir)
+      timings = [cost_timing.run_row(r) for r in saved_runs.each_checkpoint(saved, kept_dir)]
+      assert [t['group'] for t in timings] == ['step 20', 'step 40'], timings
+      for timing, logged in zip(timings, rows[1:]):
+        assert timing['discounted_cost'] == pytest.approx(float(logged['discounted_cost']),
+                                                          rel=_REPLAY_RTOL)
 
   if agent in _SUPPORT_GAP:  # Its actions against the data's and its behaviour model's.
     gaps = _support_gap(workdir, data_dir, str(tmp_path / 'support.csv'))

@@ -3,6 +3,8 @@
     python launch/analyses/cost_timing.py \
         --workdirs runs/frontier_experiment/walker/bc_all_seed0,runs/frontier_experiment/walker/bc_safe_seed0 \
         --output results/frontier/cost_timing_walker.csv
+    python launch/analyses/cost_timing.py --workdirs W --checkpoints COPIES --dataset none \
+        --eval_config budget_rule=undiscounted      # CAPS' parameters by its other rule
 
 Each run (any agent) is restored at its newest checkpoint and the evaluation it logged there
 is replayed episode for episode; the dataset's episodes (the first run's, or --dataset) are
@@ -35,6 +37,10 @@ _EVAL_CONFIG = flags.DEFINE_multi_string(
     'eval_config', [], "field=value,... applied to each run's config for its evaluation "
     "policy only (fields the learner does not read, e.g. CAPS' budget_rule=undiscounted): "
     'the same parameters acting by another rule.')
+_CHECKPOINTS = flags.DEFINE_list(
+    'checkpoints', [], 'Directories of copies of the runs\' checkpoints, one a --workdirs entry '
+    '(a run keeps only its newest 3): a row for each checkpoint there, oldest first, each '
+    'replaying the evaluation logged at its step.')
 _OUTPUT = flags.DEFINE_string('output', None, 'Also write the rows to this CSV table.')
 
 _DEFAULT_EDGES = {
@@ -61,6 +67,7 @@ def analyse():
   from cpq_acme.analyses import common
   from cpq_acme.analyses import cost_timing
   from cpq_acme.datasets import data
+  from cpq_acme.utils import config_utils
   from cpq_acme.utils import loggers
   from rlds_builders import datasets
 
@@ -72,8 +79,10 @@ def analyse():
     raise common.AnalysisError(f'--edges must be numbers, got {",".join(_EDGES.value)}') from None
   if len(edges) < 2 or any(b <= a for a, b in zip(edges, edges[1:])):
     raise common.AnalysisError('--edges must be at least two increasing numbers')
+  if _CHECKPOINTS.value and len(_CHECKPOINTS.value) != len(_WORKDIRS.value):
+    raise common.AnalysisError(f'--checkpoints gives {len(_CHECKPOINTS.value)} directories for '
+                               f'{len(_WORKDIRS.value)} --workdirs')
   windows = cost_timing.WINDOWS
-  from cpq_acme.utils import config_utils
   try:
     overrides = config_utils.parse_overrides(_EVAL_CONFIG.value)
   except config_utils.ConfigOverrideError as e:
@@ -90,16 +99,18 @@ def analyse():
   print('per-step cost/reward in the windows ' + ', '.join(f'[{a}, {b})' for a, b in windows)
         + '; then return, episode cost, discounted cost')
   rows = []
-  for workdir in _WORKDIRS.value:
+  for i, workdir in enumerate(_WORKDIRS.value):
+    copies = _CHECKPOINTS.value[i] if _CHECKPOINTS.value else None
     try:
-      saved = saved_runs.load(workdir)
+      saved = saved_runs.load(workdir, checkpoints=copies)
+      for restored in (saved_runs.each_checkpoint(saved, copies) if copies else [saved]):
+        rows.append(cost_timing.run_row(restored, windows, overrides))
+        _print(rows[-1], windows)
     except (saved_runs.SavedRunError, data.DatasetError) as e:
       raise common.AnalysisError(str(e)) from None
-    try:
-      rows.append(cost_timing.run_row(saved, windows, overrides))
     except config_utils.ConfigOverrideError as e:
       raise common.AnalysisError(f'{workdir}: {e}') from None
-    _print(rows[-1], windows)
+
   if dataset and dataset != 'none':
     # The selection threshold does not matter to 'all' the episodes.
     run_data = common.run_dataset(dataset, 0.0, _DATA_DIR.value)
