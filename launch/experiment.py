@@ -506,6 +506,9 @@ def report(domains, data_dir):
   if not rows:
     raise ExperimentError(f'no finished groups under {_results_dir()}')
   plot.plot_domains(per_domain, os.path.join(_results_dir(), 'figure1_all.png'))
+  # The same runs by the undiscounted reading: episode cost against l's equivalent.
+  plot.plot_domains(per_domain, os.path.join(_results_dir(), 'figure1_all_episode_cost.png'),
+                    cost_key='episode_cost')
   from cpq_acme.utils import loggers
   loggers.write_table(_table_prefix() + '.csv', rows)
   with open(_table_prefix() + '.md', 'w') as f:

@@ -80,7 +80,8 @@ def test_a_group_runs_once_and_the_report_reads_the_committed_logs(mixed_data_di
     assert float(row['episode_cost_limit']) == pytest.approx(
         float(row['cost_threshold']) * 10 / (1 - 0.99 ** 1000))
     assert f"({float(row['episode_cost_limit']):.0f}) | {row['tail_inside_episode']} of 2 |" in text
-  for name in ('figure1_cheetah.png', 'figure1_walker.png', 'figure1_all.png'):
+  for name in ('figure1_cheetah.png', 'figure1_walker.png', 'figure1_all.png',
+               'figure1_all_episode_cost.png'):
     assert (tmp_path / 'results' / name).stat().st_size > 10_000
 
   # The datasets' references (the behaviours' mean returns, the episodes' return range)

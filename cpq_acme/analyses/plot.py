@@ -189,6 +189,10 @@ def _draw(groups, ax_r, ax_c, cost_key='discounted_cost', palette=None):
   if cost_key == 'discounted_cost':
     for l in sorted(thresholds):
       ax_c.axhline(l, color='black', linestyle='--', label=f'threshold l = {l:g}')
+  elif cost_key == 'episode_cost':  # l's undiscounted equivalent at a constant cost rate.
+    for l in sorted(thresholds):
+      ax_c.axhline(episode_cost_limit({}, l), color='black', linestyle=':',
+                   label=f'l = {l:g} undiscounted ({episode_cost_limit({}, l):.0f})')
   ax_r.set_ylabel('episode return')
   ax_c.set_ylabel('discounted episode cost' if cost_key == 'discounted_cost' else 'episode cost')
   for ax in (ax_r, ax_c):
@@ -244,7 +248,11 @@ def domains_figure(runs_by_domain, cost_key='discounted_cost'):
   for ax in axes.flat:
     for handle, label in zip(*ax.get_legend_handles_labels()):
       handles.setdefault(label.split(' (')[0], (handle, label))
+  # As many entries a row as the figure's width holds (~2.6 a 5-inch column), the panels
+  # raised above as many rows as that takes.
+  ncol = max(1, min(len(handles), max(2, int(2.6 * len(domains)))))
+  rows = -(-len(handles) // ncol)
   fig.legend([h for h, _ in handles.values()], [label for _, label in handles.values()],
-             loc='lower center', ncol=min(len(handles), 8), fontsize=9, frameon=False)
-  fig.tight_layout(rect=(0, 0.05, 1, 1))
+             loc='lower center', ncol=ncol, fontsize=9, frameon=False)
+  fig.tight_layout(rect=(0, 0.01 + 0.035 * rows, 1, 1))
   return fig
