@@ -295,7 +295,7 @@ def test_agent_trains_evaluates_logs_and_resumes(agent, data_dir, tmp_path, caps
       # cost_timing over those copies: each replays the evaluation logged at its step.
       kept_dir = os.path.join(workdir, 'evaluation_checkpoints')
       saved = saved_runs.load(workdir, checkpoints=kept_dir)
-      timings = [cost_timing.run_row(r) for r in saved_runs.each_checkpoint(saved, kept_dir)]
+      timings = list(cost_timing.run_rows(saved, kept_dir))
       assert [t['group'] for t in timings] == ['step 20', 'step 40'], timings
       for timing, logged in zip(timings, rows[1:]):
         assert timing['discounted_cost'] == pytest.approx(float(logged['discounted_cost']),

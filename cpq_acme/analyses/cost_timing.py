@@ -76,29 +76,38 @@ def group_episodes(values: np.ndarray, edges: Sequence[float]) -> List[Tuple[str
   return groups
 
 
-def run_row(saved, windows: Sequence[Tuple[int, int]] = WINDOWS,
-            evaluation_overrides: Optional[Mapping[str, str]] = None) -> Dict[str, object]:
-  """The row of a saved run (`saved_runs.load`) at its restored checkpoint: the evaluation
-  it logged there, replayed episode for episode by its own evaluator. With
-  `evaluation_overrides` ({field: text}, `config_utils.override`), the evaluation policy is
-  built from the run's config with them: for fields only the policy reads (CAPS'
-  `budget_rule`), the same trained parameters acting by another rule."""
+def run_rows(saved, checkpoints: Optional[str] = None,
+             windows: Sequence[Tuple[int, int]] = WINDOWS,
+             evaluation_overrides: Optional[Mapping[str, str]] = None):
+  """The rows of a saved run (`saved_runs.load`): at its restored checkpoint, or at each
+  checkpoint of `checkpoints` (a directory of copies), oldest first, each replaying the
+  evaluation the run logged at that step with its own evaluator (one for all: it pulls the
+  parameters of the learner each checkpoint is restored into). With `evaluation_overrides`
+  ({field: text}, `config_utils.override`) the evaluation policy is built from the run's
+  config with them: for fields only the policy reads (CAPS' `budget_rule`), the same trained
+  parameters acting by another rule."""
   import environments  # pylint: disable=g-import-not-at-top
   from cpq_acme.agents import saved_runs  # pylint: disable=g-import-not-at-top
   from cpq_acme.utils import config_utils  # pylint: disable=g-import-not-at-top
-  builder, group = saved.builder, f'step {saved.step}'
+  spec = environments.domain_spec(saved.domain)
+  builder, suffix = saved.builder, ''
   if evaluation_overrides:
-    spec = environments.domain_spec(saved.domain)
     config = config_utils.override(saved.config, evaluation_overrides)
     builder = type(saved.builder)(config, spec.observation_size, spec.action_size)
-    group += f' {config_utils.format_overrides(evaluation_overrides)}'
+    suffix = f' {config_utils.format_overrides(evaluation_overrides)}'
   evaluator = saved_runs.evaluator(saved, builder.make_evaluation_policy(), saved.learner,
                                    record_steps=True)
-  evaluator.run(saved_runs.evaluation_index(saved))
-  episodes = evaluator.last_trajectories
-  return row(f'{saved.agent} seed {saved.seed}', group,
-             [e.cost for e in episodes], [e.reward for e in episodes],
-             environments.domain_spec(saved.domain).discount, windows)
+  for restored in (saved_runs.each_checkpoint(saved, checkpoints) if checkpoints else [saved]):
+    evaluator.run(saved_runs.evaluation_index(restored))
+    episodes = evaluator.last_trajectories
+    yield row(f'{restored.agent} seed {restored.seed}', f'step {restored.step}{suffix}',
+              [e.cost for e in episodes], [e.reward for e in episodes], spec.discount, windows)
+
+
+def run_row(saved, windows: Sequence[Tuple[int, int]] = WINDOWS,
+            evaluation_overrides: Optional[Mapping[str, str]] = None) -> Dict[str, object]:
+  """`run_rows`' one row at the run's restored checkpoint."""
+  return next(run_rows(saved, None, windows, evaluation_overrides))
 
 
 def data_rows(episodes, values: np.ndarray, edges: Sequence[float], source: str, gamma: float,

@@ -103,9 +103,9 @@ def analyse():
     copies = _CHECKPOINTS.value[i] if _CHECKPOINTS.value else None
     try:
       saved = saved_runs.load(workdir, checkpoints=copies)
-      for restored in (saved_runs.each_checkpoint(saved, copies) if copies else [saved]):
-        rows.append(cost_timing.run_row(restored, windows, overrides))
-        _print(rows[-1], windows)
+      for r in cost_timing.run_rows(saved, copies, windows, overrides):
+        rows.append(r)
+        _print(r, windows)
     except (saved_runs.SavedRunError, data.DatasetError) as e:
       raise common.AnalysisError(str(e)) from None
     except config_utils.ConfigOverrideError as e:
