@@ -191,8 +191,9 @@ def _draw(groups, ax_r, ax_c, cost_key='discounted_cost', palette=None):
       ax_c.axhline(l, color='black', linestyle='--', label=f'threshold l = {l:g}')
   elif cost_key == 'episode_cost':  # l's undiscounted equivalent at a constant cost rate.
     for l in sorted(thresholds):
-      ax_c.axhline(episode_cost_limit({}, l), color='black', linestyle=':',
-                   label=f'l = {l:g} undiscounted ({episode_cost_limit({}, l):.0f})')
+      limit = episode_cost_limit({}, l)
+      ax_c.axhline(limit, color='black', linestyle=':',
+                   label=f'l = {l:g} undiscounted ({limit:.0f})')
   ax_r.set_ylabel('episode return')
   ax_c.set_ylabel('discounted episode cost' if cost_key == 'discounted_cost' else 'episode cost')
   for ax in (ax_r, ax_c):
