@@ -116,6 +116,8 @@ def main(argv):
 
 
 if __name__ == '__main__':
+  # Flags only when run: pytest imports this module as its plugin, and the tests import it
+  # beside launchers whose flags share these names.
   from absl import app
   from absl import flags
   flags.DEFINE_string('output', '/tmp/cpq_acme_test_cpu', 'Folder for the per-test rows (new).')
