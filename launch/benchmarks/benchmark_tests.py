@@ -49,6 +49,9 @@ def pytest_runtest_protocol(item, nextitem):
                             wall=time.time() - start)) + '\n')
 
 
+def _cpu(row):
+  return row['own'] + row['children']
+
 
 def read_rows(folder):
   """Every test's row written into `folder` (all workers)."""
@@ -65,7 +68,7 @@ def by_file(rows):
   sums = collections.defaultdict(lambda: [0.0, 0.0, 0])
   for row in rows:
     entry = sums[row['test'].split('::')[0]]
-    entry[0] += row['own'] + row['children']
+    entry[0] += _cpu(row)
     entry[1] += row['wall']
     entry[2] += 1
   return sorted(((f, c, w, n) for f, (c, w, n) in sums.items()), key=lambda r: -r[1])
@@ -73,7 +76,7 @@ def by_file(rows):
 
 def waits(rows, gap):
   """[(wall - cpu, test)] of the tests that waited more than `gap` seconds, longest first."""
-  found = [(r['wall'] - r['own'] - r['children'], r['test']) for r in rows]
+  found = [(r['wall'] - _cpu(r), r['test']) for r in rows]
   return sorted([w for w in found if w[0] > gap], reverse=True)
 
 
@@ -81,12 +84,12 @@ def report(rows, top=15, gap=5.0):
   lines = [f'{"cpu s":>8} {"wall s":>8} {"tests":>5}  file']
   lines += [f'{c:8.1f} {w:8.1f} {n:5d}  {f}' for f, c, w, n in by_file(rows)]
   lines.append(f'slowest {top} tests by CPU (own + waited-for children):')
-  for row in sorted(rows, key=lambda r: -(r['own'] + r['children']))[:top]:
-    lines.append(f'{row["own"] + row["children"]:8.1f} {row["wall"]:8.1f}  {row["test"]}')
+  for row in sorted(rows, key=lambda r: -_cpu(r))[:top]:
+    lines.append(f'{_cpu(row):8.1f} {row["wall"]:8.1f}  {row["test"]}')
   waited = waits(rows, gap)
   lines.append(f'tests whose wall time exceeds their CPU by over {gap:g} s: {len(waited)}')
   lines += [f'{g:8.1f}  {test}' for g, test in waited]
-  cpu = sum(r['own'] + r['children'] for r in rows)
+  cpu = sum(_cpu(r) for r in rows)
   lines.append(f'cpu_seconds: {cpu:.1f} wall_seconds: {sum(r["wall"] for r in rows):.1f}')
   return '\n'.join(lines)
 
@@ -104,7 +107,8 @@ def main(argv):
       ['-n', str(workers), '--dist', 'loadgroup'] if workers else []), *targets]
   env = dict(os.environ, **{_OUTPUT_ENV: os.path.abspath(output)})
   env['PYTHONPATH'] = os.pathsep.join(
-      [os.path.dirname(os.path.abspath(__file__))] + env.get('PYTHONPATH', '').split(os.pathsep))
+      [os.path.dirname(os.path.abspath(__file__))] +
+      [p for p in env.get('PYTHONPATH', '').split(os.pathsep) if p])
   start = time.time()
   proc = subprocess.run(command, env=env)
   print(f'pytest exited {proc.returncode} after {time.time() - start:.1f} s')
