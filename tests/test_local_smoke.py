@@ -238,6 +238,19 @@ def test_agent_trains_evaluates_logs_and_resumes(agent, data_dir, tmp_path, caps
       assert match, line
       q_data, q_policy, share = (float(v) for v in match.groups())
       assert math.isfinite(q_data) and math.isfinite(q_policy) and 0 <= share <= 100, line
+    # Another run's actions at the same states, read by this run's critics; given the run
+    # itself, they are its own policy's: the same Q_c and mask, no state where Q_r is higher.
+    policy_flags.report(workdir, None, data_dir, 500, other_workdir=workdir)
+    out = capsys.readouterr().out
+    other = [l for l in out.splitlines() if "the other run's actions" in l]
+    assert len(other) == 2, out
+    for own, line in zip(critic, other):
+      q_policy, share = re.search(r"the policy's ([^;\s]+); mask safe at ([^%\s]+)%", own).groups()
+      assert f'Q_c {q_policy} (mask safe at {share}%)' in line, (own, line)
+      assert 'higher at 0.0% of the states' in line and 'a_policy| 0.000' in line, line
+    from cpq_acme.analyses import common
+    with pytest.raises(common.AnalysisError, match='holds no run.json'):
+      policy_flags.report(workdir, None, data_dir, 500, other_workdir=str(tmp_path / 'none'))
 
   if agent in _CRITIC_CALIBRATION:  # The cost critic against the costs that followed.
     out, (row,) = _calibration(workdir, data_dir, str(tmp_path / 'calibration.csv'), capsys)

@@ -22,9 +22,38 @@ def agents():
   return registry.agents_for(ANALYSIS)
 
 
-def report(workdir, dataset=None, data_dir=None, num_states=20_000):
+def other_policy(workdir, domain):
+  """actions(obs [B, O]) -> [B, A]: the evaluation actions of the run of `workdir` (any
+  agent whose evaluation policy is a plain `policy(params, key, obs)` of its 'policy'
+  parameters) at its newest checkpoint; a one-line AnalysisError for any other run or a
+  run on another domain than `domain`."""
+  import jax
+  from cpq_acme.acting import policies
+  from cpq_acme.agents import saved_runs
+  try:
+    other = saved_runs.load(workdir, what='a run')
+  except saved_runs.SavedRunError as e:
+    raise common.AnalysisError(str(e)) from None
+  if other.domain != domain:
+    raise common.AnalysisError(f'{workdir} is a run on {other.domain}, not {domain}')
+  policy = other.builder.make_evaluation_policy()
+  if isinstance(policy, (policies.EpisodePolicy, policies.StatefulPolicy)):
+    raise common.AnalysisError(
+        f'{workdir} is a run of {other.agent}, whose policy keeps a state across the episode; '
+        'the other policy must act on the observation alone')
+  params = other.learner.get_variables(['policy'])[0]
+  key = jax.random.PRNGKey(0)
+  return lambda obs: policy(params, key, obs)
+
+
+def report(workdir, dataset=None, data_dir=None, num_states=20_000, other_workdir=None):
   """Prints the figures of the run of `workdir` at its newest checkpoint, at `num_states`
-  states of each behaviour policy's episodes of `dataset` (default: the run's own)."""
+  states of each behaviour policy's episodes of `dataset` (default: the run's own).
+
+  With `other_workdir` (a run of another agent, e.g. BC-All, `other_policy`): the same
+  figures for that run's actions at the same states, read by this run's detector and
+  critics, and the share of states where this run's reward critic prefers them to its
+  own policy's: does the critic see what the other policy does better?"""
   import jax
   import jax.numpy as jnp
   from cpq_acme.acting import behaviour_policy
@@ -40,6 +69,8 @@ def report(workdir, dataset=None, data_dir=None, num_states=20_000):
   try:
     settings = saved_runs.read_settings(workdir, names, what)
     datasets.parse(dataset or settings['dataset'])   # A bad name before the run loads.
+    if other_workdir:
+      saved_runs.read_settings(other_workdir, what='a run')  # So is a missing other run.
     saved = saved_runs.load(workdir, names, what=what)
   except (saved_runs.SavedRunError, data.DatasetError, datasets.DatasetConfigError,
           behaviour_policy.PolicyFileError) as e:
@@ -47,6 +78,7 @@ def report(workdir, dataset=None, data_dir=None, num_states=20_000):
   # The safe and unsafe episodes: by label (mixed data) or against the run's l (frontier).
   run_data = common.run_dataset(dataset or settings['dataset'], settings['cost_threshold'],
                                 data_dir)
+  other = other_policy(other_workdir, saved.domain) if other_workdir else None
   config, step, state = saved.config, saved.step, saved.learner.save()
   nets = saved.builder.networks
   d = float(state.ood_threshold)
@@ -80,6 +112,18 @@ def report(workdir, dataset=None, data_dir=None, num_states=20_000):
     print(f'    Q_c there: data actions {float(jnp.mean(qc_data)):.1f}, the policy\'s '
           f'{float(jnp.mean(qc_policy)):.1f}; mask safe at '
           f'{100 * float(jnp.mean(qc_policy <= threshold)):.1f}% of the states')
+    if other is not None:
+      mode = networks.tanh_gaussian_mode(dist)
+      other_action = other(obs)
+      qc_other, qr_other, qr_policy = (q_cost(obs, other_action), q_reward(obs, other_action),
+                                       q_reward(obs, mode))
+      print(f'    the other run\'s actions ({other_workdir}): flagged '
+            f'{100 * share(other_action):.1f}%, Q_c {float(jnp.mean(qc_other)):.1f} (mask safe at '
+            f'{100 * float(jnp.mean(qc_other <= threshold)):.1f}%), Q_r '
+            f'{float(jnp.mean(qr_other)):.2f} against the policy\'s '
+            f'{float(jnp.mean(qr_policy)):.2f}, higher at '
+            f'{100 * float(jnp.mean(qr_other > qr_policy)):.1f}% of the states; mean '
+            f'|a_other - a_policy| {float(jnp.mean(jnp.abs(other_action - mode))):.3f}')
     if known.any():
       qr_data = q_reward(obs[known], action[known])
       print(f'    at the {known.sum()} of them {horizon}+ steps from their end, the data\'s '
