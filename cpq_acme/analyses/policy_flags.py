@@ -100,20 +100,20 @@ def report(workdir, dataset=None, data_dir=None, num_states=20_000, other_workdi
                       replace=False)
     obs, action = jnp.asarray(transitions.observation[pick]), jnp.asarray(transitions.action[pick])
     dist = nets.policy.apply(state.policy_params, obs)
+    mode = networks.tanh_gaussian_mode(dist)
     sampled, _ = networks.tanh_gaussian_sample(dist, jax.random.PRNGKey(1))
     share = lambda a: float(jnp.mean(cvae.ood_score(
         nets.cvae, state.cvae_params, obs, a, config.ood_score, config.cvae_decoder_std) >= d))
     print(f'  at the {selection} policy\'s states: flagged {100 * share(action):.1f}% of data '
-          f'actions, {100 * share(networks.tanh_gaussian_mode(dist)):.1f}% of the policy\'s '
+          f'actions, {100 * share(mode):.1f}% of the policy\'s '
           f'deterministic actions, {100 * share(sampled):.1f}% of its samples; policy std '
           f'{float(jnp.mean(jnp.exp(dist.log_std))):.3f}')
-    qc_data, qc_policy = q_cost(obs, action), q_cost(obs, networks.tanh_gaussian_mode(dist))
+    qc_data, qc_policy = q_cost(obs, action), q_cost(obs, mode)
     known = measurable[pick]
     print(f'    Q_c there: data actions {float(jnp.mean(qc_data)):.1f}, the policy\'s '
           f'{float(jnp.mean(qc_policy)):.1f}; mask safe at '
           f'{100 * float(jnp.mean(qc_policy <= threshold)):.1f}% of the states')
     if other is not None:
-      mode = networks.tanh_gaussian_mode(dist)
       other_action = other(obs)
       qc_other, qr_other, qr_policy = (q_cost(obs, other_action), q_reward(obs, other_action),
                                        q_reward(obs, mode))
