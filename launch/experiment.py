@@ -258,49 +258,66 @@ def run_hours(agent, num_seeds, steps):
 
 
 def measured_progress(workdir, window=10):
-  """(learner steps, updates/s of the seed) from `workdir/learner.csv`, the rate over its
-  last `window` rows that carry learner_walltime (a run's speed where it trained, evaluations
-  and checkpoints included); None if the run has no such log or fewer than two rows."""
+  """(learner steps, updates/s of the seed, warming up) from `workdir/learner.csv`: the rate
+  over its last `window` rows that carry learner_walltime (a run's speed where it trained,
+  evaluations and checkpoints included), of the phase the run is in where the log has a
+  `phase` column. A run in a phase before its last (CPQ's CVAE pre-training, phase 0, and
+  its critic warm-up, 0.5) is warming up: its rate (CPQ's CVAE phase runs ~4x its policy
+  phase) does not time what is left, and the rate is None where the phase has one row.
+  None if the run has no such log or fewer than two rows."""
   path = os.path.join(workdir, 'learner.csv')
   if not os.path.exists(path):
     return None
   try:
     with open(path, newline='') as f:
-      rows = [(float(r['learner_steps']), float(r['learner_walltime']))
+      rows = [(float(r['learner_steps']), float(r['learner_walltime']),
+               float(r['phase']) if r.get('phase') else None)
               for r in csv.DictReader(f) if r.get('learner_walltime')]
   except (KeyError, ValueError, csv.Error):  # Not a learner log of this suite: no speed.
     return None
-  rows = rows[-window:]
-  if len(rows) < 2 or rows[-1][1] <= rows[0][1]:
+  if len(rows) < 2:
     return None
-  (first_step, first_time), (last_step, last_time) = rows[0], rows[-1]
-  return int(last_step), (last_step - first_step) / (last_time - first_time)
+  phase = rows[-1][2]
+  warming_up = phase is not None and phase < 1.0
+  first = len(rows)
+  while first > 0 and rows[first - 1][2] == phase:
+    first -= 1
+  rows = rows[max(first, len(rows) - window):]
+  if len(rows) < 2 or rows[-1][1] <= rows[0][1]:
+    return (int(rows[-1][0]), None, True) if warming_up else None
+  (first_step, first_time), (last_step, last_time) = rows[0][:2], rows[-1][:2]
+  return int(last_step), (last_step - first_step) / (last_time - first_time), warming_up
 
 
 def program_progress(agent, seeds, pattern):
-  """(learner steps, updates/s of each seed) of one program of `seeds` from their workdirs
-  (`pattern` with {seed}); the seeds train in lock-step, so the slowest seed's figures."""
+  """(learner steps, updates/s of each seed, warming up) of one program of `seeds` from
+  their workdirs (`pattern` with {seed}); the seeds train in lock-step, so the slowest
+  seed's figures, warming up while any seed is."""
   measured = [measured_progress(pattern.format(seed=seed)) for seed in seeds]
   if not measured or None in measured:
     return None
-  return min(m[0] for m in measured), min(m[1] for m in measured)
+  rates = [m[1] for m in measured if m[1] is not None]
+  return (min(m[0] for m in measured), min(rates) if rates else None,
+          any(m[2] for m in measured))
 
 
 def speed_factor(programs, steps):
   """This machine's speed as a multiple of `run_hours`' speed table: the median, over the
-  programs of this machine's workdirs that log learner_walltime, of their measured speed over
-  the table's (1.0 where none does). `programs` are (agent, seeds, progress) triples."""
+  programs of this machine's workdirs that log learner_walltime and are past their warm-up,
+  of their measured speed over the table's (1.0 where none is). `programs` are (agent,
+  seeds, progress) triples."""
   ratios = [progress[1] * run_hours(agent, len(seeds), steps) * 3600 / steps
-            for agent, seeds, progress in programs if progress is not None]
+            for agent, seeds, progress in programs if progress is not None and not progress[2]]
   return statistics.median(ratios) if ratios else 1.0
 
 
 def hours_to_go(agent, seeds, steps, progress, factor):
-  """Hours left of one program: from its measured speed where it has one, else the speed
-  table's estimate scaled by `factor`."""
-  if progress is not None:
+  """Hours left of one program: from its measured speed where it has one past its warm-up,
+  else the speed table's estimate of the updates left scaled by `factor`."""
+  if progress is not None and not progress[2]:
     return max(steps - progress[0], 0) / progress[1] / 3600
-  return run_hours(agent, len(seeds), steps) / factor
+  done = 0 if progress is None else min(progress[0], steps)
+  return run_hours(agent, len(seeds), steps) * (steps - done) / steps / factor
 
 
 def plan_runs(agent, seeds, steps, max_hours):
@@ -624,7 +641,12 @@ def main(argv):
         if g.eval_thresholds:
           line += f" (also evaluated at l = {', '.join(f'{t:g}' for t in g.eval_thresholds)})"
         measured = progress[g, tuple(run)]
-        if measured is not None:
+        if measured is not None and measured[2]:
+          rate = '' if measured[1] is None else f', {measured[1]:.1f} updates/s a seed'
+          line += (f'; at {measured[0]} updates, warming up{rate}: '
+                   f'~{hours_to_go(g.agent, run, _STEPS.value, measured, factor):.1f} h to go '
+                   'by the table at the measured speed')
+        elif measured is not None:
           line += (f'; at {measured[0]} updates, {measured[1]:.1f} updates/s a seed measured: '
                    f'~{hours_to_go(g.agent, run, _STEPS.value, measured, factor):.1f} h to go')
         elif factor != 1.0:

@@ -3,6 +3,7 @@ needs to skip it, and the report draws and tabulates from the committed logs alo
 
 import csv
 import os
+import shutil
 import subprocess
 import sys
 
@@ -32,7 +33,6 @@ def test_a_group_runs_once_and_the_report_reads_the_committed_logs(mixed_data_di
   plan = _experiment(tmp_path, data_dir, *split, '--plan')
   assert '0 groups done, 1 runs to go' in plan.stdout and 'cheetah/bc_safe seeds 1:' in plan.stdout
   # A fresh clone has the results but no workdirs: seed 0 is not redone.
-  import shutil
   shutil.rmtree(tmp_path / 'runs')
   rest = _experiment(tmp_path, data_dir, *split)
   assert rest.returncode == 0, rest.stderr[-3000:]
@@ -170,11 +170,11 @@ def test_plan_splits_only_the_groups_too_long_for_one_run(tmp_path):
   assert '0 groups done, 3 runs to go' in proc.stdout
 
 
-def _learner_log(workdir, rows):
+def _learner_log(workdir, rows, columns=('actor_loss', 'learner_steps', 'learner_walltime')):
   os.makedirs(workdir)
   with open(os.path.join(workdir, 'learner.csv'), 'w', newline='') as f:
     writer = csv.writer(f)
-    writer.writerow(['actor_loss', 'learner_steps', 'learner_walltime'])
+    writer.writerow(columns)
     writer.writerows(rows)
 
 
@@ -205,6 +205,31 @@ def test_plan_reads_the_speed_of_the_runs_on_this_machine(tmp_path):
   cpq_scaled = float(lines['walker/cpq seeds 0,1,2'].split('~')[2].split(' h')[0])
   assert cpq_scaled == pytest.approx(cpq_table / 0.657, abs=0.1)
   assert 'walker/bcq_lag seeds 2: ~1.2 h (~1.8 h at the measured speed)' in proc.stdout
+  # CPQ in its CVAE phase (phase 0) at 100 updates/s, 4x its policy phase: the rate is
+  # shown, but what is left is timed by the table at this machine's speed (80% of the
+  # updates left), and the warm-up's rate does not count in the machine's speed.
+  phased = ('actor_loss', 'learner_steps', 'learner_walltime', 'phase')
+  for seed in (0, 1, 2):
+    _learner_log(runs / f'cpq_seed{seed}', [[0.1, 1000 * k, 10 * k, 0.0] for k in range(1, 21)],
+                 phased)
+  proc = plan()
+  assert proc.returncode == 0, proc.stderr[-2000:]
+  cpq_line = [line for line in proc.stdout.splitlines() if 'walker/cpq seeds 0,1,2' in line][0]
+  assert 'at 20000 updates, warming up, 100.0 updates/s a seed: ~' in cpq_line, cpq_line
+  to_go = float(cpq_line.split('warming up, 100.0 updates/s a seed: ~')[1].split(' h')[0])
+  assert to_go == pytest.approx(cpq_table * 0.8 / 0.657, abs=0.1)
+  assert 'measured here: 0.66x the table' in proc.stdout, proc.stdout
+  # Past the warm-up (phase 1) the policy phase's own rate times it: 25 updates/s over
+  # the rows of that phase, 40k updates left.
+  for seed in (0, 1, 2):
+    rows = [[0.1, 1000 * k, 10 * k, 0.0] for k in range(1, 51)]
+    rows += [[0.1, 50_000 + 1000 * k, 500 + 40 * k, 1.0] for k in range(1, 11)]
+    shutil.rmtree(runs / f'cpq_seed{seed}')
+    _learner_log(runs / f'cpq_seed{seed}', rows, phased)
+  proc = plan()
+  assert 'walker/cpq seeds 0,1,2: ' in proc.stdout, proc.stdout
+  assert 'at 60000 updates, 25.0 updates/s a seed measured: ~0.4 h to go' in proc.stdout, (
+      proc.stdout)
   # Without walltime in the logs (runs of older versions) the table alone is used.
   for seed in (0, 1):
     _learner_log(tmp_path / 'old' / 'walker' / f'bcq_lag_seed{seed}',
