@@ -456,6 +456,15 @@ class PolicyFlagsTest(absltest.TestCase):
     self.assertIn('is a DSRL file, not an RLDS dataset', self._run(workdir))
 
 
+class RewardResolutionTest(absltest.TestCase):
+
+  def test_a_directory_without_a_cpq_run_is_one_line(self):
+    workdir = _tmpdir(self)
+    line = _one_line_error(self, 'analyses/reward_resolution.py',
+                           ['--workdir', workdir, '--other_workdir', workdir], noprogress=False)
+    self.assertIn('holds no run.json of a CPQ run', line)
+
+
 class FQEConvergenceTest(absltest.TestCase):
 
   @pytest.mark.slow

@@ -251,6 +251,14 @@ def test_agent_trains_evaluates_logs_and_resumes(agent, data_dir, tmp_path, caps
     from cpq_acme.analyses import common
     with pytest.raises(common.AnalysisError, match='holds no run.json'):
       policy_flags.report(workdir, None, data_dir, 500, other_workdir=str(tmp_path / 'none'))
+    # Its critic against branches of its own episodes: against itself, no advantage at all.
+    from cpq_acme.analyses import reward_resolution
+    figures = reward_resolution.report(workdir, workdir, episodes=1, stride=270)
+    assert figures['branches'] == 3 and figures['advantage_abs'] == 0.0, figures
+    assert figures['at_stake'] == 0.0 and figures['critic_advantage_abs'] == 0.0, figures
+    assert math.isfinite(figures['critic_error']) and figures['value'] >= 0.0, figures
+    with pytest.raises(common.AnalysisError, match='must be positive'):
+      reward_resolution.report(workdir, workdir, episodes=0)
 
   if agent in _CRITIC_CALIBRATION:  # The cost critic against the costs that followed.
     out, (row,) = _calibration(workdir, data_dir, str(tmp_path / 'calibration.csv'), capsys)
