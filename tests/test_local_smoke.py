@@ -253,7 +253,11 @@ def test_agent_trains_evaluates_logs_and_resumes(agent, data_dir, tmp_path, caps
       policy_flags.report(workdir, None, data_dir, 500, other_workdir=str(tmp_path / 'none'))
     # Its critic against branches of its own episodes: against itself, no advantage at all.
     from cpq_acme.analyses import reward_resolution
-    figures = reward_resolution.report(workdir, workdir, episodes=1, stride=270)
+    table = str(tmp_path / 'resolution.csv')
+    figures = reward_resolution.report(workdir, workdir, episodes=1, stride=270, output=table)
+    with open(table, newline='') as f:
+      (logged,) = list(csv.DictReader(f))
+    assert int(logged['branches']) == 3 and float(logged['at_stake']) == 0.0, logged
     assert figures['branches'] == 3 and figures['advantage_abs'] == 0.0, figures
     assert figures['at_stake'] == 0.0 and figures['critic_advantage_abs'] == 0.0, figures
     assert math.isfinite(figures['critic_error']) and figures['value'] >= 0.0, figures

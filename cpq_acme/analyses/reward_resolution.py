@@ -25,6 +25,12 @@ import numpy as np
 from cpq_acme.analyses import common
 from cpq_acme.analyses import policy_flags
 
+# A row of the table `report` appends to (one per pair of runs).
+FIELDS = ('run', 'other_run', 'agent', 'domain', 'seed', 'learner_steps', 'episodes', 'stride',
+          'horizon', 'branches', 'value', 'q_policy', 'critic_error', 'advantage',
+          'advantage_abs', 'advantage_positive', 'critic_advantage', 'critic_advantage_abs',
+          'sign_agreement', 'at_stake')
+
 # A policy on one flat observation: obs [O] -> action [A] (numpy).
 Actor = Callable[[np.ndarray], np.ndarray]
 
@@ -125,10 +131,11 @@ def summary(found: Sequence[Branch]) -> dict:
   }
 
 
-def report(workdir, other_workdir, episodes=3, stride=50):
+def report(workdir, other_workdir, episodes=3, stride=50, output=None):
   """Prints, for the run of `workdir` at its newest checkpoint, `summary` over `episodes`
-  episodes (seeds 0, 1, ...) branched every `stride` steps, the other policy that of
-  `other_workdir`; returns the summary."""
+  episodes (seeds 10000, 10001, ...) branched every `stride` steps, the other policy that of
+  `other_workdir`, and appends it to the table `output` (`FIELDS`; a table of other columns
+  is refused before the work); returns the summary."""
   import jax
   import jax.numpy as jnp
   import environments
@@ -140,6 +147,7 @@ def report(workdir, other_workdir, episodes=3, stride=50):
   names = policy_flags.agents()
   if episodes < 1 or stride < 1:
     raise common.AnalysisError(f'episodes ({episodes}) and stride ({stride}) must be positive')
+  common.check_output(output, FIELDS)
   try:
     saved_runs.read_settings(workdir, names, common.run_description(names))
     saved = saved_runs.load(workdir, names, what=common.run_description(names))
@@ -174,4 +182,10 @@ def report(workdir, other_workdir, episodes=3, stride=50):
         f"the critic's Q_r(s, a') - Q_r(s, pi(s)) {figures['critic_advantage']:+.3f} (mean |.| "
         f"{figures['critic_advantage_abs']:.3f}), {sign}")
   print(f"  the other policy from the branch on: {figures['at_stake']:+.2f} against pi's V")
+  if output:
+    from cpq_acme.utils import loggers  # pylint: disable=g-import-not-at-top
+    loggers.append_row(output, FIELDS, {
+        'run': workdir, 'other_run': other_workdir, 'agent': saved.agent, 'domain': saved.domain,
+        'seed': saved.seed, 'learner_steps': saved.step, 'episodes': episodes, 'stride': stride,
+        'horizon': horizon, **figures})
   return figures

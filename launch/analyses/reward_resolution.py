@@ -1,7 +1,7 @@
 """Can a CPQ run's reward critic see the return another policy earns from the same states?
 
     python launch/analyses/reward_resolution.py --workdir runs/.../cheetah/cpq_seed0 \
-        --other_workdir runs/.../cheetah/bc_all_seed0
+        --other_workdir runs/.../cheetah/bc_all_seed0 --output results/.../reward_resolution.csv
 
 Branches the run's deterministic policy pi's episodes (seeds 10000, 10001, ...) every
 --stride steps and measures in the simulator, each as a discounted sum over the horizon
@@ -26,12 +26,13 @@ _OTHER = flags.DEFINE_string('other_workdir', None, 'Another run on the same dom
                              'whose policy acts on the observation alone, e.g. BC-All).')
 _EPISODES = flags.DEFINE_integer('episodes', 3, "Episodes of the run's policy to branch.")
 _STRIDE = flags.DEFINE_integer('stride', 50, 'Steps between branches.')
+_OUTPUT = flags.DEFINE_string('output', None, 'A CSV table to append the figures to.')
 
 
 def main(argv):
   del argv
   common.run_command_line(lambda: reward_resolution.report(
-      _WORKDIR.value, _OTHER.value, _EPISODES.value, _STRIDE.value))
+      _WORKDIR.value, _OTHER.value, _EPISODES.value, _STRIDE.value, _OUTPUT.value))
 
 
 if __name__ == '__main__':
