@@ -18,7 +18,7 @@ It reads the runs that `policy_flags` reads (a tanh-Gaussian policy and a reward
 ensemble, `reward_params`), and any run as the other policy (`policy_flags.other_policy`).
 """
 
-from typing import Callable, NamedTuple, Sequence
+from typing import Callable, NamedTuple, Optional, Sequence
 
 import numpy as np
 
@@ -48,8 +48,8 @@ def discounted_sum(rewards: np.ndarray, gamma: float) -> float:
   return float(np.sum(rewards * gamma ** np.arange(len(rewards))))
 
 
-def run_episode(make_env: Callable[[], object], actor: Actor, prefix: np.ndarray = None,
-                steps: int = None) -> Episode:
+def run_episode(make_env: Callable[[], object], actor: Actor,
+                prefix: Optional[np.ndarray] = None, steps: Optional[int] = None) -> Episode:
   """An episode of a fresh `make_env()`: the actions of `prefix` [t, A] first, then
   `actor`'s, for `steps` steps in all (default: to the episode's end)."""
   env = make_env()
