@@ -112,14 +112,15 @@ def branches(make_env, policy: Actor, other: Actor, q_reward, branch_steps: Sequ
 def summary(found: Sequence[Branch]) -> dict:
   """The figures of `found` (see `report`)."""
   value = np.array([b.value for b in found])
+  q_policy = np.array([b.q_policy for b in found])
   advantage = np.array([b.one_step - b.value for b in found])
-  critic_advantage = np.array([b.q_other - b.q_policy for b in found])
+  critic_advantage = np.array([b.q_other for b in found]) - q_policy
   moved = advantage != 0
   return {
       'branches': len(found),
       'value': float(np.mean(value)),
-      'q_policy': float(np.mean([b.q_policy for b in found])),
-      'critic_error': float(np.sqrt(np.mean((np.array([b.q_policy for b in found]) - value) ** 2))),
+      'q_policy': float(np.mean(q_policy)),
+      'critic_error': float(np.sqrt(np.mean((q_policy - value) ** 2))),
       'advantage': float(np.mean(advantage)),
       'advantage_abs': float(np.mean(np.abs(advantage))),
       'advantage_positive': float(np.mean(advantage > 0)),
@@ -149,7 +150,6 @@ def report(workdir, other_workdir, episodes=3, stride=50, output=None):
     raise common.AnalysisError(f'episodes ({episodes}) and stride ({stride}) must be positive')
   common.check_output(output, FIELDS)
   try:
-    saved_runs.read_settings(workdir, names, common.run_description(names))
     saved = saved_runs.load(workdir, names, what=common.run_description(names))
   except saved_runs.SavedRunError as e:
     raise common.AnalysisError(str(e)) from None
